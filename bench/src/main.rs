@@ -1,0 +1,78 @@
+//! `lsogp-bench`: end-to-end benchmark harness and data replay for the `lsogp` learner.
+//!
+//! Subcommands:
+//! - `replay` learns a CSV training file one sample at a time, predicts a CSV test file, writes
+//!   the predictions, and prints a JSON summary (nMSE, update and predict latency) as its last
+//!   line. `--single` runs one SOGP (Algorithm 1), `--exact` the exact batch GP reference.
+//! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
+//!   learner and reports per-sample learn / predict / jacobian latency at checkpoints, to show
+//!   that the cost per sample stays flat as the stream grows.
+//!
+//! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
+//! micro-benchmarks are criterion benches in `benches/kernels.rs`.
+
+mod csvio;
+mod exact;
+mod replay;
+mod stream;
+
+use clap::{Parser, Subcommand};
+
+/// Benchmarks and data replay for the lsogp learner.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Learn TRAIN.csv sample by sample, predict TEST.csv, write PRED.csv and a JSON summary.
+    Replay(replay::Args),
+    /// Stream a long synthetic trajectory and report per-sample cost at checkpoints.
+    Stream(stream::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Replay(a) => replay::run(a),
+        Cmd::Stream(a) => stream::run(a),
+    }
+}
+
+/// Percentile summary of a latency histogram recorded in nanoseconds, reported in µs.
+#[derive(serde::Serialize)]
+pub struct Micros {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl Micros {
+    /// Summarise a histogram of nanoseconds.
+    pub fn of(h: &hdrhistogram::Histogram<u64>) -> Self {
+        let us = |ns: u64| ns as f64 / 1000.0;
+        Self {
+            p50: us(h.value_at_quantile(0.5)),
+            p99: us(h.value_at_quantile(0.99)),
+            max: us(h.max()),
+        }
+    }
+}
+
+/// A histogram for nanosecond latencies up to 100 s with 3 significant digits.
+#[allow(clippy::expect_used)]
+pub fn histogram() -> hdrhistogram::Histogram<u64> {
+    hdrhistogram::Histogram::new_with_bounds(1, 100_000_000_000, 3)
+        .expect("constant bounds are valid (low 1, high ≥ 2·low, 3 significant digits)")
+}
+
+/// Record a duration (saturating into the histogram's range).
+pub fn record(h: &mut hdrhistogram::Histogram<u64>, d: std::time::Duration) {
+    h.saturating_record(d.as_nanos().clamp(1, u128::from(u64::MAX)) as u64);
+}

@@ -1,0 +1,203 @@
+//! Typed errors, one enum per operation. Every variant carries the offending value so that a
+//! caller (or a log line) can say exactly what was wrong without re-deriving it.
+
+use thiserror::Error;
+
+/// Why [`crate::Params::check`] refused a parameter set.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum ParamError {
+    /// An input or output dimension of zero.
+    #[error("{which} dimension must be at least 1, got {got}")]
+    ZeroDimension {
+        /// `"input"` or `"output"`.
+        which: &'static str,
+        /// The value given.
+        got: usize,
+    },
+    /// A scalar parameter that must be finite and strictly positive was not.
+    #[error("parameter `{name}` must be finite and > 0, got {value}")]
+    NotPositive {
+        /// Parameter name.
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A scalar parameter that must be finite and non-negative was not.
+    #[error("parameter `{name}` must be finite and >= 0, got {value}")]
+    Negative {
+        /// Parameter name.
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A vector parameter has the wrong number of entries.
+    #[error("parameter `{name}` has {got} entries, expected {expected}")]
+    Length {
+        /// Parameter name.
+        name: &'static str,
+        /// Expected number of entries.
+        expected: usize,
+        /// Number given.
+        got: usize,
+    },
+    /// An entry of the precision matrix is NaN or infinite.
+    #[error("precision entry {index} is not finite: {value}")]
+    PrecisionNotFinite {
+        /// Flat (row-major) index of the entry.
+        index: usize,
+        /// The value given.
+        value: f64,
+    },
+    /// The full precision matrix is not symmetric.
+    #[error("precision matrix is not symmetric: P[{row}][{col}] = {a} but P[{col}][{row}] = {b}")]
+    PrecisionNotSymmetric {
+        /// Row of the offending entry.
+        row: usize,
+        /// Column of the offending entry.
+        col: usize,
+        /// `P[row][col]`.
+        a: f64,
+        /// `P[col][row]`.
+        b: f64,
+    },
+    /// The precision matrix has a negative direction (is not positive semi-definite).
+    #[error("precision matrix is not positive semi-definite: pivot {pivot} is {value}")]
+    PrecisionNotPsd {
+        /// Elimination step at which a negative pivot appeared.
+        pivot: usize,
+        /// The pivot value.
+        value: f64,
+    },
+    /// An integer structural parameter is out of its allowed range.
+    #[error("parameter `{name}` must be in {min}..={max}, got {got}")]
+    OutOfRange {
+        /// Parameter name.
+        name: &'static str,
+        /// Smallest allowed value.
+        min: usize,
+        /// Largest allowed value.
+        max: usize,
+        /// The value given.
+        got: usize,
+    },
+}
+
+/// Why a sample was refused by `learn`. The model is untouched when this is returned.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum LearnError {
+    /// `x` has the wrong length.
+    #[error("input has {got} components, the model expects {expected}")]
+    InputDimension {
+        /// The model's input dimension.
+        expected: usize,
+        /// Length of the given input.
+        got: usize,
+    },
+    /// `y` has the wrong length.
+    #[error("output has {got} components, the model expects {expected}")]
+    OutputDimension {
+        /// The model's output dimension.
+        expected: usize,
+        /// Length of the given output.
+        got: usize,
+    },
+    /// A component of `x` is NaN or infinite.
+    #[error("input component {index} is not finite: {value}")]
+    InputNotFinite {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// A component of `y` is NaN or infinite.
+    #[error("output component {index} is not finite: {value}")]
+    OutputNotFinite {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+}
+
+/// Why a prediction or Jacobian query was refused. Nothing is written to the outputs then.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum PredictError {
+    /// `x` has the wrong length.
+    #[error("input has {got} components, the model expects {expected}")]
+    InputDimension {
+        /// The model's input dimension.
+        expected: usize,
+        /// Length of the given input.
+        got: usize,
+    },
+    /// A component of `x` is NaN or infinite.
+    #[error("input component {index} is not finite: {value}")]
+    InputNotFinite {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// An output buffer has the wrong length.
+    #[error("output buffer `{name}` has {got} entries, expected {expected}")]
+    OutputBuffer {
+        /// Which buffer (`mean`, `var`, `jacobian`, `var_grad`).
+        name: &'static str,
+        /// Required length.
+        expected: usize,
+        /// Length given.
+        got: usize,
+    },
+    /// The [`crate::Workspace`] was made for a model with other dimensions or settings.
+    #[error("workspace was sized for another model (needs {needed} leaf slots, has {has})")]
+    Workspace {
+        /// Capacity the model needs.
+        needed: usize,
+        /// Capacity the workspace has.
+        has: usize,
+    },
+    /// The caller asked to wait for a sequence number the model has not reached. In process,
+    /// learning is synchronous, so this means the number was never issued.
+    #[error("sequence number {requested} has not been learned (learned up to {learned})")]
+    SequenceAhead {
+        /// The requested `min_learned_seq`.
+        requested: u64,
+        /// The last sequence number learned.
+        learned: u64,
+    },
+}
+
+/// Why a snapshot could not be restored.
+#[cfg(feature = "serde")]
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum RestoreError {
+    /// The bytes are not a snapshot of this library (bad magic or undecodable).
+    #[error("not an lsogp snapshot: {0}")]
+    Format(String),
+    /// The snapshot was written by an incompatible format version.
+    #[error("snapshot format version {got} is not supported (this build reads {expected})")]
+    Version {
+        /// The version this build reads.
+        expected: u32,
+        /// The version found in the snapshot.
+        got: u32,
+    },
+    /// The snapshot's model has other dimensions than the caller expects.
+    #[error("snapshot has dimensions {got:?} (input, output), expected {expected:?}")]
+    DimensionMismatch {
+        /// `(input_dim, output_dim)` the caller expects.
+        expected: (usize, usize),
+        /// `(input_dim, output_dim)` in the snapshot.
+        got: (usize, usize),
+    },
+    /// The parameters stored in the snapshot do not validate.
+    #[error("snapshot parameters are invalid: {0}")]
+    Params(#[from] ParamError),
+    /// The snapshot decodes but its contents are inconsistent.
+    #[error("snapshot is corrupt: {0}")]
+    Corrupt(&'static str),
+}

@@ -1,0 +1,73 @@
+//! # lsogp — Localized Sparse Online Gaussian Process
+//!
+//! An online model learner for learning-based robot control, after *Learning-Based Robot
+//! Control with Localized Sparse Online Gaussian Process* (LSOGP). A robot streams samples
+//! `(x, y)` (control input, noisy observed output); the learner builds the unknown model at a
+//! bounded cost per sample and answers predictions and Jacobians, which a controller uses for a
+//! damped-least-squares step (Eqs. 21–22).
+//!
+//! ## Design
+//! - [`sogp`] — one local model, the sparse online GP of Algorithm 1: a basis set of at most
+//!   `r_max` points with coefficients `α`, covariance correction `Ω` and `Q = K⁻¹`, all updated
+//!   in `O(R²)` per sample (add, project, prune). Multi-output: the basis set is shared by all
+//!   outputs, `α` has a column per output, and one `Ω` serves all outputs with equal noise.
+//! - [`tree`] — the LSOGP tree of Algorithm 2: data route to the nearest local model in the
+//!   kernel metric; a significant datum at a full leaf spawns a sibling or splits the leaf.
+//!   Prediction by the nearest leaf (the paper) or by a product of the nearest experts.
+//! - [`kernel`] — the RBF kernel (Eq. 8) with a diagonal or full precision `P`; the model works
+//!   in metric coordinates `z = W x` so every kernel entry is `O(d_x)`.
+//! - [`params`] — unchecked [`Params`] → [`Params::check`] → [`ValidParams`]; only valid
+//!   parameters build a model. Table I presets [`Params::mecanum`] and [`Params::arm`].
+//! - [`learner`] — the [`Learner`] trait a control loop is written against; [`LocalLearner`]
+//!   implements it in process, the IPC client (crate `lsogp-client`) remotely.
+//! - `persist` (feature `serde`) — snapshot and restore of the whole tree, compact binary or
+//!   JSON, bit-exact.
+//!
+//! This crate does no I/O and has no IPC dependency. `learn`, `predict` and `jacobian` do not
+//! allocate once a leaf has reached its working size: matrices grow geometrically up to
+//! `r_max + 1` and query scratch lives in a caller-owned [`Workspace`].
+//!
+//! Bad input (wrong dimensions, NaN/±Inf) returns a typed error and leaves the model untouched.
+//!
+//! ```
+//! use lsogp::{Lsogp, Params, Workspace};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let mut model = Lsogp::new(Params::arm().check()?);
+//! for t in 0..200 {
+//!     let q: Vec<f64> = (0..7).map(|i| ((t * 7 + i) as f64 * 0.37).sin()).collect();
+//!     let y = [q[0].cos(), q[1].sin(), q[2] * 0.5];
+//!     model.learn(&q, &y)?;
+//! }
+//! let mut ws = Workspace::new(&model);
+//! let (mut mean, mut var) = ([0.0; 3], [0.0; 3]);
+//! model.predict(&[0.1; 7], &mut ws, &mut mean, &mut var)?;
+//! assert!(var.iter().all(|v| (0.0..=1.0).contains(v)));
+//! # Ok(()) }
+//! ```
+#![warn(missing_docs)]
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+
+pub mod error;
+pub mod kernel;
+pub mod learner;
+pub(crate) mod linalg;
+pub mod params;
+#[cfg(feature = "serde")]
+mod persist;
+pub mod sogp;
+pub mod tree;
+
+#[cfg(feature = "serde")]
+pub use error::RestoreError;
+pub use error::{LearnError, ParamError, PredictError};
+pub use kernel::Kernel;
+pub use learner::{Estimate, Learner, LocalLearner};
+pub use params::{Params, Precision, PredictionMode, Topology, ValidParams};
+pub use sogp::LeafCounters;
+pub use tree::{LeafView, LearnOutcome, Lsogp, Stats, Workspace};
+
+#[doc(hidden)]
+pub mod __bench {
+    //! Internals exposed for the criterion benchmarks only; not a stable API.
+    pub use crate::linalg::{dot, matvec, sym_rank1, sym_rank2};
+}

@@ -1,0 +1,272 @@
+//! Parameters: an unchecked [`Params`] that a user fills in (or loads from a config file), and
+//! [`ValidParams`], the only thing a model can be built from, obtained through [`Params::check`].
+
+use crate::error::ParamError;
+use crate::kernel::Kernel;
+
+/// Largest input dimension the library accepts.
+pub const MAX_INPUT_DIM: usize = 256;
+/// Largest output dimension the library accepts.
+pub const MAX_OUTPUT_DIM: usize = 64;
+/// Largest `r_max` the library accepts (a leaf then holds three 4096² matrices, 400 MB).
+pub const MAX_R_MAX: usize = 4096;
+/// Largest number of experts in [`PredictionMode::Mixture`].
+pub const MAX_MIXTURE_K: usize = 16;
+
+/// The kernel's precision matrix `P` in `K(x,x') = s² exp(-½ (x-x')ᵀ P (x-x'))` (Eq. 8, where
+/// `P = WᵀW`).
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum Precision {
+    /// `P = I`, the paper's choice (Table I).
+    Identity,
+    /// `P = p·I`.
+    Isotropic(f64),
+    /// `P = diag(p)`: one precision (1 / length-scale²) per input dimension.
+    Diagonal(Vec<f64>),
+    /// A full symmetric positive semi-definite matrix, row-major, `input_dim²` entries.
+    Full(Vec<f64>),
+}
+
+/// How a prediction is formed from the tree's local models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum PredictionMode {
+    /// The paper's rule (Algorithm 2, step 3): the local model the query routes to.
+    Nearest,
+    /// The paper's future work 5: the `k` nearest leaves among the routed leaf and its siblings,
+    /// combined as a generalised product of experts (see [`crate::tree`]).
+    Mixture {
+        /// Number of experts, `1..=16`.
+        k: usize,
+    },
+}
+
+/// Whether the model is a tree of local models or one local model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum Topology {
+    /// LSOGP, Algorithm 2: a significant datum at a full leaf spawns a new local model.
+    Tree,
+    /// SOGP, Algorithm 1 alone: one local model; when it would exceed `r_max` it removes its
+    /// least significant point even if that point's score is above `ν`, so `R ≤ r_max` always.
+    Single,
+}
+
+/// Unchecked learner parameters. Fill in, then call [`Params::check`].
+///
+/// Defaults (via [`Params::new`]) follow the paper: `P = I`, `s² = 1`, `ν = 0.01`,
+/// `r_max = 200`, `max_children = r_max`, pruning only above 100 points, nearest prediction.
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(default, rename_all = "kebab-case"))]
+pub struct Params {
+    /// Input dimension `d_x`.
+    pub input_dim: usize,
+    /// Output dimension `d_y`.
+    pub output_dim: usize,
+    /// Kernel precision `P` (Eq. 8).
+    pub precision: Precision,
+    /// Kernel signal variance `s²` (the paper uses 1).
+    pub signal_var: f64,
+    /// Observation noise standard deviation `σ_ε`: one entry for all outputs, or one per output.
+    pub noise_std: Vec<f64>,
+    /// Significance threshold `ν` for adding (Eq. 12) and pruning (Eq. 13).
+    pub nu: f64,
+    /// Maximum basis points per local model, `R_max`.
+    pub r_max: usize,
+    /// Maximum children of a tree node (the paper: `R_max`).
+    pub max_children: usize,
+    /// Pruning runs only while a local model holds more than this many points (paper: 100).
+    pub prune_after: usize,
+    /// Prediction rule.
+    pub prediction: PredictionMode,
+    /// Tree (LSOGP) or single local model (SOGP).
+    pub topology: Topology,
+    /// Numerical floor on the projection residual `γ = K(x,x) − kᵀQk`, relative to `K(x,x)`:
+    /// a datum with `γ < min_residual · K(x,x)` is always projected, whatever `ν`, because adding
+    /// it would make `K(X_R,X_R)` numerically singular. Default `1e-9`.
+    pub min_residual: f64,
+    /// Check one column of `Q = K(X_R,X_R)⁻¹` for drift every this many updates of a leaf
+    /// (`O(R²)`); 0 disables the check. Default 4. See [`crate::sogp`].
+    pub health_every: u32,
+    /// A checked column residual above this rebuilds the leaf's `Q` from scratch. Default 1e-8.
+    pub rebuild_drift: f64,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self::new(1, 1)
+    }
+}
+
+impl Params {
+    /// Paper defaults for the given dimensions, `σ_ε = 0.05`.
+    pub fn new(input_dim: usize, output_dim: usize) -> Self {
+        Self {
+            input_dim,
+            output_dim,
+            precision: Precision::Identity,
+            signal_var: 1.0,
+            noise_std: vec![0.05],
+            nu: 0.01,
+            r_max: 200,
+            max_children: 200,
+            prune_after: 100,
+            prediction: PredictionMode::Nearest,
+            topology: Topology::Tree,
+            min_residual: 1e-9,
+            health_every: 4,
+            rebuild_drift: 1e-8,
+        }
+    }
+
+    /// Table I, mecanum-wheeled robot: `d_x = 4` wheel velocities, `d_y = 3` body velocities,
+    /// `P = I₄`, `σ_ε = 0.05`, `ν = 0.01`, `R_max = 200`.
+    pub fn mecanum() -> Self {
+        Self::new(4, 3)
+    }
+
+    /// Table I, 7-DOF spiral manipulator: `d_x = 7` joint angles, `d_y = 3` end-effector
+    /// position, `P = I₇`, `σ_ε = 0.01`, `ν = 0.01`, `R_max = 200`.
+    pub fn arm() -> Self {
+        Self {
+            noise_std: vec![0.01],
+            ..Self::new(7, 3)
+        }
+    }
+
+    /// Validate every field and precompute what the model needs (the metric factor `W`).
+    pub fn check(&self) -> Result<ValidParams, ParamError> {
+        let p = self;
+        if p.input_dim == 0 {
+            return Err(ParamError::ZeroDimension {
+                which: "input",
+                got: 0,
+            });
+        }
+        if p.output_dim == 0 {
+            return Err(ParamError::ZeroDimension {
+                which: "output",
+                got: 0,
+            });
+        }
+        range("input_dim", p.input_dim, 1, MAX_INPUT_DIM)?;
+        range("output_dim", p.output_dim, 1, MAX_OUTPUT_DIM)?;
+        positive("signal_var", p.signal_var)?;
+        if p.noise_std.len() != 1 && p.noise_std.len() != p.output_dim {
+            return Err(ParamError::Length {
+                name: "noise_std",
+                expected: p.output_dim,
+                got: p.noise_std.len(),
+            });
+        }
+        for &s in &p.noise_std {
+            positive("noise_std", s)?;
+        }
+        non_negative("nu", p.nu)?;
+        range("r_max", p.r_max, 1, MAX_R_MAX)?;
+        range("max_children", p.max_children, 2, u32::MAX as usize)?;
+        range("prune_after", p.prune_after, 0, usize::MAX)?;
+        if let PredictionMode::Mixture { k } = p.prediction {
+            range("mixture k", k, 1, MAX_MIXTURE_K)?;
+        }
+        if !(p.min_residual.is_finite() && p.min_residual >= 0.0 && p.min_residual < 1.0) {
+            return Err(ParamError::Negative {
+                name: "min_residual",
+                value: p.min_residual,
+            });
+        }
+        positive("rebuild_drift", p.rebuild_drift)?;
+        let kernel = Kernel::new(p.input_dim, &p.precision, p.signal_var)?;
+        let noise_var: Vec<f64> = (0..p.output_dim)
+            .map(|j| {
+                let s = if p.noise_std.len() == 1 {
+                    p.noise_std[0]
+                } else {
+                    p.noise_std[j]
+                };
+                s * s
+            })
+            .collect();
+        let shared_omega = noise_var
+            .iter()
+            .all(|&v| v.to_bits() == noise_var[0].to_bits());
+        Ok(ValidParams {
+            params: p.clone(),
+            kernel,
+            noise_var,
+            n_omega: if shared_omega { 1 } else { p.output_dim },
+        })
+    }
+}
+
+fn positive(name: &'static str, value: f64) -> Result<(), ParamError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(ParamError::NotPositive { name, value })
+    }
+}
+
+fn non_negative(name: &'static str, value: f64) -> Result<(), ParamError> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        Err(ParamError::Negative { name, value })
+    }
+}
+
+fn range(name: &'static str, got: usize, min: usize, max: usize) -> Result<(), ParamError> {
+    if (min..=max).contains(&got) {
+        Ok(())
+    } else {
+        Err(ParamError::OutOfRange {
+            name,
+            min,
+            max,
+            got,
+        })
+    }
+}
+
+/// Parameters that passed [`Params::check`], with derived quantities. Only these build a model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidParams {
+    params: Params,
+    pub(crate) kernel: Kernel,
+    /// `σ_ε²` per output.
+    pub(crate) noise_var: Vec<f64>,
+    /// Number of `Ω` matrices per leaf: 1 when all outputs share one noise level, else `d_y`.
+    pub(crate) n_omega: usize,
+}
+
+impl ValidParams {
+    /// The parameters as given.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+    /// Input dimension `d_x`.
+    pub fn input_dim(&self) -> usize {
+        self.params.input_dim
+    }
+    /// Output dimension `d_y`.
+    pub fn output_dim(&self) -> usize {
+        self.params.output_dim
+    }
+    /// The kernel.
+    pub fn kernel(&self) -> &Kernel {
+        &self.kernel
+    }
+    /// Observation noise variance `σ_ε²` of output `j`.
+    pub fn noise_var(&self, j: usize) -> f64 {
+        self.noise_var[j]
+    }
+    /// Whether all outputs share one `Ω` (equal noise on every output).
+    pub fn shared_omega(&self) -> bool {
+        self.n_omega == 1
+    }
+}

@@ -1,0 +1,325 @@
+//! Snapshot and restore of a whole [`Lsogp`] (feature `serde`).
+//!
+//! Two encodings of the same content:
+//! - binary: a postcard-encoded header `{magic: "LSOGP", version}` followed by the
+//!   postcard-encoded body (f64 as 8 little-endian bytes, integers as varints);
+//! - JSON: `{"format": "lsogp", "version": N, "model": {…}}`, floats written so that they
+//!   parse back to the same bits (serde_json `float_roundtrip`).
+//!
+//! The body carries the parameters and every leaf's matrices in compact `R × R` form.
+//! Restoring validates the parameters and every length and index, so a corrupt or foreign
+//! snapshot gives a [`RestoreError`], never a panic, and a restored model predicts bit for bit
+//! what the original did.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::RestoreError;
+use crate::params::Params;
+use crate::sogp::{LeafCounters, Sogp};
+use crate::tree::{Lsogp, Node, NodeKind, NO_PARENT};
+
+/// Snapshot format version written by this build.
+pub const FORMAT_VERSION: u32 = 1;
+const MAGIC: [u8; 5] = *b"LSOGP";
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    magic: [u8; 5],
+    version: u32,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+enum NodeRepr {
+    Leaf { parent: u32, leaf: u32 },
+    Parent { parent: u32, children: Vec<u32> },
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct LeafRepr {
+    r: usize,
+    z: Vec<f64>,
+    alpha: Vec<f64>,
+    omega: Vec<f64>,
+    q: Vec<f64>,
+    refine_col: usize,
+    since_refine: u32,
+    last_residual: f64,
+    counters: LeafCounters,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct Body {
+    params: Params,
+    nodes: Vec<NodeRepr>,
+    leaves: Vec<LeafRepr>,
+    sum: Vec<f64>,
+    centre: Vec<f64>,
+    count: Vec<u64>,
+    learned: u64,
+    spawned: u64,
+    depth: usize,
+    query_clamps: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct JsonEnvelope<M> {
+    format: String,
+    version: u32,
+    model: M,
+}
+
+fn compact(m: &[f64], cap: usize, r: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(r * r);
+    for i in 0..r {
+        out.extend_from_slice(&m[i * cap..i * cap + r]);
+    }
+    out
+}
+
+impl Lsogp {
+    fn to_body(&self) -> Body {
+        let nodes = self
+            .nodes
+            .iter()
+            .map(|n| match &n.kind {
+                NodeKind::Leaf(l) => NodeRepr::Leaf {
+                    parent: n.parent,
+                    leaf: *l,
+                },
+                NodeKind::Parent(ch) => NodeRepr::Parent {
+                    parent: n.parent,
+                    children: ch.clone(),
+                },
+            })
+            .collect();
+        let leaves = self
+            .leaves
+            .iter()
+            .map(|l| {
+                let c2 = l.cap * l.cap;
+                let mut omega = Vec::with_capacity(l.n_omega * l.r * l.r);
+                for o in 0..l.n_omega {
+                    omega.extend(compact(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
+                }
+                LeafRepr {
+                    r: l.r,
+                    z: l.z[..l.r * l.dx].to_vec(),
+                    alpha: l.alpha[..l.r * l.dy].to_vec(),
+                    omega,
+                    q: compact(&l.q, l.cap, l.r),
+                    refine_col: l.refine_col,
+                    since_refine: l.since_refine,
+                    last_residual: l.last_residual,
+                    counters: l.counters,
+                }
+            })
+            .collect();
+        Body {
+            params: self.params.params().clone(),
+            nodes,
+            leaves,
+            sum: self.sum.clone(),
+            centre: self.centre.clone(),
+            count: self.count.clone(),
+            learned: self.learned,
+            spawned: self.spawned,
+            depth: self.depth,
+            query_clamps: self.query_clamps.load(std::sync::atomic::Ordering::Relaxed),
+        }
+    }
+
+    fn from_body(b: Body) -> Result<Self, RestoreError> {
+        use RestoreError::Corrupt;
+        let params = b.params.check()?;
+        let (dx, dy, no) = (params.input_dim(), params.output_dim(), params.n_omega);
+        let cap_limit = params.params().r_max + 1;
+        let n_nodes = b.nodes.len();
+        if n_nodes == 0 || n_nodes >= NO_PARENT as usize {
+            return Err(Corrupt("node count"));
+        }
+        if b.sum.len() != n_nodes * dx || b.centre.len() != n_nodes * dx {
+            return Err(Corrupt("node sums"));
+        }
+        if b.count.len() != n_nodes {
+            return Err(Corrupt("node counts"));
+        }
+        let mut leaf_seen = vec![false; b.leaves.len()];
+        let mut nodes = Vec::with_capacity(n_nodes);
+        for (i, n) in b.nodes.into_iter().enumerate() {
+            let (parent, kind) = match n {
+                NodeRepr::Leaf { parent, leaf } => {
+                    let seen = leaf_seen
+                        .get_mut(leaf as usize)
+                        .ok_or(Corrupt("leaf index"))?;
+                    if *seen {
+                        return Err(Corrupt("leaf referenced twice"));
+                    }
+                    *seen = true;
+                    (parent, NodeKind::Leaf(leaf))
+                }
+                NodeRepr::Parent { parent, children } => {
+                    if children.len() < 2 || children.iter().any(|&c| c as usize >= n_nodes) {
+                        return Err(Corrupt("parent children"));
+                    }
+                    (parent, NodeKind::Parent(children))
+                }
+            };
+            if (i == 0) != (parent == NO_PARENT)
+                || (parent != NO_PARENT && parent as usize >= n_nodes)
+            {
+                return Err(Corrupt("parent index"));
+            }
+            nodes.push(Node { parent, kind });
+        }
+        if leaf_seen.iter().any(|s| !s) {
+            return Err(Corrupt("orphan leaf"));
+        }
+        for (i, n) in nodes.iter().enumerate() {
+            if let NodeKind::Parent(ch) = &n.kind {
+                if ch.iter().any(|&c| nodes[c as usize].parent as usize != i) {
+                    return Err(Corrupt("child's parent link"));
+                }
+            }
+        }
+        let mut leaves = Vec::with_capacity(b.leaves.len());
+        for l in b.leaves {
+            let r = l.r;
+            let ok = r < cap_limit
+                && l.z.len() == r * dx
+                && l.alpha.len() == r * dy
+                && l.omega.len() == no * r * r
+                && l.q.len() == r * r
+                && (r == 0 || l.refine_col < r);
+            if !ok {
+                return Err(Corrupt("leaf sizes"));
+            }
+            let all = [&l.z, &l.alpha, &l.omega, &l.q];
+            if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
+                return Err(Corrupt("non-finite leaf entry"));
+            }
+            let mut s = Sogp::empty(dx, dy, no, cap_limit);
+            s.r = r;
+            s.cap = r;
+            s.z = l.z;
+            s.alpha = l.alpha;
+            s.omega = l.omega;
+            s.q = l.q;
+            s.refine_col = l.refine_col;
+            s.since_refine = l.since_refine;
+            s.last_residual = l.last_residual;
+            s.counters = l.counters;
+            leaves.push(s);
+        }
+        let mut m = Lsogp::new(params);
+        m.nodes = nodes;
+        m.leaves = leaves;
+        m.sum = b.sum;
+        m.centre = b.centre;
+        m.count = b.count;
+        m.learned = b.learned;
+        m.spawned = b.spawned;
+        m.depth = b.depth;
+        m.query_clamps = std::sync::atomic::AtomicU64::new(b.query_clamps);
+        // Counts must equal the subtree sizes (exact integers); sums must be finite.
+        let mut count = vec![0u64; m.nodes.len()];
+        for (i, n) in m.nodes.iter().enumerate() {
+            if let NodeKind::Leaf(li) = n.kind {
+                let r = m.leaves[li as usize].r as u64;
+                let mut a = i as u32;
+                let mut steps = 0;
+                while a != NO_PARENT {
+                    count[a as usize] += r;
+                    a = m.nodes[a as usize].parent;
+                    steps += 1;
+                    if steps > m.nodes.len() {
+                        return Err(Corrupt("cycle in tree"));
+                    }
+                }
+            }
+        }
+        if count != m.count || m.sum.iter().chain(&m.centre).any(|v| !v.is_finite()) {
+            return Err(Corrupt("node counts or centres"));
+        }
+        Ok(m)
+    }
+
+    /// Serialise the whole model to the compact binary snapshot format.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let header = Header {
+            magic: MAGIC,
+            version: FORMAT_VERSION,
+        };
+        // Serialising plain data into a Vec cannot fail; an empty result would be refused on
+        // restore rather than panic here.
+        let mut out = postcard::to_allocvec(&header).unwrap_or_default();
+        out.extend(postcard::to_allocvec(&self.to_body()).unwrap_or_default());
+        out
+    }
+
+    /// Restore a model from [`Lsogp::to_bytes`] output.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, RestoreError> {
+        let (h, rest): (Header, _) =
+            postcard::take_from_bytes(bytes).map_err(|e| RestoreError::Format(e.to_string()))?;
+        if h.magic != MAGIC {
+            return Err(RestoreError::Format("bad magic".into()));
+        }
+        if h.version != FORMAT_VERSION {
+            return Err(RestoreError::Version {
+                expected: FORMAT_VERSION,
+                got: h.version,
+            });
+        }
+        let body: Body =
+            postcard::from_bytes(rest).map_err(|e| RestoreError::Format(e.to_string()))?;
+        Self::from_body(body)
+    }
+
+    /// Serialise the whole model as JSON (bit-exact floats).
+    pub fn to_json(&self) -> String {
+        let env = JsonEnvelope {
+            format: "lsogp".to_string(),
+            version: FORMAT_VERSION,
+            model: self.to_body(),
+        };
+        serde_json::to_string(&env).unwrap_or_default()
+    }
+
+    /// Restore a model from [`Lsogp::to_json`] output.
+    pub fn from_json(text: &str) -> Result<Self, RestoreError> {
+        let env: JsonEnvelope<Box<serde_json::value::RawValue>> =
+            serde_json::from_str(text).map_err(|e| RestoreError::Format(e.to_string()))?;
+        if env.format != "lsogp" {
+            return Err(RestoreError::Format(format!("format is {:?}", env.format)));
+        }
+        if env.version != FORMAT_VERSION {
+            return Err(RestoreError::Version {
+                expected: FORMAT_VERSION,
+                got: env.version,
+            });
+        }
+        let body: Body = serde_json::from_str(env.model.get())
+            .map_err(|e| RestoreError::Format(e.to_string()))?;
+        Self::from_body(body)
+    }
+
+    /// [`Lsogp::from_bytes`], refusing a snapshot whose dimensions differ from
+    /// `(input_dim, output_dim)` with [`RestoreError::DimensionMismatch`].
+    pub fn from_bytes_expecting(
+        bytes: &[u8],
+        input_dim: usize,
+        output_dim: usize,
+    ) -> Result<Self, RestoreError> {
+        let m = Self::from_bytes(bytes)?;
+        let got = (m.input_dim(), m.output_dim());
+        if got != (input_dim, output_dim) {
+            return Err(RestoreError::DimensionMismatch {
+                expected: (input_dim, output_dim),
+                got,
+            });
+        }
+        Ok(m)
+    }
+}

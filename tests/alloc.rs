@@ -1,0 +1,129 @@
+//! No heap allocation in `predict`, `jacobian`, and in `learn` once leaves have reached their
+//! working size, counted by a global allocator that counts per thread (so parallel tests in
+//! this binary do not disturb each other).
+
+use crate::common::*;
+use lsogp::{Lsogp, Params, PredictionMode, Topology, Workspace};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: forwarding the caller's layout to the system allocator.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: `p` was allocated by `System` with layout `l`.
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: as above.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocs() -> u64 {
+    ALLOCS.with(|c| c.get())
+}
+
+#[test]
+fn predict_and_jacobian_never_allocate() {
+    for mode in [PredictionMode::Nearest, PredictionMode::Mixture { k: 4 }] {
+        let p = Params {
+            prediction: mode,
+            ..small_tree(7, 3, 40, 8)
+        };
+        let mut m = Lsogp::new(p.check().unwrap());
+        feed(&mut m, &mut rng(3), 2000, 2.0, 0.01);
+        assert!(m.leaf_count() > 4);
+        let mut ws = Workspace::new(&m);
+        let (mut mean, mut var) = (vec![0.0; 3], vec![0.0; 3]);
+        let (mut jac, mut vg) = (vec![0.0; 21], vec![0.0; 21]);
+        let xs: Vec<Vec<f64>> = (0..200)
+            .map(|i| vec![(i as f64 * 0.1).sin() * 2.0; 7])
+            .collect();
+        let start = allocs();
+        for x in &xs {
+            m.predict(x, &mut ws, &mut mean, &mut var).unwrap();
+            m.jacobian(x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
+                .unwrap();
+        }
+        assert_eq!(allocs() - start, 0, "{mode:?}: queries allocated");
+    }
+}
+
+#[test]
+fn learn_never_allocates_at_working_size() {
+    // One SOGP at r_max: neither spawning nor growth can happen, so every call must be free.
+    let p = Params {
+        topology: Topology::Single,
+        r_max: 100,
+        ..Params::arm()
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
+    let mut r = rng(4);
+    feed(&mut m, &mut r, 3000, 2.0, 0.01);
+    assert_eq!(m.basis_points(), 100, "warm-up must fill the leaf");
+    let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..3000)
+        .map(|_| {
+            let x = uniform(&mut r, 7, 2.0);
+            let y = smooth(&x, 3);
+            (x, y)
+        })
+        .collect();
+    let before = m.stats().leaf_counters;
+    let start = allocs();
+    for (x, y) in &samples {
+        m.learn(x, y).unwrap();
+    }
+    let n = allocs() - start;
+    let after = m.stats().leaf_counters;
+    assert_eq!(n, 0, "learn allocated {n} times");
+    assert!(
+        after.added > before.added,
+        "the path that adds and removes was exercised"
+    );
+}
+
+#[test]
+fn tree_learn_allocates_only_when_a_leaf_is_created_or_grows() {
+    let mut m = Lsogp::new(small_tree(7, 3, 60, 10).check().unwrap());
+    let mut r = rng(5);
+    feed(&mut m, &mut r, 3000, 2.0, 0.01);
+    let (mut free_calls, mut growth_calls) = (0, 0);
+    for _ in 0..3000 {
+        let x = uniform(&mut r, 7, 2.0);
+        let y = smooth(&x, 3);
+        let (leaves, heap) = (m.leaf_count(), heap_of(&m));
+        let start = allocs();
+        m.learn(&x, &y).unwrap();
+        let n = allocs() - start;
+        if m.leaf_count() == leaves && heap_of(&m) == heap {
+            assert_eq!(n, 0, "learn allocated without creating or growing a leaf");
+            free_calls += 1;
+        } else {
+            growth_calls += 1;
+        }
+    }
+    assert!(
+        free_calls > 2000,
+        "free {free_calls}, growth {growth_calls}"
+    );
+}
+
+fn heap_of(m: &Lsogp) -> usize {
+    (0..m.leaf_count())
+        .map(|i| m.leaf(i).map_or(0, |l| l.heap_bytes()))
+        .sum()
+}

@@ -1,0 +1,158 @@
+//! Bad input never corrupts the model: wrong dimensions and NaN/±Inf give typed errors naming
+//! the bad value, and the serialised state is bit-identical afterwards. Bad parameters are
+//! refused by `check`.
+
+use crate::common::*;
+use lsogp::{LearnError, Lsogp, ParamError, Params, Precision, PredictError, Workspace};
+
+#[test]
+fn bad_samples_leave_the_model_bit_identical() {
+    let mut m = Lsogp::new(small_tree(4, 3, 20, 4).check().unwrap());
+    feed(&mut m, &mut rng(1), 300, 2.0, 0.05);
+    let before = m.to_bytes();
+    let good_x = [0.1, 0.2, 0.3, 0.4];
+    let good_y = [1.0, 2.0, 3.0];
+    let cases: Vec<(Vec<f64>, Vec<f64>)> = vec![
+        (vec![0.1, 0.2, 0.3], good_y.to_vec()),
+        (vec![0.1; 5], good_y.to_vec()),
+        (good_x.to_vec(), vec![1.0, 2.0]),
+        (vec![], vec![]),
+        (vec![0.1, f64::NAN, 0.3, 0.4], good_y.to_vec()),
+        (vec![0.1, 0.2, f64::INFINITY, 0.4], good_y.to_vec()),
+        (good_x.to_vec(), vec![1.0, f64::NEG_INFINITY, 3.0]),
+        (good_x.to_vec(), vec![f64::NAN, 2.0, 3.0]),
+    ];
+    for (x, y) in &cases {
+        assert!(m.learn(x, y).is_err(), "accepted {x:?} {y:?}");
+        assert_eq!(m.to_bytes(), before, "state changed after {x:?} {y:?}");
+    }
+    assert!(matches!(
+        m.learn(&[0.1, f64::NAN, 0.3, 0.4], &good_y),
+        Err(LearnError::InputNotFinite { index: 1, .. })
+    ));
+    assert_eq!(
+        m.learn(&[0.1, 0.2], &good_y),
+        Err(LearnError::InputDimension {
+            expected: 4,
+            got: 2
+        })
+    );
+    assert_eq!(
+        m.learn(&good_x, &[1.0, 2.0]),
+        Err(LearnError::OutputDimension {
+            expected: 3,
+            got: 2
+        })
+    );
+    assert!(matches!(
+        m.learn(&good_x, &[1.0, f64::INFINITY, 3.0]),
+        Err(LearnError::OutputNotFinite { index: 1, value }) if value == f64::INFINITY
+    ));
+    assert_eq!(m.to_bytes(), before);
+    // Queries: typed errors, nothing written.
+    let mut ws = Workspace::new(&m);
+    let (mut mean, mut var) = ([7.0; 3], [7.0; 3]);
+    assert!(matches!(
+        m.predict(&[0.0; 3], &mut ws, &mut mean, &mut var),
+        Err(PredictError::InputDimension {
+            expected: 4,
+            got: 3
+        })
+    ));
+    assert!(matches!(
+        m.predict(&[0.0, f64::NAN, 0.0, 0.0], &mut ws, &mut mean, &mut var),
+        Err(PredictError::InputNotFinite { index: 1, .. })
+    ));
+    let mut short = [0.0; 2];
+    assert!(matches!(
+        m.predict(&[0.0; 4], &mut ws, &mut short, &mut var),
+        Err(PredictError::OutputBuffer {
+            name: "mean",
+            expected: 3,
+            got: 2
+        })
+    ));
+    assert_eq!((mean, var), ([7.0; 3], [7.0; 3]));
+    assert_eq!(m.to_bytes(), before);
+}
+
+#[test]
+fn bad_parameters_are_refused_with_the_value() {
+    let bad = |f: &dyn Fn(&mut Params)| {
+        let mut p = Params::arm();
+        f(&mut p);
+        p.check().unwrap_err()
+    };
+    assert_eq!(
+        bad(&|p| p.signal_var = -1.0),
+        ParamError::NotPositive {
+            name: "signal_var",
+            value: -1.0
+        }
+    );
+    assert!(matches!(
+        bad(&|p| p.noise_std = vec![f64::NAN]),
+        ParamError::NotPositive {
+            name: "noise_std",
+            ..
+        }
+    ));
+    assert_eq!(
+        bad(&|p| p.noise_std = vec![0.1, 0.2]),
+        ParamError::Length {
+            name: "noise_std",
+            expected: 3,
+            got: 2
+        }
+    );
+    assert_eq!(
+        bad(&|p| p.nu = -0.5),
+        ParamError::Negative {
+            name: "nu",
+            value: -0.5
+        }
+    );
+    assert!(matches!(
+        bad(&|p| p.r_max = 0),
+        ParamError::OutOfRange {
+            name: "r_max",
+            got: 0,
+            ..
+        }
+    ));
+    assert!(matches!(
+        bad(&|p| p.max_children = 1),
+        ParamError::OutOfRange {
+            name: "max_children",
+            got: 1,
+            ..
+        }
+    ));
+    assert!(matches!(
+        bad(&|p| p.input_dim = 0),
+        ParamError::ZeroDimension { which: "input", .. }
+    ));
+    assert!(matches!(
+        bad(&|p| p.precision = Precision::Diagonal(vec![1.0; 6])),
+        ParamError::Length {
+            name: "precision",
+            expected: 7,
+            got: 6
+        }
+    ));
+    assert!(matches!(
+        bad(&|p| p.precision = Precision::Diagonal(vec![1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])),
+        ParamError::PrecisionNotPsd { pivot: 2, .. }
+    ));
+    assert!(matches!(
+        bad(&|p| p.precision = Precision::Isotropic(f64::INFINITY)),
+        ParamError::PrecisionNotFinite { .. }
+    ));
+    assert!(matches!(
+        bad(&|p| p.prediction = lsogp::PredictionMode::Mixture { k: 0 }),
+        ParamError::OutOfRange {
+            name: "mixture k",
+            ..
+        }
+    ));
+}

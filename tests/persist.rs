@@ -1,0 +1,116 @@
+//! Snapshots: binary and JSON round trips predict bit for bit what the original did (and keep
+//! learning identically); wrong dimensions, versions and corrupt bytes are refused with typed
+//! errors, never a panic.
+
+use crate::common::*;
+use lsogp::{Lsogp, Params, PredictionMode, RestoreError, Workspace};
+
+fn model(mode: PredictionMode) -> Lsogp {
+    let p = Params {
+        prediction: mode,
+        noise_std: vec![0.01, 0.02, 0.03],
+        ..small_tree(5, 3, 25, 4)
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
+    feed(&mut m, &mut rng(11), 1500, 2.0, 0.02);
+    m
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn assert_same_answers(a: &Lsogp, b: &Lsogp, seed: u64) {
+    let (mut wa, mut wb) = (Workspace::new(a), Workspace::new(b));
+    let mut r = rng(seed);
+    let (dx, dy) = (a.input_dim(), a.output_dim());
+    for _ in 0..100 {
+        let x = uniform(&mut r, dx, 2.5);
+        let mut oa = [
+            vec![0.0; dy],
+            vec![0.0; dy],
+            vec![0.0; dx * dy],
+            vec![0.0; dx * dy],
+        ];
+        let mut ob = oa.clone();
+        let [m1, v1, j1, g1] = &mut oa;
+        a.jacobian(&x, &mut wa, m1, v1, j1, g1).unwrap();
+        let [m2, v2, j2, g2] = &mut ob;
+        b.jacobian(&x, &mut wb, m2, v2, j2, g2).unwrap();
+        for (p, q) in oa.iter().zip(&ob) {
+            assert_eq!(bits(p), bits(q));
+        }
+    }
+}
+
+#[test]
+fn binary_and_json_round_trips_are_bit_exact() {
+    for mode in [PredictionMode::Nearest, PredictionMode::Mixture { k: 3 }] {
+        let m = model(mode);
+        assert!(m.leaf_count() > 3);
+        let from_bin = Lsogp::from_bytes(&m.to_bytes()).unwrap();
+        let from_json = Lsogp::from_json(&m.to_json()).unwrap();
+        assert!(from_bin == m && from_json == m);
+        assert_same_answers(&m, &from_bin, 1);
+        assert_same_answers(&m, &from_json, 2);
+        assert_eq!(from_json.to_bytes(), m.to_bytes());
+        // Learning continues identically after a restore.
+        let (mut a, mut b) = (m.clone(), from_bin);
+        feed(&mut a, &mut rng(99), 500, 2.0, 0.02);
+        feed(&mut b, &mut rng(99), 500, 2.0, 0.02);
+        assert_same_answers(&a, &b, 3);
+        assert_eq!(a.to_bytes(), b.to_bytes());
+    }
+}
+
+#[test]
+fn restore_refuses_other_dimensions_versions_and_garbage() {
+    let m = model(PredictionMode::Nearest);
+    let bytes = m.to_bytes();
+    assert!(matches!(
+        Lsogp::from_bytes_expecting(&bytes, 7, 3),
+        Err(RestoreError::DimensionMismatch {
+            expected: (7, 3),
+            got: (5, 3)
+        })
+    ));
+    assert!(Lsogp::from_bytes_expecting(&bytes, 5, 3).is_ok());
+    // Version: the header is magic (5 raw bytes) then the version as a varint.
+    let mut v2 = bytes.clone();
+    v2[5] = 2;
+    assert!(matches!(
+        Lsogp::from_bytes(&v2),
+        Err(RestoreError::Version {
+            expected: 1,
+            got: 2
+        })
+    ));
+    let mut bad_magic = bytes.clone();
+    bad_magic[0] = b'X';
+    assert!(matches!(
+        Lsogp::from_bytes(&bad_magic),
+        Err(RestoreError::Format(_))
+    ));
+    let json = m.to_json().replacen("\"version\":1", "\"version\":9", 1);
+    assert!(matches!(
+        Lsogp::from_json(&json),
+        Err(RestoreError::Version {
+            expected: 1,
+            got: 9
+        })
+    ));
+    // Truncations and bit flips: an error or a valid model, never a panic.
+    for cut in (0..bytes.len()).step_by(bytes.len() / 97 + 1) {
+        assert!(
+            Lsogp::from_bytes(&bytes[..cut]).is_err(),
+            "truncated at {cut} accepted"
+        );
+    }
+    let mut r = rng(7);
+    for _ in 0..300 {
+        let mut b = bytes.clone();
+        let i = rand::Rng::random_range(&mut r, 0..b.len());
+        b[i] ^= 1 << rand::Rng::random_range(&mut r, 0..8);
+        let _ = Lsogp::from_bytes(&b);
+    }
+}

@@ -1,0 +1,13 @@
+//! Integration tests of the core library: one test binary, one module per concern.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
+
+mod alloc;
+mod autotraits;
+mod bad_input;
+mod common;
+mod drift;
+mod exact_gp;
+mod gradients;
+mod persist;
+mod pruning;
+mod tree;
