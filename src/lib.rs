@@ -54,6 +54,7 @@ pub(crate) mod linalg;
 pub mod params;
 #[cfg(feature = "serde")]
 mod persist;
+mod repair;
 pub mod sogp;
 pub mod tree;
 
@@ -69,5 +70,5 @@ pub use tree::{LeafView, LearnOutcome, Lsogp, Stats, Workspace};
 #[doc(hidden)]
 pub mod __bench {
     //! Internals exposed for the criterion benchmarks only; not a stable API.
-    pub use crate::linalg::{dot, matvec, sym_rank1, sym_rank2};
+    pub use crate::linalg::{dot, symv, syr, syr2};
 }

@@ -9,28 +9,164 @@
 //! service's answers equal the in-process model's bit for bit. The criterion benchmark
 //! `bench/benches/kernels.rs` compares them with nalgebra at R = 50…400.
 //!
-//! Symmetric updates are written so that entry `(i,j)` and entry `(j,i)` are computed by the
-//! same floating-point expression with commuted operands (`a·(uᵢuⱼ)`, `uᵢtⱼ + tᵢuⱼ`); IEEE
-//! multiplication and addition commute exactly, so the matrices stay bitwise symmetric.
+//! The symmetric matrices (`Q`, `Ω`) are stored as their lower triangle only (BLAS `symv`,
+//! `syr`, `syr2` on a square buffer): they are symmetric by construction, and every update
+//! writes half the entries, which halves the memory traffic of the per-sample passes.
 
-/// Dot product with eight independent accumulators. Only `min(a.len(), b.len())` entries.
+/// Define a kernel compiled twice, for AVX2 and for the baseline (SSE2), chosen at run time.
+/// Every kernel here is elementwise or reduces in a fixed order of independent accumulators,
+/// and Rust never contracts `a*b+c` into an FMA, so both versions return the same bits: the
+/// choice changes speed, never results. (An AVX-512 version measured no faster: these loops
+/// run at L2 bandwidth.)
+macro_rules! dispatch {
+    ($(#[$doc:meta])* $name:ident ( $($arg:ident : $ty:ty),* ) -> $ret:ty = $imp:ident) => {
+        $(#[$doc])*
+        #[inline]
+        pub fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                fn mid($($arg: $ty),*) -> $ret {
+                    $imp($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked just above).
+                    return unsafe { mid($($arg),*) };
+                }
+            }
+            $imp($($arg),*)
+        }
+    };
+}
+
+/// Dot product over `min(a.len(), b.len())` entries (see [`dot_impl`] for the order).
 #[inline]
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { dot_avx2(a, b) };
+    }
+    dot_impl(a, b)
+}
+dispatch!(
+    /// `out = M v`, `M` symmetric stored as its lower triangle (see [`symv_impl`]).
+    symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) -> () = symv_impl
+);
+dispatch!(
+    /// `M += a·u uᵀ` on the lower triangle (see [`syr_impl`]).
+    syr(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) -> () = syr_impl
+);
+dispatch!(
+    /// `M += u tᵀ + t uᵀ` on the lower triangle (see [`syr2_impl`]).
+    syr2(m: &mut [f64], stride: usize, n: usize, u: &[f64], t: &[f64]) -> () = syr2_impl
+);
+
+/// [`dot_impl`] with AVX2 intrinsics: the same 32 lanes (eight 4-wide registers, lane `l` in
+/// register `l / 4`), the same 8-lane stage and tail, the same reduction tree, so the same
+/// bits. (LLVM does not vectorise the portable version's lane array well.)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn dot_avx2(a: &[f64], b: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f64; 8];
-    let mut ca = a.chunks_exact(8);
-    let mut cb = b.chunks_exact(8);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
+    let n32 = n - n % 32;
+    let rest = n - n32;
+    let n8 = n32 + (rest - rest % 8);
+    let mut r = [_mm256_setzero_pd(); 8];
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let mut i = 0;
+    while i < n32 {
+        for (k, acc) in r.iter_mut().enumerate() {
+            // SAFETY: i + 4k + 4 ≤ n32 ≤ n, so both 4-element loads are in bounds.
+            let (x, y) = unsafe {
+                (
+                    _mm256_loadu_pd(pa.add(i + 4 * k)),
+                    _mm256_loadu_pd(pb.add(i + 4 * k)),
+                )
+            };
+            *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
         }
+        i += 32;
+    }
+    while i < n8 {
+        for (k, acc) in r.iter_mut().take(2).enumerate() {
+            // SAFETY: i + 4k + 4 ≤ n8 ≤ n.
+            let (x, y) = unsafe {
+                (
+                    _mm256_loadu_pd(pa.add(i + 4 * k)),
+                    _mm256_loadu_pd(pb.add(i + 4 * k)),
+                )
+            };
+            *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
+        }
+        i += 8;
     }
     let mut tail = 0.0;
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+    for (x, y) in a[n8..].iter().zip(&b[n8..]) {
         tail += x * y;
     }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+    // s8[k] = (acc[k] + acc[k+8]) + (acc[k+16] + acc[k+24]): lanes 0–3 and 4–7.
+    let lo = _mm256_add_pd(_mm256_add_pd(r[0], r[2]), _mm256_add_pd(r[4], r[6]));
+    let hi = _mm256_add_pd(_mm256_add_pd(r[1], r[3]), _mm256_add_pd(r[5], r[7]));
+    let t = _mm256_add_pd(lo, hi); // [s0+s4, s1+s5, s2+s6, s3+s7]
+    let mut v = [0.0f64; 4];
+    // SAFETY: `v` has room for 4 f64.
+    unsafe { _mm256_storeu_pd(v.as_mut_ptr(), t) };
+    ((v[0] + v[1]) + (v[2] + v[3])) + tail
+}
+
+/// Dot product over `min(a.len(), b.len())` entries with 32 independent accumulators (then
+/// 8, then a scalar tail), in a fixed order. A float sum is a serial dependency chain that the
+/// compiler may not reorder; 32 lanes keep enough additions in flight to hide their latency.
+#[inline(always)]
+fn dot_impl(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [[0.0f64; 8]; 4];
+    let (a32, a_rest) = a.split_at(n - n % 32);
+    let (b32, b_rest) = b.split_at(n - n % 32);
+    for (x, y) in a32.chunks_exact(32).zip(b32.chunks_exact(32)) {
+        for (l, lane) in acc.iter_mut().enumerate() {
+            let xs: &[f64; 8] = x[l * 8..l * 8 + 8].try_into().unwrap_or(&[0.0; 8]);
+            let ys: &[f64; 8] = y[l * 8..l * 8 + 8].try_into().unwrap_or(&[0.0; 8]);
+            *lane = add8(*lane, mul8(*xs, *ys));
+        }
+    }
+    let m8 = a_rest.len() - a_rest.len() % 8;
+    for (x, y) in a_rest[..m8]
+        .chunks_exact(8)
+        .zip(b_rest[..m8].chunks_exact(8))
+    {
+        let xs: &[f64; 8] = x.try_into().unwrap_or(&[0.0; 8]);
+        let ys: &[f64; 8] = y.try_into().unwrap_or(&[0.0; 8]);
+        acc[0] = add8(acc[0], mul8(*xs, *ys));
+    }
+    let mut tail = 0.0;
+    for (x, y) in a_rest[m8..].iter().zip(&b_rest[m8..]) {
+        tail += x * y;
+    }
+    let s = add8(add8(acc[0], acc[1]), add8(acc[2], acc[3]));
+    ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7])) + tail
+}
+
+#[inline(always)]
+fn add8(a: [f64; 8], b: [f64; 8]) -> [f64; 8] {
+    let mut r = [0.0; 8];
+    for k in 0..8 {
+        r[k] = a[k] + b[k];
+    }
+    r
+}
+
+#[inline(always)]
+fn mul8(a: [f64; 8], b: [f64; 8]) -> [f64; 8] {
+    let mut r = [0.0; 8];
+    for k in 0..8 {
+        r[k] = a[k] * b[k];
+    }
+    r
 }
 
 /// Squared Euclidean distance.
@@ -44,52 +180,83 @@ pub fn sqdist(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
-/// `out[i] = Σⱼ M[i,j] v[j]` for the leading `n × n` block of `m` (row stride `stride`).
-#[inline]
-pub fn matvec(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
-    let v = &v[..n];
-    for (i, o) in out[..n].iter_mut().enumerate() {
-        *o = dot(&m[i * stride..i * stride + n], v);
+/// `out = M v` for the symmetric leading `n × n` block of `m` stored as its lower triangle
+/// (row `i` holds `M[i][0..=i]`, row stride `stride`). Each stored entry is loaded once and
+/// used twice: `out[i] += M[i][..i]·v[..i] + M[i][i]·v[i]` and `out[..i] += M[i][..i]·v[i]`.
+#[inline(always)]
+fn symv_impl(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
+    let (v, out) = (&v[..n], &mut out[..n]);
+    out.fill(0.0);
+    for i in 0..n {
+        let row = &m[i * stride..i * stride + i];
+        let vi = v[i];
+        let (head, tail) = out.split_at_mut(i);
+        for (o, &mij) in head.iter_mut().zip(row) {
+            *o += mij * vi;
+        }
+        tail[0] += dot(row, &v[..i]) + m[i * stride + i] * vi;
     }
 }
 
-/// `M += a·u uᵀ` on the leading `n × n` block, bitwise symmetric.
-#[inline]
-pub fn sym_rank1(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) {
+/// `M += a·u uᵀ` on the lower triangle of the leading `n × n` block.
+#[inline(always)]
+fn syr_impl(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) {
     let u = &u[..n];
     for (i, &ui) in u.iter().enumerate() {
-        let row = &mut m[i * stride..i * stride + n];
+        let aui = a * ui;
+        let row = &mut m[i * stride..i * stride + i + 1];
         for (mij, &uj) in row.iter_mut().zip(u) {
-            *mij += a * (ui * uj);
+            *mij += aui * uj;
         }
     }
 }
 
-/// `M += u tᵀ + t uᵀ` on the leading `n × n` block, bitwise symmetric.
-#[inline]
-pub fn sym_rank2(m: &mut [f64], stride: usize, n: usize, u: &[f64], t: &[f64]) {
+/// `M += u tᵀ + t uᵀ` on the lower triangle of the leading `n × n` block.
+#[inline(always)]
+fn syr2_impl(m: &mut [f64], stride: usize, n: usize, u: &[f64], t: &[f64]) {
     let (u, t) = (&u[..n], &t[..n]);
     for i in 0..n {
         let (ui, ti) = (u[i], t[i]);
-        let row = &mut m[i * stride..i * stride + n];
+        let row = &mut m[i * stride..i * stride + i + 1];
         for ((mij, &uj), &tj) in row.iter_mut().zip(u).zip(t) {
             *mij += ui * tj + ti * uj;
         }
     }
 }
 
-/// Swap rows and columns `i` and `j` of the leading `n × n` block (a symmetric permutation).
+/// Symmetric permutation swapping indices `i` and `j` of the symmetric leading `n × n`
+/// block stored as its lower triangle, `O(n)`.
 #[inline]
 pub fn sym_swap(m: &mut [f64], stride: usize, n: usize, i: usize, j: usize) {
-    if i == j {
+    let (i, l) = (i.min(j), i.max(j));
+    if i == l {
         return;
     }
-    for c in 0..n {
-        m.swap(i * stride + c, j * stride + c);
+    let at = |a: usize, b: usize| a * stride + b;
+    for b in 0..i {
+        m.swap(at(i, b), at(l, b));
     }
-    for r in 0..n {
-        m.swap(r * stride + i, r * stride + j);
+    m.swap(at(i, i), at(l, l));
+    for b in (i + 1)..l {
+        m.swap(at(b, i), at(l, b));
     }
+    for b in (l + 1)..n {
+        m.swap(at(b, i), at(b, l));
+    }
+}
+
+/// Copy the symmetric leading `n × n` block stored as a lower triangle out as a full compact
+/// `n × n` row-major matrix.
+pub fn sym_full(m: &[f64], stride: usize, n: usize) -> Vec<f64> {
+    let mut out = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let v = m[i * stride + j];
+            out[i * n + j] = v;
+            out[j * n + i] = v;
+        }
+    }
+    out
 }
 
 /// Invert the symmetric positive-definite leading `n × n` block of `a` into `out` (same
@@ -148,12 +315,81 @@ mod unit {
     use super::*;
 
     #[test]
+    fn dot_versions_agree_bit_for_bit() {
+        for n in 0..300 {
+            let a: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin() * 1e3).collect();
+            let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.11).cos() / 7.0).collect();
+            let portable = dot_impl(&a, &b);
+            assert_eq!(dot(&a, &b).to_bits(), portable.to_bits(), "n = {n}");
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 is available (checked just above).
+                assert_eq!(
+                    unsafe { dot_avx2(&a, &b) }.to_bits(),
+                    portable.to_bits(),
+                    "n = {n}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn dot_matches_naive() {
         for n in 0..40 {
             let a: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
             let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.11).cos()).collect();
             let naive: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
             assert!((dot(&a, &b) - naive).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn lower_storage_kernels_match_dense_math() {
+        let (n, stride) = (13, 17);
+        let full =
+            |i: usize, j: usize| ((i * 7 + j * 7) as f64 * 0.13).sin() + (i == j) as u8 as f64;
+        let mut m = vec![f64::NAN; stride * stride]; // upper triangle never read
+        for i in 0..n {
+            for j in 0..=i {
+                m[i * stride + j] = full(i, j);
+            }
+        }
+        let v: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).cos()).collect();
+        let t: Vec<f64> = (0..n).map(|i| (i as f64 * 0.3).sin()).collect();
+        let mut out = vec![0.0; n];
+        symv(&m, stride, n, &v, &mut out);
+        for i in 0..n {
+            let want: f64 = (0..n).map(|j| full(i, j) * v[j]).sum();
+            assert!((out[i] - want).abs() < 1e-12);
+        }
+        let mut m2 = m.clone();
+        syr(&mut m2, stride, n, -0.5, &v);
+        syr2(&mut m2, stride, n, &v, &t);
+        let f2 = sym_full(&m2, stride, n);
+        for i in 0..n {
+            for j in 0..n {
+                let want = full(i, j) - 0.5 * v[i] * v[j] + v[i] * t[j] + t[i] * v[j];
+                assert!((f2[i * n + j] - want).abs() < 1e-12);
+            }
+        }
+        for (a, b) in [(2usize, 9usize), (0, 12), (5, 6), (12, 3)] {
+            let mut p = m.clone();
+            sym_swap(&mut p, stride, n, a, b);
+            let fp = sym_full(&p, stride, n);
+            let pi = |k: usize| {
+                if k == a {
+                    b
+                } else if k == b {
+                    a
+                } else {
+                    k
+                }
+            };
+            for i in 0..n {
+                for j in 0..n {
+                    assert_eq!(fp[i * n + j], full(pi(i).max(pi(j)), pi(i).min(pi(j))));
+                }
+            }
         }
     }
 

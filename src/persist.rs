@@ -6,7 +6,8 @@
 //! - JSON: `{"format": "lsogp", "version": N, "model": {…}}`, floats written so that they
 //!   parse back to the same bits (serde_json `float_roundtrip`).
 //!
-//! The body carries the parameters and every leaf's matrices in compact `R × R` form.
+//! The body carries the parameters and every leaf's symmetric matrices as packed lower
+//! triangles.
 //! Restoring validates the parameters and every length and index, so a corrupt or foreign
 //! snapshot gives a [`RestoreError`], never a panic, and a restored model predicts bit for bit
 //! what the original did.
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::RestoreError;
 use crate::params::Params;
+use crate::repair::{Job, Phase, Repair};
 use crate::sogp::{LeafCounters, Sogp};
 use crate::tree::{Lsogp, Node, NodeKind, NO_PARENT};
 
@@ -46,7 +48,18 @@ struct LeafRepr {
     refine_col: usize,
     since_refine: u32,
     last_residual: f64,
+    baseline: f64,
     counters: LeafCounters,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct RepairRepr {
+    job: Option<(usize, u64, usize, Phase, usize)>,
+    l: Vec<f64>,
+    x: Vec<f64>,
+    installed: u64,
+    abandoned: u64,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -62,6 +75,7 @@ struct Body {
     spawned: u64,
     depth: usize,
     query_clamps: u64,
+    repair: RepairRepr,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -71,10 +85,22 @@ struct JsonEnvelope<M> {
     model: M,
 }
 
-fn compact(m: &[f64], cap: usize, r: usize) -> Vec<f64> {
-    let mut out = Vec::with_capacity(r * r);
+/// The lower triangle of the leading `r × r` block, packed row by row (`r(r+1)/2` entries).
+fn packed(m: &[f64], cap: usize, r: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(r * (r + 1) / 2);
     for i in 0..r {
-        out.extend_from_slice(&m[i * cap..i * cap + r]);
+        out.extend_from_slice(&m[i * cap..i * cap + i + 1]);
+    }
+    out
+}
+
+/// Unpack a packed lower triangle into an `r × r` buffer (stride `r`).
+fn unpacked(p: &[f64], r: usize) -> Vec<f64> {
+    let mut out = vec![0.0; r * r];
+    let mut k = 0;
+    for i in 0..r {
+        out[i * r..i * r + i + 1].copy_from_slice(&p[k..k + i + 1]);
+        k += i + 1;
     }
     out
 }
@@ -100,19 +126,20 @@ impl Lsogp {
             .iter()
             .map(|l| {
                 let c2 = l.cap * l.cap;
-                let mut omega = Vec::with_capacity(l.n_omega * l.r * l.r);
+                let mut omega = Vec::with_capacity(l.n_omega * l.r * (l.r + 1) / 2);
                 for o in 0..l.n_omega {
-                    omega.extend(compact(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
+                    omega.extend(packed(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
                 }
                 LeafRepr {
                     r: l.r,
                     z: l.z[..l.r * l.dx].to_vec(),
                     alpha: l.alpha[..l.r * l.dy].to_vec(),
                     omega,
-                    q: compact(&l.q, l.cap, l.r),
+                    q: packed(&l.q, l.cap, l.r),
                     refine_col: l.refine_col,
                     since_refine: l.since_refine,
                     last_residual: l.last_residual,
+                    baseline: l.baseline,
                     counters: l.counters,
                 }
             })
@@ -128,6 +155,20 @@ impl Lsogp {
             spawned: self.spawned,
             depth: self.depth,
             query_clamps: self.query_clamps.load(std::sync::atomic::Ordering::Relaxed),
+            repair: {
+                let rp = &self.repair;
+                let n = rp.job.as_ref().map_or(0, |j| j.r * j.r);
+                RepairRepr {
+                    job: rp
+                        .job
+                        .as_ref()
+                        .map(|j| (j.leaf, j.generation, j.r, j.phase, j.next)),
+                    l: rp.l[..n].to_vec(),
+                    x: rp.x[..n].to_vec(),
+                    installed: rp.installed,
+                    abandoned: rp.abandoned,
+                }
+            },
         }
     }
 
@@ -190,8 +231,8 @@ impl Lsogp {
             let ok = r < cap_limit
                 && l.z.len() == r * dx
                 && l.alpha.len() == r * dy
-                && l.omega.len() == no * r * r
-                && l.q.len() == r * r
+                && l.omega.len() == no * r * (r + 1) / 2
+                && l.q.len() == r * (r + 1) / 2
                 && (r == 0 || l.refine_col < r);
             if !ok {
                 return Err(Corrupt("leaf sizes"));
@@ -205,11 +246,15 @@ impl Lsogp {
             s.cap = r;
             s.z = l.z;
             s.alpha = l.alpha;
-            s.omega = l.omega;
-            s.q = l.q;
+            let tri = r * (r + 1) / 2;
+            s.omega = (0..no)
+                .flat_map(|o| unpacked(&l.omega[o * tri..(o + 1) * tri], r))
+                .collect();
+            s.q = unpacked(&l.q, r);
             s.refine_col = l.refine_col;
             s.since_refine = l.since_refine;
             s.last_residual = l.last_residual;
+            s.baseline = l.baseline;
             s.counters = l.counters;
             leaves.push(s);
         }
@@ -223,6 +268,34 @@ impl Lsogp {
         m.spawned = b.spawned;
         m.depth = b.depth;
         m.query_clamps = std::sync::atomic::AtomicU64::new(b.query_clamps);
+        let rp = b.repair;
+        let job = match rp.job {
+            Some((leaf, generation, r, phase, next)) => {
+                let ok = leaf < m.leaves.len()
+                    && r == m.leaves[leaf].r
+                    && next < r
+                    && rp.l.len() == r * r
+                    && rp.x.len() == r * r;
+                if !ok {
+                    return Err(Corrupt("repair job"));
+                }
+                Some(Job {
+                    leaf,
+                    generation,
+                    r,
+                    phase,
+                    next,
+                })
+            }
+            None => None,
+        };
+        m.repair = Repair {
+            job,
+            l: rp.l,
+            x: rp.x,
+            installed: rp.installed,
+            abandoned: rp.abandoned,
+        };
         // Counts must equal the subtree sizes (exact integers); sums must be finite.
         let mut count = vec![0u64; m.nodes.len()];
         for (i, n) in m.nodes.iter().enumerate() {

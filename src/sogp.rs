@@ -25,18 +25,21 @@
 //!    swapped with the last one, so the update is one fused symmetric rank-2 pass over a
 //!    contiguous block: with `u = Qᵢ/q*` and `t = (ω/2)u − Ωᵢ`, `Ω ← Ω + utᵀ + tuᵀ`.
 //!
+//! `Q` and `Ω` are symmetric and stored as their lower triangles (see [`crate::linalg`]), so
+//! every update writes half the entries and they stay exactly symmetric by construction.
+//!
 //! Numerical health: `Q` is updated incrementally, so rounding error could accumulate. Every
 //! `health_every` updates the leaf measures the residual `e_c − Q g_c` of one column `c`
 //! (round robin; `g_c = K(X_R, x_c)` from the stored points, `O(R²)`), a running estimate of
-//! the drift `max |Q K − I|`; a residual above `rebuild_drift` rebuilds `Q` from `K` by
-//! Cholesky (counted). `K` itself is not stored: two `R × R` matrices (`Q`, `Ω`) per leaf. [`crate::Lsogp::drift`]
-//! measures the full drift and [`crate::Lsogp::rebuild`] rebuilds on demand. `Ω` cannot be
-//! rebuilt (the projected data are gone): every update keeps it bitwise symmetric (see
-//! [`crate::linalg`]) and predictive variances are clamped to `[0, s²]`, with the clamps
-//! counted.
+//! the drift `max |Q K − I|`. When that residual exceeds `rebuild_drift` and has grown 100×
+//! past what the last rebuild reached, `Q` is rebuilt from `K` by Cholesky, amortised over
+//! the following updates (see `repair.rs`). `K` itself is not stored: two `R × R` matrices
+//! (`Q`, `Ω`) per leaf. [`crate::Lsogp::drift`] measures the full drift and
+//! [`crate::Lsogp::rebuild`] rebuilds on demand. `Ω` cannot be rebuilt (the projected data
+//! are gone): predictive variances are clamped to `[0, s²]`, with the clamps counted.
 
 use crate::kernel::Kernel;
-use crate::linalg::{dot, matvec, spd_inverse, sym_rank1, sym_rank2, sym_swap};
+use crate::linalg::{dot, spd_inverse, sym_swap, symv, syr, syr2};
 
 /// What happened to one datum at a leaf.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -139,12 +142,15 @@ pub(crate) struct Sogp {
     pub since_refine: u32,
     /// Residual of the last checked column of `Q` (a running drift estimate).
     pub last_residual: f64,
+    /// Residual measured on the first check after the last rebuild (`NaN` until then; 0
+    /// before any rebuild): the accuracy a rebuild can reach for this basis, `≈ κ(K)·ε`.
+    pub baseline: f64,
     /// History counters.
     pub counters: LeafCounters,
 }
 
 impl PartialEq for Sogp {
-    /// State equality: the used `R × R` blocks and vectors, not the capacity padding.
+    /// State equality: the used lower triangles and vectors, not the capacity padding.
     fn eq(&self, o: &Self) -> bool {
         let block = |a: &Self, m: &[f64], b: usize| -> Vec<u64> {
             let (r, c) = (a.r, a.cap);
@@ -163,6 +169,7 @@ impl PartialEq for Sogp {
             && (self.refine_col, self.since_refine, self.counters)
                 == (o.refine_col, o.since_refine, o.counters)
             && self.last_residual.to_bits() == o.last_residual.to_bits()
+            && self.baseline.to_bits() == o.baseline.to_bits()
             && bits(&self.z[..self.r * self.dx]) == bits(&o.z[..o.r * o.dx])
             && bits(&self.alpha[..self.r * self.dy]) == bits(&o.alpha[..o.r * o.dy])
             && block(self, &self.q, 0) == block(o, &o.q, 0)
@@ -187,6 +194,7 @@ impl Sogp {
             refine_col: 0,
             since_refine: 0,
             last_residual: 0.0,
+            baseline: 0.0,
             counters: LeafCounters::default(),
         }
     }
@@ -257,7 +265,7 @@ impl Sogp {
         let k = &sc.k[..r];
         for o in 0..self.n_omega {
             let c = self.cap;
-            matvec(
+            symv(
                 self.omega_block(o),
                 c,
                 r,
@@ -290,7 +298,7 @@ impl Sogp {
             sc.q[j] = qj;
             qmax = qmax.max(qj.abs());
         }
-        matvec(&self.q, self.cap, r, k, &mut sc.beta[..r]);
+        symv(&self.q, self.cap, r, k, &mut sc.beta[..r]);
         let gamma = kxx - dot(k, &sc.beta[..r]);
         Assessment {
             kxx,
@@ -316,22 +324,18 @@ impl Sogp {
             let ro = sc.r[o];
             let s = &sc.s[o * scap..o * scap + r];
             let blk = &mut self.omega[o * cap * cap..(o + 1) * cap * cap];
-            sym_rank1(blk, cap, r, ro, s);
+            syr(blk, cap, r, ro, s);
             for (i, &si) in s.iter().enumerate() {
-                let v = ro * si;
-                blk[i * cap + r] = v;
-                blk[r * cap + i] = v;
+                blk[r * cap + i] = ro * si;
             }
             blk[r * cap + r] = ro;
         }
         // Q ← [Q + ββᵀ/γ, −β/γ; −βᵀ/γ, 1/γ]
         let inv_g = 1.0 / a.gamma;
         let beta = &sc.beta[..r];
-        sym_rank1(&mut self.q, cap, r, inv_g, beta);
+        syr(&mut self.q, cap, r, inv_g, beta);
         for (i, &bi) in beta.iter().enumerate() {
-            let v = -bi * inv_g;
-            self.q[i * cap + r] = v;
-            self.q[r * cap + i] = v;
+            self.q[r * cap + i] = -bi * inv_g;
         }
         self.q[r * cap + r] = inv_g;
         self.z[r * self.dx..(r + 1) * self.dx].copy_from_slice(zq);
@@ -355,7 +359,7 @@ impl Sogp {
         }
         for o in 0..self.n_omega {
             let blk = &mut self.omega[o * cap * cap..(o + 1) * cap * cap];
-            sym_rank1(blk, cap, r, sc.r[o], &sc.s[o * scap..o * scap + r]);
+            syr(blk, cap, r, sc.r[o], &sc.s[o * scap..o * scap + r]);
         }
         self.counters.projected += 1;
     }
@@ -421,10 +425,10 @@ impl Sogp {
             for m in 0..l {
                 sc.t[m] = half_w * sc.u[m] - blk[l * cap + m];
             }
-            sym_rank2(blk, cap, l, &sc.u, &sc.t);
+            syr2(blk, cap, l, &sc.u, &sc.t);
         }
-        // Q ← Q₋ᵢ − QᵢQᵢᵀ / q*  (as −q*·uuᵀ, bitwise symmetric)
-        sym_rank1(&mut self.q, cap, l, -qstar, &sc.u);
+        // Q ← Q₋ᵢ − QᵢQᵢᵀ / q*  (as −q*·uuᵀ)
+        syr(&mut self.q, cap, l, -qstar, &sc.u);
         self.r = l;
         if self.refine_col >= self.r {
             self.refine_col = 0;
@@ -436,7 +440,7 @@ impl Sogp {
     fn column_residual(&self, kern: &Kernel, c: usize, g: &mut [f64], out: &mut [f64]) -> f64 {
         let r = self.r;
         self.kernel_vector(kern, self.point(c), g);
-        matvec(&self.q, self.cap, r, &g[..r], &mut out[..r]);
+        symv(&self.q, self.cap, r, &g[..r], &mut out[..r]);
         let mut worst = 0.0f64;
         for (m, o) in out[..r].iter_mut().enumerate() {
             *o = f64::from(u8::from(m == c)) - *o;
@@ -447,15 +451,11 @@ impl Sogp {
 
     /// Health check, if due (every `every` updates): measure the residual of one column of
     /// `Q` (round robin, `O(R²)`, so a full sweep of the leaf takes `every · R` updates) and
-    /// keep it as the leaf's running drift estimate; if it exceeds `threshold`, rebuild `Q` from
-    /// the points (`O(R³)`, counted in `rebuilds`). Returns whether a rebuild happened.
-    ///
-    /// Measured on streams that keep adding and removing (tests/drift.rs, bench/README.md), the
-    /// incremental updates keep `max |QK − I|` near 1e-12 over 10⁵ updates, so the rebuild is a
-    /// safety net that does not fire in normal operation; the check itself costs `R²/every`
-    /// per update. (Iterative refinement of single columns was tried and rejected: for an
-    /// ill-conditioned `K` it breaks the correlation of the incremental errors and made the
-    /// residual worse.)
+    /// keep it as the leaf's running drift estimate. Returns `true` when `Q` should be
+    /// rebuilt: the residual exceeds `threshold` and is 100× above what the last rebuild
+    /// reached (`baseline`, the attainable `≈ κ(K)·ε` for an ill-conditioned basis, where a
+    /// rebuild cannot do better), or it is not finite. The rebuild itself is amortised by the
+    /// tree (see [`crate::tree`] and `repair.rs`).
     pub fn health_check(
         &mut self,
         every: u32,
@@ -476,11 +476,11 @@ impl Sogp {
         let res = self.column_residual(kern, c, &mut sc.k, &mut sc.u);
         self.last_residual = res;
         self.counters.health_checks += 1;
-        if res > threshold || !res.is_finite() {
-            self.rebuild(kern);
-            return true;
+        if self.baseline.is_nan() {
+            self.baseline = res;
+            return false;
         }
-        false
+        !res.is_finite() || res > threshold.max(100.0 * self.baseline)
     }
 
     /// `max |Q K(X_R,X_R) − I|` over the leaf with `K` recomputed from the basis points,
@@ -514,6 +514,7 @@ impl Sogp {
             self.q[i * cap..i * cap + r].copy_from_slice(&out[i * r..(i + 1) * r]);
         }
         self.counters.rebuilds += 1;
+        self.baseline = f64::NAN;
         true
     }
 
@@ -562,7 +563,7 @@ impl Sogp {
         let mut clamped = [false; crate::params::MAX_OUTPUT_DIM];
         for o in 0..self.n_omega {
             let so = &mut s[o * scap..o * scap + r];
-            matvec(self.omega_block(o), cap, r, k, so);
+            symv(self.omega_block(o), cap, r, k, so);
             let v = kxx + dot(k, so);
             if (0.0..=kxx).contains(&v) {
                 var[o] = v;

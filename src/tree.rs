@@ -31,6 +31,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use crate::error::{LearnError, PredictError};
 use crate::linalg::sqdist;
 use crate::params::{PredictionMode, Topology, ValidParams};
+use crate::repair::Repair;
 use crate::sogp::{LeafCounters, LearnScratch, Sogp};
 
 pub(crate) const NO_PARENT: u32 = u32::MAX;
@@ -85,6 +86,10 @@ pub struct Stats {
     pub query_var_clamps: u64,
     /// Largest residual of the last checked column of `Q`, over leaves (a drift estimate).
     pub q_residual: f64,
+    /// Amortised rebuilds of a leaf's `Q` installed (also counted in the leaves' `rebuilds`).
+    pub repairs_installed: u64,
+    /// Amortised rebuilds abandoned because the leaf's basis changed meanwhile.
+    pub repairs_abandoned: u64,
     /// Heap bytes held by the model.
     pub heap_bytes: usize,
 }
@@ -109,6 +114,7 @@ pub struct Lsogp {
     pub(crate) spawned: u64,
     pub(crate) depth: usize,
     pub(crate) query_clamps: AtomicU64,
+    pub(crate) repair: Repair,
     scratch: LearnScratch,
     zq: Vec<f64>,
     removed: Vec<f64>,
@@ -127,6 +133,7 @@ impl Clone for Lsogp {
             spawned: self.spawned,
             depth: self.depth,
             query_clamps: AtomicU64::new(self.query_clamps.load(Ordering::Relaxed)),
+            repair: self.repair.clone(),
             scratch: self.scratch.clone(),
             zq: self.zq.clone(),
             removed: self.removed.clone(),
@@ -146,6 +153,7 @@ impl PartialEq for Lsogp {
             && self.learned == o.learned
             && self.spawned == o.spawned
             && self.depth == o.depth
+            && self.repair == o.repair
     }
 }
 
@@ -196,6 +204,7 @@ impl Lsogp {
             spawned: 0,
             depth: 0,
             query_clamps: AtomicU64::new(0),
+            repair: Repair::default(),
             params,
         }
     }
@@ -297,6 +306,7 @@ impl Lsogp {
         let significant = a.gamma >= min_res * a.kxx && a.e > nu;
         let outcome = if significant && topo == Topology::Tree && leaf.r >= r_max {
             self.spawn(node, li, zq, y);
+            self.repair.step(&mut self.leaves, &self.params.kernel);
             return LearnOutcome::Spawned;
         } else if significant {
             leaf.add(zq, &a, &self.scratch);
@@ -337,12 +347,12 @@ impl Lsogp {
             }
         }
         let rebuild_drift = self.params.params().rebuild_drift;
-        self.leaves[li].health_check(
-            health_every,
-            rebuild_drift,
-            &self.params.kernel,
-            &mut self.scratch,
-        );
+        let kern = &self.params.kernel;
+        if self.leaves[li].health_check(health_every, rebuild_drift, kern, &mut self.scratch) {
+            self.repair.start(li, &self.leaves[li]);
+        }
+        self.repair.reserve(self.leaves[li].cap);
+        self.repair.step(&mut self.leaves, kern);
         outcome
     }
 
@@ -492,7 +502,9 @@ impl Lsogp {
             spawned: self.spawned,
             query_var_clamps: self.query_clamps.load(Ordering::Relaxed),
             q_residual: residual,
-            heap_bytes: heap,
+            repairs_installed: self.repair.installed,
+            repairs_abandoned: self.repair.abandoned,
+            heap_bytes: heap + 8 * (self.repair.l.capacity() + self.repair.x.capacity()),
         }
     }
 
@@ -923,7 +935,7 @@ impl Workspace {
     }
 }
 
-/// Read-only view of one leaf, with its matrices copied out compactly (`R × R`, row-major).
+/// Read-only view of one leaf; matrices are copied out as full `R × R` row-major.
 #[derive(Debug, Clone, Copy)]
 pub struct LeafView<'a> {
     leaf: &'a Sogp,
@@ -943,16 +955,13 @@ impl LeafView<'_> {
         self.leaf.point(i)
     }
     fn compact(&self, m: &[f64]) -> Vec<f64> {
-        let (r, c) = (self.leaf.r, self.leaf.cap);
-        (0..r)
-            .flat_map(|i| m[i * c..i * c + r].iter().copied())
-            .collect()
+        crate::linalg::sym_full(m, self.leaf.cap, self.leaf.r)
     }
-    /// `Q`, the running inverse of `K(X_R,X_R)`.
+    /// `Q`, the running inverse of `K(X_R,X_R)`, as a full `R × R` row-major matrix.
     pub fn q(&self) -> Vec<f64> {
         self.compact(&self.leaf.q)
     }
-    /// `Ω` number `o` (0 when outputs share it).
+    /// `Ω` number `o` (0 when outputs share it), full `R × R` row-major.
     pub fn omega(&self, o: usize) -> Vec<f64> {
         let c2 = self.leaf.cap * self.leaf.cap;
         self.compact(&self.leaf.omega[o * c2..(o + 1) * c2])

@@ -40,6 +40,13 @@ pub struct Args {
     /// Numerical floor on the projection residual (see `Params::min_residual`).
     #[arg(long)]
     min_residual: Option<f64>,
+    /// One SOGP capped at r_max (Algorithm 1) instead of the tree.
+    #[arg(long)]
+    single: bool,
+    /// Input stream: `trajectory` (control-like paths) or `uniform` (joint vectors drawn
+    /// uniformly from [-π, π]⁷, every sample new: the add-and-remove path, the worst case).
+    #[arg(long, default_value = "trajectory")]
+    input: String,
 }
 
 /// End-effector position of a 7-joint chain whose joint axes cycle z, y, x (links 0.15 m).
@@ -73,28 +80,39 @@ pub struct Trajectory {
     q: [f64; 7],
     target: [f64; 7],
     t: usize,
+    uniform: bool,
 }
 
 impl Trajectory {
-    /// A trajectory starting at q = 0.
-    pub fn new(seed: u64) -> Self {
+    /// A trajectory starting at q = 0; `uniform` draws independent joint vectors instead.
+    pub fn new(seed: u64, uniform: bool) -> Self {
         Self {
             rng: ChaCha8Rng::seed_from_u64(seed),
             q: [0.0; 7],
             target: [0.0; 7],
             t: 0,
+            uniform,
         }
     }
 
     /// Next (x, y) sample.
     pub fn next_sample(&mut self) -> ([f64; 7], [f64; 3]) {
-        if self.t % 200 == 0 {
+        if self.uniform {
+            for v in &mut self.q {
+                *v = self
+                    .rng
+                    .random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            }
+        } else if self.t % 200 == 0 {
             for v in &mut self.target {
                 *v = self.rng.random_range(-1.5..1.5);
             }
         }
         self.t += 1;
         for i in 0..7 {
+            if self.uniform {
+                break;
+            }
             self.q[i] +=
                 0.05 * (self.target[i] - self.q[i]) + 0.01 * self.rng.random_range(-1.0..1.0);
         }
@@ -136,13 +154,23 @@ pub fn run(a: Args) -> Result<()> {
         max_children: a.r_max,
         prediction: mode,
         min_residual: a.min_residual.unwrap_or(Params::arm().min_residual),
+        topology: if a.single {
+            lsogp::Topology::Single
+        } else {
+            lsogp::Topology::Tree
+        },
         ..Params::arm()
     }
     .check()?;
     let mut m = Lsogp::new(params);
     let mut ws = Workspace::new(&m);
-    let mut traj = Trajectory::new(a.seed);
-    let mut held = Trajectory::new(a.seed ^ 0x5eed);
+    let uniform = match a.input.as_str() {
+        "trajectory" => false,
+        "uniform" => true,
+        s => anyhow::bail!("--input: expected `trajectory` or `uniform`, got {s:?}"),
+    };
+    let mut traj = Trajectory::new(a.seed, uniform);
+    let mut held = Trajectory::new(a.seed ^ 0x5eed, uniform);
     let held_out: Vec<([f64; 7], [f64; 3])> = (0..1000).map(|_| held.next_sample()).collect();
     let queries: Vec<[f64; 7]> = held_out.iter().map(|s| s.0).collect();
     let truth: Vec<Vec<f64>> = held_out.iter().map(|s| chain_fk(&s.0).to_vec()).collect();
