@@ -67,6 +67,11 @@ pub use params::{Params, Precision, PredictionMode, Topology, ValidParams};
 pub use sogp::LeafCounters;
 pub use tree::{LeafView, LearnOutcome, Lsogp, Stats, Workspace};
 
+/// The README's examples, compiled and run as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;
+
 #[doc(hidden)]
 pub mod __bench {
     //! Internals exposed for the criterion benchmarks only; not a stable API.

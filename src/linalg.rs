@@ -49,10 +49,85 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     }
     dot_impl(a, b)
 }
-dispatch!(
-    /// `out = M v`, `M` symmetric stored as its lower triangle (see [`symv_impl`]).
-    symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) -> () = symv_impl
-);
+/// `out = M v`, `M` symmetric stored as its lower triangle (see [`symv_impl`]).
+#[inline]
+pub fn symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { symv_avx2(m, stride, n, v, out) };
+    }
+    symv_impl(m, stride, n, v, out)
+}
+
+/// [`symv_impl`] with AVX2 intrinsics, the dot and the axpy of each row fused into one pass.
+/// The dot uses [`dot_impl`]'s lanes and reduction tree and the axpy is elementwise, so the
+/// result is bit-identical to the portable version.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn symv_avx2(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let (v, out) = (&v[..n], &mut out[..n]);
+    out.fill(0.0);
+    if n == 0 {
+        return;
+    }
+    // Every row slice below is in bounds of `m` (checked once here).
+    let _ = &m[(n - 1) * stride..(n - 1) * stride + n];
+    let (pv, po) = (v.as_ptr(), out.as_mut_ptr());
+    for i in 0..n {
+        let pr = m[i * stride..i * stride + i + 1].as_ptr();
+        // SAFETY: i < n = v.len().
+        let vi = _mm256_set1_pd(unsafe { *pv.add(i) });
+        let mut r = [_mm256_setzero_pd(); 8];
+        let n32 = i - i % 32;
+        let n8 = n32 + ((i - n32) - (i - n32) % 8);
+        let mut j = 0;
+        // SAFETY (all loads/stores below): j + 4k + 4 ≤ i, and row, v and out have ≥ i
+        // entries; out[..i] and the row do not overlap (distinct buffers).
+        while j < n32 {
+            for (k, acc) in r.iter_mut().enumerate() {
+                let o = j + 4 * k;
+                unsafe {
+                    let x = _mm256_loadu_pd(pr.add(o));
+                    let y = _mm256_loadu_pd(pv.add(o));
+                    *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
+                    let z = _mm256_loadu_pd(po.add(o));
+                    _mm256_storeu_pd(po.add(o), _mm256_add_pd(z, _mm256_mul_pd(x, vi)));
+                }
+            }
+            j += 32;
+        }
+        while j < n8 {
+            for (k, acc) in r.iter_mut().take(2).enumerate() {
+                let o = j + 4 * k;
+                unsafe {
+                    let x = _mm256_loadu_pd(pr.add(o));
+                    let y = _mm256_loadu_pd(pv.add(o));
+                    *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
+                    let z = _mm256_loadu_pd(po.add(o));
+                    _mm256_storeu_pd(po.add(o), _mm256_add_pd(z, _mm256_mul_pd(x, vi)));
+                }
+            }
+            j += 8;
+        }
+        let (row, vs) = (&m[i * stride..i * stride + i], &v[..i]);
+        let vis = v[i];
+        let mut tail = 0.0;
+        for jj in n8..i {
+            tail += row[jj] * vs[jj];
+            out[jj] += row[jj] * vis;
+        }
+        let lo = _mm256_add_pd(_mm256_add_pd(r[0], r[2]), _mm256_add_pd(r[4], r[6]));
+        let hi = _mm256_add_pd(_mm256_add_pd(r[1], r[3]), _mm256_add_pd(r[5], r[7]));
+        let t = _mm256_add_pd(lo, hi);
+        let mut q = [0.0f64; 4];
+        // SAFETY: `q` has room for 4 f64.
+        unsafe { _mm256_storeu_pd(q.as_mut_ptr(), t) };
+        let d = ((q[0] + q[1]) + (q[2] + q[3])) + tail;
+        out[i] += d + m[i * stride + i] * vis;
+    }
+}
 dispatch!(
     /// `M += a·u uᵀ` on the lower triangle (see [`syr_impl`]).
     syr(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) -> () = syr_impl
@@ -330,6 +405,22 @@ mod unit {
                     "n = {n}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn symv_versions_agree_bit_for_bit() {
+        for n in [0usize, 1, 2, 7, 8, 9, 31, 32, 33, 40, 64, 100, 201] {
+            let stride = n + 3;
+            let m: Vec<f64> = (0..stride * stride)
+                .map(|k| (k as f64 * 0.37).sin())
+                .collect();
+            let v: Vec<f64> = (0..n).map(|k| (k as f64 * 0.11).cos()).collect();
+            let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+            symv_impl(&m, stride, n, &v, &mut a);
+            symv(&m, stride, n, &v, &mut b);
+            let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "n = {n}");
         }
     }
 

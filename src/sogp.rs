@@ -535,7 +535,8 @@ impl Sogp {
     /// Predict at `zq`: mean per output into `mean`, latent variance per `Ω` into `var`
     /// (clamped to `[0, s²]`; returns the number of clamps). With `grads`, also the
     /// metric-space gradients: `dmean` (`d_y × d_x`, Eq. 23) and `dvar` (`n_omega × d_x`,
-    /// Eq. 24); a clamped variance has a zero gradient.
+    /// Eq. 24), using `acc` (`d_x × (d_y + n_omega)`) as scratch; a clamped variance has a
+    /// zero gradient.
     #[allow(clippy::too_many_arguments)]
     pub fn predict(
         &self,
@@ -545,7 +546,7 @@ impl Sogp {
         s: &mut [f64],
         mean: &mut [f64],
         var: &mut [f64],
-        grads: Option<(&mut [f64], &mut [f64])>,
+        grads: Option<(&mut [f64], &mut [f64], &mut [f64])>,
     ) -> u64 {
         let (r, dy, dx) = (self.r, self.dy, self.dx);
         let kxx = kern.signal_var();
@@ -573,26 +574,41 @@ impl Sogp {
                 clamps += 1;
             }
         }
-        if let Some((dmean, dvar)) = grads {
-            dmean[..dy * dx].fill(0.0);
-            dvar[..self.n_omega * dx].fill(0.0);
+        if let Some((dmean, dvar, acc)) = grads {
+            // ∂μⱼ/∂z = Σᵢ αᵢⱼ kᵢ (zᵢ − z) and ∂vₒ/∂z = 2 Σᵢ (Ωₒk)ᵢ kᵢ (zᵢ − z) (Eqs. 23–25 in
+            // metric coordinates), accumulated as acc[d][t] += cᵢₜ (zᵢ − z)_d with the
+            // d_y + n_Ω coefficients cᵢ contiguous, so the inner loop is a short vector op.
+            let no = self.n_omega;
+            let t_n = dy + no;
+            let acc = &mut acc[..dx * t_n];
+            acc.fill(0.0);
+            let mut c = [0.0f64; 2 * crate::params::MAX_OUTPUT_DIM];
+            let c = &mut c[..t_n];
             for (i, &ki) in k.iter().enumerate() {
+                for (cj, &a) in c[..dy].iter_mut().zip(&self.alpha[i * dy..(i + 1) * dy]) {
+                    *cj = a * ki;
+                }
+                for o in 0..no {
+                    c[dy + o] = 2.0 * s[o * scap + i] * ki;
+                }
                 let zi = self.point(i);
-                let arow = &self.alpha[i * dy..(i + 1) * dy];
                 for d in 0..dx {
-                    // ∂k_i/∂z = k_i (z_i − z)  (Eq. 25 in metric coordinates)
-                    let g = ki * (zi[d] - zq[d]);
-                    for j in 0..dy {
-                        dmean[j * dx + d] += arow[j] * g;
-                    }
-                    for o in 0..self.n_omega {
-                        dvar[o * dx + d] += 2.0 * s[o * scap + i] * g;
+                    let g = zi[d] - zq[d];
+                    for (a, &ct) in acc[d * t_n..(d + 1) * t_n].iter_mut().zip(c.iter()) {
+                        *a += ct * g;
                     }
                 }
             }
-            for o in 0..self.n_omega {
-                if clamped[o] {
-                    dvar[o * dx..(o + 1) * dx].fill(0.0);
+            for d in 0..dx {
+                for j in 0..dy {
+                    dmean[j * dx + d] = acc[d * t_n + j];
+                }
+                for o in 0..no {
+                    dvar[o * dx + d] = if clamped[o] {
+                        0.0
+                    } else {
+                        acc[d * t_n + dy + o]
+                    };
                 }
             }
         }

@@ -724,6 +724,7 @@ impl Lsogp {
                 Some((
                     &mut ws.egm[e * dy * dx..(e + 1) * dy * dx],
                     &mut ws.egv[e * no * dx..(e + 1) * no * dx],
+                    &mut ws.gacc[..],
                 ))
             } else {
                 None
@@ -794,6 +795,8 @@ pub struct Workspace {
     d_wsum: Vec<f64>,
     d_tau: Vec<f64>,
     d_num: Vec<f64>,
+    /// Gradient accumulator, `d_x × (d_y + n_omega)`.
+    gacc: Vec<f64>,
 }
 
 impl Workspace {
@@ -826,6 +829,7 @@ impl Workspace {
             d_wsum: vec![0.0; dx],
             d_tau: vec![0.0; dx],
             d_num: vec![0.0; dx],
+            gacc: vec![0.0; dx * (dy + no)],
         }
     }
 

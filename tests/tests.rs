@@ -8,6 +8,7 @@ mod common;
 mod drift;
 mod exact_gp;
 mod gradients;
+mod learner;
 mod persist;
 mod pruning;
 mod tree;
