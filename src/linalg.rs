@@ -39,7 +39,7 @@ macro_rules! dispatch {
     };
 }
 
-/// Dot product over `min(a.len(), b.len())` entries (see [`dot_impl`] for the order).
+/// Dot product over `min(a.len(), b.len())` entries (see `dot_impl` for the order).
 #[inline]
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     #[cfg(target_arch = "x86_64")]
@@ -49,7 +49,7 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     }
     dot_impl(a, b)
 }
-/// `out = M v`, `M` symmetric stored as its lower triangle (see [`symv_impl`]).
+/// `out = M v`, `M` symmetric stored as its lower triangle (see `symv_impl`).
 #[inline]
 pub fn symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
@@ -60,8 +60,8 @@ pub fn symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     symv_impl(m, stride, n, v, out)
 }
 
-/// [`symv_impl`] with AVX2 intrinsics, the dot and the axpy of each row fused into one pass.
-/// The dot uses [`dot_impl`]'s lanes and reduction tree and the axpy is elementwise, so the
+/// `symv_impl` with AVX2 intrinsics, the dot and the axpy of each row fused into one pass.
+/// The dot uses `dot_impl`'s lanes and reduction tree and the axpy is elementwise, so the
 /// result is bit-identical to the portable version.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -129,15 +129,15 @@ fn symv_avx2(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     }
 }
 dispatch!(
-    /// `M += a·u uᵀ` on the lower triangle (see [`syr_impl`]).
+    /// `M += a·u uᵀ` on the lower triangle (see `syr_impl`).
     syr(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) -> () = syr_impl
 );
 dispatch!(
-    /// `M += u tᵀ + t uᵀ` on the lower triangle (see [`syr2_impl`]).
+    /// `M += u tᵀ + t uᵀ` on the lower triangle (see `syr2_impl`).
     syr2(m: &mut [f64], stride: usize, n: usize, u: &[f64], t: &[f64]) -> () = syr2_impl
 );
 
-/// [`dot_impl`] with AVX2 intrinsics: the same 32 lanes (eight 4-wide registers, lane `l` in
+/// `dot_impl` with AVX2 intrinsics: the same 32 lanes (eight 4-wide registers, lane `l` in
 /// register `l / 4`), the same 8-lane stage and tail, the same reduction tree, so the same
 /// bits. (LLVM does not vectorise the portable version's lane array well.)
 #[cfg(target_arch = "x86_64")]

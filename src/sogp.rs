@@ -25,7 +25,7 @@
 //!    swapped with the last one, so the update is one fused symmetric rank-2 pass over a
 //!    contiguous block: with `u = Qᵢ/q*` and `t = (ω/2)u − Ωᵢ`, `Ω ← Ω + utᵀ + tuᵀ`.
 //!
-//! `Q` and `Ω` are symmetric and stored as their lower triangles (see [`crate::linalg`]), so
+//! `Q` and `Ω` are symmetric and stored as their lower triangles (see `linalg.rs`), so
 //! every update writes half the entries and they stay exactly symmetric by construction.
 //!
 //! Numerical health: `Q` is updated incrementally, so rounding error could accumulate. Every

@@ -615,6 +615,14 @@ impl Lsogp {
         self.query(x, ws, mean, var, false)
     }
 
+    /// Turn latent variances (as `predict` returns them) into variances of a new noisy
+    /// observation, `σ²(x) + σ_ε²` per output.
+    pub fn add_noise(&self, var: &mut [f64]) {
+        for (v, &n) in var.iter_mut().zip(&self.params.noise_var) {
+            *v += n;
+        }
+    }
+
     /// Mean and variance as [`Lsogp::predict`], plus the Jacobian of the mean, `d_y × d_x`
     /// row-major (`jac[j·d_x + i] = ∂μⱼ/∂xᵢ`, Eqs. 23, 25), and the gradient of each output's
     /// variance, `d_y × d_x` (Eq. 24). Exact for the configured prediction mode.
