@@ -60,74 +60,86 @@ pub fn symv(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     symv_impl(m, stride, n, v, out)
 }
 
-/// `symv_impl` with AVX2 intrinsics, the dot and the axpy of each row fused into one pass.
-/// The dot uses `dot_impl`'s lanes and reduction tree and the axpy is elementwise, so the
-/// result is bit-identical to the portable version.
+/// `symv_impl` with AVX2 intrinsics, following its order exactly (so the same bits).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn symv_avx2(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     use std::arch::x86_64::*;
     let (v, out) = (&v[..n], &mut out[..n]);
     out.fill(0.0);
-    if n == 0 {
-        return;
-    }
-    // Every row slice below is in bounds of `m` (checked once here).
-    let _ = &m[(n - 1) * stride..(n - 1) * stride + n];
-    let (pv, po) = (v.as_ptr(), out.as_mut_ptr());
-    for i in 0..n {
-        let pr = m[i * stride..i * stride + i + 1].as_ptr();
-        // SAFETY: i < n = v.len().
-        let vi = _mm256_set1_pd(unsafe { *pv.add(i) });
-        let mut r = [_mm256_setzero_pd(); 8];
-        let n32 = i - i % 32;
-        let n8 = n32 + ((i - n32) - (i - n32) % 8);
+    let nb = n - n % 4;
+    let mut i = 0;
+    while i < nb {
+        let rows: [&[f64]; 4] =
+            [0, 1, 2, 3].map(|b| &m[(i + b) * stride..(i + b) * stride + i + b + 1]);
+        let vb = [v[i], v[i + 1], v[i + 2], v[i + 3]];
+        let bc = vb.map(|x| _mm256_set1_pd(x));
+        let pr = rows.map(|r| r.as_ptr());
+        let (pv, po) = (v.as_ptr(), out.as_mut_ptr());
+        let mut acc = [[_mm256_setzero_pd(); 2]; 4];
+        let i8 = i - i % 8;
         let mut j = 0;
-        // SAFETY (all loads/stores below): j + 4k + 4 ≤ i, and row, v and out have ≥ i
-        // entries; out[..i] and the row do not overlap (distinct buffers).
-        while j < n32 {
-            for (k, acc) in r.iter_mut().enumerate() {
-                let o = j + 4 * k;
+        // SAFETY (loads/stores in both loops): j + 4 ≤ i (or j + 8 ≤ i8 ≤ i), every row has
+        // ≥ i + 1 entries, v and out have n > i; out does not alias the rows or v.
+        while j < i8 {
+            for h in 0..2 {
+                let o = j + 4 * h;
                 unsafe {
-                    let x = _mm256_loadu_pd(pr.add(o));
-                    let y = _mm256_loadu_pd(pv.add(o));
-                    *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
+                    let vv = _mm256_loadu_pd(pv.add(o));
+                    let x = [0, 1, 2, 3].map(|b| _mm256_loadu_pd(pr[b].add(o)));
+                    for b in 0..4 {
+                        acc[b][h] = _mm256_add_pd(acc[b][h], _mm256_mul_pd(x[b], vv));
+                    }
+                    let p01 = _mm256_add_pd(_mm256_mul_pd(x[0], bc[0]), _mm256_mul_pd(x[1], bc[1]));
+                    let p23 = _mm256_add_pd(_mm256_mul_pd(x[2], bc[2]), _mm256_mul_pd(x[3], bc[3]));
                     let z = _mm256_loadu_pd(po.add(o));
-                    _mm256_storeu_pd(po.add(o), _mm256_add_pd(z, _mm256_mul_pd(x, vi)));
-                }
-            }
-            j += 32;
-        }
-        while j < n8 {
-            for (k, acc) in r.iter_mut().take(2).enumerate() {
-                let o = j + 4 * k;
-                unsafe {
-                    let x = _mm256_loadu_pd(pr.add(o));
-                    let y = _mm256_loadu_pd(pv.add(o));
-                    *acc = _mm256_add_pd(*acc, _mm256_mul_pd(x, y));
-                    let z = _mm256_loadu_pd(po.add(o));
-                    _mm256_storeu_pd(po.add(o), _mm256_add_pd(z, _mm256_mul_pd(x, vi)));
+                    _mm256_storeu_pd(po.add(o), _mm256_add_pd(z, _mm256_add_pd(p01, p23)));
                 }
             }
             j += 8;
         }
-        let (row, vs) = (&m[i * stride..i * stride + i], &v[..i]);
-        let vis = v[i];
-        let mut tail = 0.0;
-        for jj in n8..i {
-            tail += row[jj] * vs[jj];
-            out[jj] += row[jj] * vis;
+        if j < i {
+            // i is a multiple of 4, so exactly 4 remain: axpy as a vector, dot tail scalar.
+            unsafe {
+                let x = [0, 1, 2, 3].map(|b| _mm256_loadu_pd(pr[b].add(j)));
+                let p01 = _mm256_add_pd(_mm256_mul_pd(x[0], bc[0]), _mm256_mul_pd(x[1], bc[1]));
+                let p23 = _mm256_add_pd(_mm256_mul_pd(x[2], bc[2]), _mm256_mul_pd(x[3], bc[3]));
+                let z = _mm256_loadu_pd(po.add(j));
+                _mm256_storeu_pd(po.add(j), _mm256_add_pd(z, _mm256_add_pd(p01, p23)));
+            }
         }
-        let lo = _mm256_add_pd(_mm256_add_pd(r[0], r[2]), _mm256_add_pd(r[4], r[6]));
-        let hi = _mm256_add_pd(_mm256_add_pd(r[1], r[3]), _mm256_add_pd(r[5], r[7]));
-        let t = _mm256_add_pd(lo, hi);
-        let mut q = [0.0f64; 4];
-        // SAFETY: `q` has room for 4 f64.
-        unsafe { _mm256_storeu_pd(q.as_mut_ptr(), t) };
-        let d = ((q[0] + q[1]) + (q[2] + q[3])) + tail;
-        out[i] += d + m[i * stride + i] * vis;
+        let mut d = [0.0f64; 4];
+        for b in 0..4 {
+            let t = _mm256_add_pd(acc[b][0], acc[b][1]);
+            let mut q = [0.0f64; 4];
+            // SAFETY: `q` has room for 4 f64.
+            unsafe { _mm256_storeu_pd(q.as_mut_ptr(), t) };
+            let mut tail = 0.0;
+            for jj in i8..i {
+                tail += rows[b][jj] * v[jj];
+            }
+            d[b] = ((q[0] + q[1]) + (q[2] + q[3])) + tail;
+        }
+        for b in 0..4 {
+            let r = i + b;
+            for jj in i..r {
+                d[b] += rows[b][jj] * v[jj];
+                out[jj] += rows[b][jj] * vb[b];
+            }
+            out[r] += d[b] + rows[b][r] * vb[b];
+        }
+        i += 4;
+    }
+    for r in nb..n {
+        let row = &m[r * stride..r * stride + r + 1];
+        let vr = v[r];
+        for j in 0..r {
+            out[j] += row[j] * vr;
+        }
+        out[r] += dot8_impl(&row[..r], &v[..r]) + row[r] * vr;
     }
 }
+
 dispatch!(
     /// `M += a·u uᵀ` on the lower triangle (see `syr_impl`).
     syr(m: &mut [f64], stride: usize, n: usize, a: f64, u: &[f64]) -> () = syr_impl
@@ -255,21 +267,73 @@ pub fn sqdist(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
+/// Dot product in the order [`symv`] uses: 8 lanes (`j mod 8`) over whole chunks of 8, a
+/// sequential scalar tail, then `((l0+l4)+(l1+l5)) + ((l2+l6)+(l3+l7)) + tail`.
+#[inline(always)]
+fn dot8_impl(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let n8 = n - n % 8;
+    let mut acc = [0.0f64; 8];
+    for (x, y) in a[..n8].chunks_exact(8).zip(b[..n8].chunks_exact(8)) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut tail = 0.0;
+    for (x, y) in a[n8..n].iter().zip(&b[n8..n]) {
+        tail += x * y;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
 /// `out = M v` for the symmetric leading `n × n` block of `m` stored as its lower triangle
-/// (row `i` holds `M[i][0..=i]`, row stride `stride`). Each stored entry is loaded once and
-/// used twice: `out[i] += M[i][..i]·v[..i] + M[i][i]·v[i]` and `out[..i] += M[i][..i]·v[i]`.
+/// (row `i` holds `M[i][0..=i]`, row stride `stride`).
+///
+/// Rows are taken four at a time so that each `out[j]` below the block is loaded and stored
+/// once per four rows: for a block of rows `i..i+4`,
+/// 1. `out[j] += (M[i][j]v[i] + M[i+1][j]v[i+1]) + (M[i+2][j]v[i+2] + M[i+3][j]v[i+3])` for
+///    `j < i`, and `d_b = dot8(M[i+b][..i], v[..i])`;
+/// 2. for each row `r = i+b` in order: for `j` in `i..r`, `d_b += M[r][j]v[j]` and
+///    `out[j] += M[r][j]v[r]`; then `out[r] += d_b + M[r][r]v[r]`.
+///
+/// Rows left after the last whole block go one at a time: `out[j] += M[r][j]v[r]` for `j < r`,
+/// then `out[r] += dot8(M[r][..r], v[..r]) + M[r][r]v[r]`. This order is the definition; the
+/// AVX2 version follows it exactly.
 #[inline(always)]
 fn symv_impl(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
     let (v, out) = (&v[..n], &mut out[..n]);
     out.fill(0.0);
-    for i in 0..n {
-        let row = &m[i * stride..i * stride + i];
-        let vi = v[i];
-        let (head, tail) = out.split_at_mut(i);
-        for (o, &mij) in head.iter_mut().zip(row) {
-            *o += mij * vi;
+    let nb = n - n % 4;
+    let mut i = 0;
+    while i < nb {
+        let rows: [&[f64]; 4] =
+            [0, 1, 2, 3].map(|b| &m[(i + b) * stride..(i + b) * stride + i + b + 1]);
+        let vb = [v[i], v[i + 1], v[i + 2], v[i + 3]];
+        for j in 0..i {
+            out[j] += (rows[0][j] * vb[0] + rows[1][j] * vb[1])
+                + (rows[2][j] * vb[2] + rows[3][j] * vb[3]);
         }
-        tail[0] += dot(row, &v[..i]) + m[i * stride + i] * vi;
+        let mut d = [0.0f64; 4];
+        for b in 0..4 {
+            d[b] = dot8_impl(&rows[b][..i], &v[..i]);
+        }
+        for b in 0..4 {
+            let r = i + b;
+            for j in i..r {
+                d[b] += rows[b][j] * v[j];
+                out[j] += rows[b][j] * vb[b];
+            }
+            out[r] += d[b] + rows[b][r] * vb[b];
+        }
+        i += 4;
+    }
+    for r in nb..n {
+        let row = &m[r * stride..r * stride + r + 1];
+        let vr = v[r];
+        for j in 0..r {
+            out[j] += row[j] * vr;
+        }
+        out[r] += dot8_impl(&row[..r], &v[..r]) + row[r] * vr;
     }
 }
 
@@ -410,7 +474,7 @@ mod unit {
 
     #[test]
     fn symv_versions_agree_bit_for_bit() {
-        for n in [0usize, 1, 2, 7, 8, 9, 31, 32, 33, 40, 64, 100, 201] {
+        for n in (0..70).chain([100, 127, 128, 129, 201, 400]) {
             let stride = n + 3;
             let m: Vec<f64> = (0..stride * stride)
                 .map(|k| (k as f64 * 0.37).sin())

@@ -535,8 +535,8 @@ impl Sogp {
     /// Predict at `zq`: mean per output into `mean`, latent variance per `Ω` into `var`
     /// (clamped to `[0, s²]`; returns the number of clamps). With `grads`, also the
     /// metric-space gradients: `dmean` (`d_y × d_x`, Eq. 23) and `dvar` (`n_omega × d_x`,
-    /// Eq. 24), using `acc` (`d_x × (d_y + n_omega)`) as scratch; a clamped variance has a
-    /// zero gradient.
+    /// Eq. 24), using `acc` (`(d_y + n_omega + d_x) × R` entries) as scratch; a clamped
+    /// variance has a zero gradient.
     #[allow(clippy::too_many_arguments)]
     pub fn predict(
         &self,
@@ -575,39 +575,35 @@ impl Sogp {
             }
         }
         if let Some((dmean, dvar, acc)) = grads {
-            // ∂μⱼ/∂z = Σᵢ αᵢⱼ kᵢ (zᵢ − z) and ∂vₒ/∂z = 2 Σᵢ (Ωₒk)ᵢ kᵢ (zᵢ − z) (Eqs. 23–25 in
-            // metric coordinates), accumulated as acc[d][t] += cᵢₜ (zᵢ − z)_d with the
-            // d_y + n_Ω coefficients cᵢ contiguous, so the inner loop is a short vector op.
+            // ∂μⱼ/∂z_d = Σᵢ αᵢⱼ kᵢ (zᵢ − z)_d and ∂vₒ/∂z_d = 2 Σᵢ (Ωₒk)ᵢ kᵢ (zᵢ − z)_d
+            // (Eqs. 23–25 in metric coordinates): dot products of the coefficient columns
+            // cₜ (d_y + n_Ω of them) with the offset columns g_d = (zᵢ − z)_d, each over R.
             let no = self.n_omega;
             let t_n = dy + no;
-            let acc = &mut acc[..dx * t_n];
-            acc.fill(0.0);
-            let mut c = [0.0f64; 2 * crate::params::MAX_OUTPUT_DIM];
-            let c = &mut c[..t_n];
-            for (i, &ki) in k.iter().enumerate() {
-                for (cj, &a) in c[..dy].iter_mut().zip(&self.alpha[i * dy..(i + 1) * dy]) {
-                    *cj = a * ki;
+            let (cols, gcols) = acc.split_at_mut(t_n * r);
+            for i in 0..r {
+                let ki = k[i];
+                for j in 0..dy {
+                    cols[j * r + i] = self.alpha[i * dy + j] * ki;
                 }
                 for o in 0..no {
-                    c[dy + o] = 2.0 * s[o * scap + i] * ki;
+                    cols[(dy + o) * r + i] = 2.0 * s[o * scap + i] * ki;
                 }
                 let zi = self.point(i);
                 for d in 0..dx {
-                    let g = zi[d] - zq[d];
-                    for (a, &ct) in acc[d * t_n..(d + 1) * t_n].iter_mut().zip(c.iter()) {
-                        *a += ct * g;
-                    }
+                    gcols[d * r + i] = zi[d] - zq[d];
                 }
             }
             for d in 0..dx {
+                let g = &gcols[d * r..(d + 1) * r];
                 for j in 0..dy {
-                    dmean[j * dx + d] = acc[d * t_n + j];
+                    dmean[j * dx + d] = dot(&cols[j * r..(j + 1) * r], g);
                 }
                 for o in 0..no {
                     dvar[o * dx + d] = if clamped[o] {
                         0.0
                     } else {
-                        acc[d * t_n + dy + o]
+                        dot(&cols[(dy + o) * r..(dy + o + 1) * r], g)
                     };
                 }
             }

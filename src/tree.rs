@@ -803,7 +803,7 @@ pub struct Workspace {
     d_wsum: Vec<f64>,
     d_tau: Vec<f64>,
     d_num: Vec<f64>,
-    /// Gradient accumulator, `d_x × (d_y + n_omega)`.
+    /// Gradient scratch: coefficient and offset columns, `(d_y + n_omega + d_x) × cap`.
     gacc: Vec<f64>,
 }
 
@@ -837,7 +837,7 @@ impl Workspace {
             d_wsum: vec![0.0; dx],
             d_tau: vec![0.0; dx],
             d_num: vec![0.0; dx],
-            gacc: vec![0.0; dx * (dy + no)],
+            gacc: vec![0.0; (dx + dy + no) * cap],
         }
     }
 
