@@ -69,6 +69,24 @@ pub enum ParamError {
         /// The pivot value.
         value: f64,
     },
+    /// A real parameter is outside its allowed interval.
+    #[error("parameter `{name}` must be in {interval}, got {value}")]
+    Interval {
+        /// Parameter name.
+        name: &'static str,
+        /// The allowed interval, e.g. `(0, 1)`.
+        interval: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// The matrices of one local model at `r_max` would exceed the per-leaf memory limit.
+    #[error("one local model would need {bytes} bytes at r_max (limit {limit})")]
+    LeafTooLarge {
+        /// Bytes `(1 + n_Ω)·(r_max+1)²·8` (plus the repair buffers) needed.
+        bytes: u64,
+        /// The limit, [`crate::params::MAX_LEAF_BYTES`].
+        limit: u64,
+    },
     /// An integer structural parameter is out of its allowed range.
     #[error("parameter `{name}` must be in {min}..={max}, got {got}")]
     OutOfRange {
@@ -119,6 +137,23 @@ pub enum LearnError {
         /// Its value.
         value: f64,
     },
+    /// A component of `x` exceeds [`crate::params::MAX_ABS_VALUE`], or is so large that its
+    /// metric coordinate `(W x)_d` exceeds 1e150 (where squared distances would overflow).
+    #[error("input component {index} is too large: {value}")]
+    InputTooLarge {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// A component of `y` exceeds [`crate::params::MAX_ABS_VALUE`] in magnitude.
+    #[error("output component {index} is too large: {value}")]
+    OutputTooLarge {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
 }
 
 /// Why a prediction or Jacobian query was refused. Nothing is written to the outputs then.
@@ -141,6 +176,15 @@ pub enum PredictError {
         /// Its value.
         value: f64,
     },
+    /// A component of `x` exceeds [`crate::params::MAX_ABS_VALUE`], or is so large that its
+    /// metric coordinate `(W x)_d` exceeds 1e150 (where squared distances would overflow).
+    #[error("input component {index} is too large: {value}")]
+    InputTooLarge {
+        /// Index of the component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
     /// An output buffer has the wrong length.
     #[error("output buffer `{name}` has {got} entries, expected {expected}")]
     OutputBuffer {
@@ -152,7 +196,7 @@ pub enum PredictError {
         got: usize,
     },
     /// The [`crate::Workspace`] was made for a model with other dimensions or settings.
-    #[error("workspace was sized for another model (needs {needed} leaf slots, has {has})")]
+    #[error("workspace was made for another model (its capacity {has}, the model needs {needed}, or other dimensions)")]
     Workspace {
         /// Capacity the model needs.
         needed: usize,

@@ -111,7 +111,8 @@ impl LocalLearner {
         &mut self.model
     }
 
-    /// The last sequence number issued.
+    /// The last sequence number issued. It counts the samples this learner accepted and keeps
+    /// counting across `model_mut().reset()`, so numbers are never reused.
     pub fn seq(&self) -> u64 {
         self.seq
     }

@@ -256,6 +256,21 @@ fn mul8(a: [f64; 8], b: [f64; 8]) -> [f64; 8] {
     r
 }
 
+/// The larger of `m` and `x`, propagating NaN (unlike `f64::max`, which drops it), so a
+/// non-finite residual or drift is never reported as zero.
+#[inline]
+pub fn nan_max(m: f64, x: f64) -> f64 {
+    if x > m || x.is_nan() || m.is_nan() {
+        if m.is_nan() {
+            m
+        } else {
+            x
+        }
+    } else {
+        m
+    }
+}
+
 /// Squared Euclidean distance.
 #[inline]
 pub fn sqdist(a: &[f64], b: &[f64]) -> f64 {

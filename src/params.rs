@@ -8,8 +8,15 @@ use crate::kernel::Kernel;
 pub const MAX_INPUT_DIM: usize = 256;
 /// Largest output dimension the library accepts.
 pub const MAX_OUTPUT_DIM: usize = 64;
-/// Largest `r_max` the library accepts (a leaf then holds three 4096² matrices, 400 MB).
+/// Largest `r_max` the library accepts. (The memory of a leaf at `r_max` is bounded separately
+/// by [`MAX_LEAF_BYTES`].)
 pub const MAX_R_MAX: usize = 4096;
+/// Largest memory one local model may need at `r_max`: `(1 + n_Ω)` matrices of
+/// `(r_max+1)²` f64 (`Q` and the `Ω`s), 2 GiB.
+pub const MAX_LEAF_BYTES: u64 = 2 << 30;
+/// Largest magnitude accepted for an input or output component (so that kernel distances and
+/// coefficients cannot overflow).
+pub const MAX_ABS_VALUE: f64 = 1e100;
 /// Largest number of experts in [`PredictionMode::Mixture`].
 pub const MAX_MIXTURE_K: usize = 16;
 
@@ -78,7 +85,7 @@ pub struct Params {
     pub nu: f64,
     /// Maximum basis points per local model, `R_max`.
     pub r_max: usize,
-    /// Maximum children of a tree node (the paper: `R_max`).
+    /// Maximum children of a tree node; 0 (the default) means `r_max`, as in the paper.
     pub max_children: usize,
     /// Pruning runs only while a local model holds more than this many points (paper: 100).
     pub prune_after: usize,
@@ -93,7 +100,7 @@ pub struct Params {
     /// Check one column of `Q = K(X_R,X_R)⁻¹` for drift every this many updates of a leaf
     /// (`O(R²)`); 0 disables the check. Default 4. See [`crate::sogp`].
     pub health_every: u32,
-    /// A checked column residual above this rebuilds the leaf's `Q` from scratch. Default 1e-8.
+    /// A checked column residual above this rebuilds the leaf's `Q` from scratch. Default 1e-6.
     pub rebuild_drift: f64,
 }
 
@@ -114,13 +121,13 @@ impl Params {
             noise_std: vec![0.05],
             nu: 0.01,
             r_max: 200,
-            max_children: 200,
+            max_children: 0,
             prune_after: 100,
             prediction: PredictionMode::Nearest,
             topology: Topology::Tree,
             min_residual: 1e-9,
             health_every: 4,
-            rebuild_drift: 1e-8,
+            rebuild_drift: 1e-6,
         }
     }
 
@@ -169,14 +176,20 @@ impl Params {
         }
         non_negative("nu", p.nu)?;
         range("r_max", p.r_max, 1, MAX_R_MAX)?;
-        range("max_children", p.max_children, 2, u32::MAX as usize)?;
+        let max_children = if p.max_children == 0 {
+            p.r_max.max(2)
+        } else {
+            p.max_children
+        };
+        range("max_children", max_children, 2, u32::MAX as usize)?;
         range("prune_after", p.prune_after, 0, usize::MAX)?;
         if let PredictionMode::Mixture { k } = p.prediction {
             range("mixture k", k, 1, MAX_MIXTURE_K)?;
         }
-        if !(p.min_residual.is_finite() && p.min_residual >= 0.0 && p.min_residual < 1.0) {
-            return Err(ParamError::Negative {
+        if !(p.min_residual.is_finite() && p.min_residual > 0.0 && p.min_residual < 1.0) {
+            return Err(ParamError::Interval {
                 name: "min_residual",
+                interval: "(0, 1)",
                 value: p.min_residual,
             });
         }
@@ -192,14 +205,28 @@ impl Params {
                 s * s
             })
             .collect();
+        for &v in &noise_var {
+            // σ_ε itself passed; its square must not underflow to 0 or overflow.
+            positive("noise_std²", v)?;
+        }
         let shared_omega = noise_var
             .iter()
             .all(|&v| v.to_bits() == noise_var[0].to_bits());
+        let n_omega = if shared_omega { 1 } else { p.output_dim };
+        let cap = (p.r_max + 1) as u64;
+        let bytes = (1 + n_omega as u64) * cap * cap * 8;
+        if bytes > MAX_LEAF_BYTES {
+            return Err(ParamError::LeafTooLarge {
+                bytes,
+                limit: MAX_LEAF_BYTES,
+            });
+        }
         Ok(ValidParams {
             params: p.clone(),
             kernel,
             noise_var,
-            n_omega: if shared_omega { 1 } else { p.output_dim },
+            n_omega,
+            max_children,
         })
     }
 }
@@ -242,6 +269,8 @@ pub struct ValidParams {
     pub(crate) noise_var: Vec<f64>,
     /// Number of `Ω` matrices per leaf: 1 when all outputs share one noise level, else `d_y`.
     pub(crate) n_omega: usize,
+    /// `max_children` with 0 resolved to `r_max`.
+    pub(crate) max_children: usize,
 }
 
 impl ValidParams {
@@ -261,9 +290,13 @@ impl ValidParams {
     pub fn kernel(&self) -> &Kernel {
         &self.kernel
     }
-    /// Observation noise variance `σ_ε²` of output `j`.
-    pub fn noise_var(&self, j: usize) -> f64 {
-        self.noise_var[j]
+    /// Observation noise variance `σ_ε²` of output `j` (`None` past the last output).
+    pub fn noise_var(&self, j: usize) -> Option<f64> {
+        self.noise_var.get(j).copied()
+    }
+    /// Maximum children of a tree node (`max_children`, with 0 resolved to `r_max`).
+    pub fn max_children(&self) -> usize {
+        self.max_children
     }
     /// Whether all outputs share one `Ω` (equal noise on every output).
     pub fn shared_omega(&self) -> bool {

@@ -47,8 +47,11 @@ struct LeafRepr {
     q: Vec<f64>,
     refine_col: usize,
     since_refine: u32,
-    last_residual: f64,
-    baseline: f64,
+    /// Bits of the f64 (it may be NaN, which JSON cannot carry).
+    last_residual: u64,
+    /// Bits of the f64 (NaN right after a rebuild).
+    baseline: u64,
+    baseline_generation: u64,
     counters: LeafCounters,
 }
 
@@ -60,6 +63,7 @@ struct RepairRepr {
     x: Vec<f64>,
     installed: u64,
     abandoned: u64,
+    streak: u32,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -138,8 +142,9 @@ impl Lsogp {
                     q: packed(&l.q, l.cap, l.r),
                     refine_col: l.refine_col,
                     since_refine: l.since_refine,
-                    last_residual: l.last_residual,
-                    baseline: l.baseline,
+                    last_residual: l.last_residual.to_bits(),
+                    baseline: l.baseline.to_bits(),
+                    baseline_generation: l.baseline_generation,
                     counters: l.counters,
                 }
             })
@@ -167,6 +172,7 @@ impl Lsogp {
                     x: rp.x[..n].to_vec(),
                     installed: rp.installed,
                     abandoned: rp.abandoned,
+                    streak: rp.streak,
                 }
             },
         }
@@ -253,8 +259,9 @@ impl Lsogp {
             s.q = unpacked(&l.q, r);
             s.refine_col = l.refine_col;
             s.since_refine = l.since_refine;
-            s.last_residual = l.last_residual;
-            s.baseline = l.baseline;
+            s.last_residual = f64::from_bits(l.last_residual);
+            s.baseline = f64::from_bits(l.baseline);
+            s.baseline_generation = l.baseline_generation;
             s.counters = l.counters;
             leaves.push(s);
         }
@@ -295,7 +302,12 @@ impl Lsogp {
             x: rp.x,
             installed: rp.installed,
             abandoned: rp.abandoned,
+            streak: rp.streak,
         };
+        // Size the repair buffers as the original had them (for the largest leaf), so that a
+        // repair starts exactly when it would have in the original.
+        let largest = m.leaves.iter().map(|l| l.r).max().unwrap_or(0);
+        m.repair.reserve(largest);
         // Counts must equal the subtree sizes (exact integers); sums must be finite.
         let mut count = vec![0u64; m.nodes.len()];
         for (i, n) in m.nodes.iter().enumerate() {
@@ -378,6 +390,27 @@ impl Lsogp {
         Self::from_body(body)
     }
 
+    /// [`Lsogp::from_json`], refusing a snapshot whose dimensions differ from
+    /// `(input_dim, output_dim)` with [`RestoreError::DimensionMismatch`].
+    pub fn from_json_expecting(
+        text: &str,
+        input_dim: usize,
+        output_dim: usize,
+    ) -> Result<Self, RestoreError> {
+        Self::from_json(text).and_then(|m| m.expect_dims(input_dim, output_dim))
+    }
+
+    fn expect_dims(self, input_dim: usize, output_dim: usize) -> Result<Self, RestoreError> {
+        let got = (self.input_dim(), self.output_dim());
+        if got != (input_dim, output_dim) {
+            return Err(RestoreError::DimensionMismatch {
+                expected: (input_dim, output_dim),
+                got,
+            });
+        }
+        Ok(self)
+    }
+
     /// [`Lsogp::from_bytes`], refusing a snapshot whose dimensions differ from
     /// `(input_dim, output_dim)` with [`RestoreError::DimensionMismatch`].
     pub fn from_bytes_expecting(
@@ -385,14 +418,6 @@ impl Lsogp {
         input_dim: usize,
         output_dim: usize,
     ) -> Result<Self, RestoreError> {
-        let m = Self::from_bytes(bytes)?;
-        let got = (m.input_dim(), m.output_dim());
-        if got != (input_dim, output_dim) {
-            return Err(RestoreError::DimensionMismatch {
-                expected: (input_dim, output_dim),
-                got,
-            });
-        }
-        Ok(m)
+        Self::from_bytes(bytes).and_then(|m| m.expect_dims(input_dim, output_dim))
     }
 }

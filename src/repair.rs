@@ -12,12 +12,18 @@
 //!
 //! Projections do not touch the basis or `Q`, so the job stays valid while the leaf only
 //! projects; an add or removal in that leaf (its generation changes) abandons the job, and the
-//! health check will start a new one later. One job runs at a time for the whole tree, so the
+//! health check will start a new one later, with twice the budget per call for every job
+//! abandoned in a row (so a leaf that keeps changing is still repaired, in fewer, larger
+//! steps: after `s ≤ 3` abandons a job takes about `(R/4)/2ˢ` calls). One job runs at a time for the whole tree, so the
 //! extra memory is two `r_max²` buffers, grown together with the largest leaf.
 
 use crate::kernel::Kernel;
 use crate::linalg::dot;
 use crate::sogp::Sogp;
+
+/// Budget doublings are capped at 2³: a job step then costs at most about `16R²`, a few
+/// times one update, never an `O(R³)` jump.
+const MAX_STREAK: u32 = 3;
 
 /// Phase of a repair job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,6 +56,9 @@ pub(crate) struct Repair {
     pub installed: u64,
     /// See `installed`.
     pub abandoned: u64,
+    /// Consecutive abandoned jobs: each one doubles the next job's budget per call, so a
+    /// leaf that keeps changing still gets its repair, in fewer (larger) steps.
+    pub streak: u32,
 }
 
 impl PartialEq for Repair {
@@ -61,6 +70,7 @@ impl PartialEq for Repair {
         self.job == o.job
             && self.installed == o.installed
             && self.abandoned == o.abandoned
+            && self.streak == o.streak
             && used(&self.l, &self.job) == used(&o.l, &o.job)
             && used(&self.x, &self.job) == used(&o.x, &o.job)
     }
@@ -69,7 +79,10 @@ impl PartialEq for Repair {
 /// Structural generation of a leaf: changes whenever its basis (and so `Q`) changes other than
 /// by a rebuild.
 pub(crate) fn generation(s: &Sogp) -> u64 {
-    s.counters.added + s.counters.pruned + s.counters.forced
+    s.counters
+        .added
+        .wrapping_add(s.counters.pruned)
+        .wrapping_add(s.counters.forced)
 }
 
 impl Repair {
@@ -100,7 +113,7 @@ impl Repair {
         let Some(job) = self.job.as_mut() else {
             return;
         };
-        let budget = 2 * job.r * job.r;
+        let budget = (2 * job.r * job.r) << self.streak.min(MAX_STREAK);
         let Some(s) = leaves.get_mut(job.leaf) else {
             self.job = None;
             return;
@@ -108,6 +121,7 @@ impl Repair {
         if generation(s) != job.generation || s.r != job.r {
             self.job = None;
             self.abandoned += 1;
+            self.streak = self.streak.saturating_add(1);
             return;
         }
         let r = job.r;
@@ -187,6 +201,7 @@ impl Repair {
                         s.counters.rebuilds += 1;
                         s.baseline = f64::NAN;
                         self.installed += 1;
+                        self.streak = 0;
                         self.job = None;
                         return;
                     }

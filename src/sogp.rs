@@ -39,7 +39,7 @@
 //! are gone): predictive variances are clamped to `[0, s²]`, with the clamps counted.
 
 use crate::kernel::Kernel;
-use crate::linalg::{dot, spd_inverse, sym_swap, symv, syr, syr2};
+use crate::linalg::{dot, nan_max, spd_inverse, sym_swap, symv, syr, syr2};
 
 /// What happened to one datum at a leaf.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -145,6 +145,8 @@ pub(crate) struct Sogp {
     /// Residual measured on the first check after the last rebuild (`NaN` until then; 0
     /// before any rebuild): the accuracy a rebuild can reach for this basis, `≈ κ(K)·ε`.
     pub baseline: f64,
+    /// Structural generation (adds + removals) when `baseline` was measured.
+    pub baseline_generation: u64,
     /// History counters.
     pub counters: LeafCounters,
 }
@@ -157,7 +159,7 @@ impl PartialEq for Sogp {
             let base = b * c * c;
             (0..r)
                 .flat_map(|i| {
-                    m[base + i * c..base + i * c + r]
+                    m[base + i * c..base + i * c + i + 1]
                         .iter()
                         .map(|v| v.to_bits())
                 })
@@ -170,6 +172,7 @@ impl PartialEq for Sogp {
                 == (o.refine_col, o.since_refine, o.counters)
             && self.last_residual.to_bits() == o.last_residual.to_bits()
             && self.baseline.to_bits() == o.baseline.to_bits()
+            && self.baseline_generation == o.baseline_generation
             && bits(&self.z[..self.r * self.dx]) == bits(&o.z[..o.r * o.dx])
             && bits(&self.alpha[..self.r * self.dy]) == bits(&o.alpha[..o.r * o.dy])
             && block(self, &self.q, 0) == block(o, &o.q, 0)
@@ -195,6 +198,7 @@ impl Sogp {
             since_refine: 0,
             last_residual: 0.0,
             baseline: 0.0,
+            baseline_generation: 0,
             counters: LeafCounters::default(),
         }
     }
@@ -296,7 +300,7 @@ impl Sogp {
             // q = (y − μ)/(σ² + σ_ε²) = −r (y − μ).
             let qj = -sc.r[o] * (y[j] - sc.q[j]);
             sc.q[j] = qj;
-            qmax = qmax.max(qj.abs());
+            qmax = nan_max(qmax, qj.abs());
         }
         symv(&self.q, self.cap, r, k, &mut sc.beta[..r]);
         let gamma = kxx - dot(k, &sc.beta[..r]);
@@ -444,7 +448,7 @@ impl Sogp {
         let mut worst = 0.0f64;
         for (m, o) in out[..r].iter_mut().enumerate() {
             *o = f64::from(u8::from(m == c)) - *o;
-            worst = worst.max(o.abs());
+            worst = nan_max(worst, o.abs());
         }
         worst
     }
@@ -466,7 +470,7 @@ impl Sogp {
         if every == 0 || self.r == 0 {
             return false;
         }
-        self.since_refine += 1;
+        self.since_refine = self.since_refine.saturating_add(1);
         if self.since_refine < every {
             return false;
         }
@@ -476,8 +480,15 @@ impl Sogp {
         let res = self.column_residual(kern, c, &mut sc.k, &mut sc.u);
         self.last_residual = res;
         self.counters.health_checks += 1;
+        // The baseline describes the basis of the last rebuild; once R structural changes
+        // have replaced that basis, fall back to the absolute threshold.
+        let generation = self.counters.added + self.counters.pruned + self.counters.forced;
+        if generation.wrapping_sub(self.baseline_generation) > self.r as u64 {
+            self.baseline = 0.0;
+        }
         if self.baseline.is_nan() {
             self.baseline = res;
+            self.baseline_generation = generation;
             return false;
         }
         !res.is_finite() || res > threshold.max(100.0 * self.baseline)
@@ -490,7 +501,7 @@ impl Sogp {
         let (mut g, mut out) = (vec![0.0; r], vec![0.0; r]);
         (0..r)
             .map(|c| self.column_residual(kern, c, &mut g, &mut out))
-            .fold(0.0, f64::max)
+            .fold(0.0, nan_max)
     }
 
     /// Recompute `Q = K(X_R,X_R)⁻¹` from the basis points by Cholesky, `O(R³)`. Returns
@@ -511,7 +522,7 @@ impl Sogp {
             return false;
         }
         for i in 0..r {
-            self.q[i * cap..i * cap + r].copy_from_slice(&out[i * r..(i + 1) * r]);
+            self.q[i * cap..i * cap + i + 1].copy_from_slice(&out[i * r..i * r + i + 1]);
         }
         self.counters.rebuilds += 1;
         self.baseline = f64::NAN;

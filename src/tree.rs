@@ -30,7 +30,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::error::{LearnError, PredictError};
 use crate::linalg::sqdist;
-use crate::params::{PredictionMode, Topology, ValidParams};
+use crate::params::{PredictionMode, Topology, ValidParams, MAX_ABS_VALUE};
+
+/// Largest metric coordinate `|(W x)_d|` accepted: squared distances between such points stay
+/// finite for every `d_x ≤ 256`.
+const MAX_ABS_METRIC: f64 = 1e150;
 use crate::repair::Repair;
 use crate::sogp::{LeafCounters, LearnScratch, Sogp};
 
@@ -60,6 +64,9 @@ pub enum LearnOutcome {
     Projected,
     /// The datum was significant at a full leaf and started a new leaf.
     Spawned,
+    /// The leaf's state gave a non-finite assessment even after rebuilding `Q`; the datum was
+    /// not used (counted in [`LeafCounters::skipped`]; never expected).
+    Skipped,
 }
 
 /// Model-wide statistics (see [`Lsogp::stats`]).
@@ -167,6 +174,9 @@ fn check_input(x: &[f64], dx: usize) -> Result<(), PredictError> {
     if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(PredictError::InputNotFinite { index, value });
     }
+    if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
+        return Err(PredictError::InputTooLarge { index, value });
+    }
     Ok(())
 }
 
@@ -265,11 +275,27 @@ impl Lsogp {
         if let Some((index, &value)) = y.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(LearnError::OutputNotFinite { index, value });
         }
+        if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
+            return Err(LearnError::InputTooLarge { index, value });
+        }
+        if let Some((index, &value)) = y.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
+            return Err(LearnError::OutputTooLarge { index, value });
+        }
         let mut zq = std::mem::take(&mut self.zq);
         self.params.kernel.to_metric(x, &mut zq);
+        if let Some(index) = zq
+            .iter()
+            .position(|v| v.is_nan() || v.abs() > MAX_ABS_METRIC)
+        {
+            self.zq = zq;
+            return Err(LearnError::InputTooLarge {
+                index,
+                value: x[index],
+            });
+        }
         let outcome = self.learn_metric(&zq, y);
         self.zq = zq;
-        self.learned += 1;
+        self.learned = self.learned.wrapping_add(1);
         Ok(outcome)
     }
 
@@ -300,7 +326,7 @@ impl Lsogp {
             a = leaf.assess(kern, nv, zq, y, &mut self.scratch);
             if !(a.gamma.is_finite() && a.e.is_finite()) {
                 leaf.counters.skipped += 1;
-                return LearnOutcome::Projected;
+                return LearnOutcome::Skipped;
             }
         }
         let significant = a.gamma >= min_res * a.kxx && a.e > nu;
@@ -348,10 +374,10 @@ impl Lsogp {
         }
         let rebuild_drift = self.params.params().rebuild_drift;
         let kern = &self.params.kernel;
+        self.repair.reserve(self.leaves[li].cap);
         if self.leaves[li].health_check(health_every, rebuild_drift, kern, &mut self.scratch) {
             self.repair.start(li, &self.leaves[li]);
         }
-        self.repair.reserve(self.leaves[li].cap);
         self.repair.step(&mut self.leaves, kern);
         outcome
     }
@@ -425,7 +451,7 @@ impl Lsogp {
     /// A significant datum at a full leaf: new sibling, or split (module docs).
     fn spawn(&mut self, leaf_node: usize, old_leaf: usize, zq: &[f64], y: &[f64]) {
         let (dx, dy, no) = (self.input_dim(), self.output_dim(), self.params.n_omega);
-        let max_children = self.params.params().max_children;
+        let max_children = self.params.max_children;
         let cap = self.params.params().r_max + 1;
         let mut fresh = Sogp::empty(dx, dy, no, cap);
         fresh.init_with(
@@ -464,7 +490,7 @@ impl Lsogp {
         };
         self.add_to_path(new_node, zq, 1.0);
         self.depth = self.depth.max(self.node_depth(new_node));
-        self.spawned += 1;
+        self.spawned = self.spawned.wrapping_add(1);
     }
 
     /// Model-wide statistics.
@@ -481,7 +507,7 @@ impl Lsogp {
             c.rebuilds += l.counters.rebuilds;
             c.var_clamps += l.counters.var_clamps;
             c.skipped += l.counters.skipped;
-            residual = residual.max(l.last_residual);
+            residual = crate::linalg::nan_max(residual, l.last_residual);
             heap += l.heap_bytes();
         }
         heap += 8 * (self.sum.capacity() + self.centre.capacity() + self.count.capacity());
@@ -515,7 +541,7 @@ impl Lsogp {
         self.leaves
             .iter()
             .map(|l| l.drift(&self.params.kernel))
-            .fold(0.0, f64::max)
+            .fold(0.0, crate::linalg::nan_max)
     }
 
     /// Rebuild `Q = K(X_R,X_R)⁻¹` from scratch (Cholesky) in every leaf, `O(Σ R³)`. Returns the
@@ -530,6 +556,14 @@ impl Lsogp {
             }
         }
         failed
+    }
+
+    /// Rebuild `Q` of leaf `i` from scratch (Cholesky, `O(R³)`). `None` if there is no leaf
+    /// `i`; `Some(false)` if its Gram matrix is not numerically positive definite (its `Q` is
+    /// kept).
+    pub fn rebuild_leaf(&mut self, i: usize) -> Option<bool> {
+        let kern = &self.params.kernel;
+        self.leaves.get_mut(i).map(|l| l.rebuild(kern))
     }
 
     /// Read-only view of leaf `i` (`0..leaf_count()`), for inspection and tests.
@@ -557,7 +591,7 @@ impl Lsogp {
         for (n, node) in self.nodes.iter().enumerate() {
             match &node.kind {
                 NodeKind::Parent(ch) => {
-                    if ch.len() > p.max_children {
+                    if ch.len() > self.params.max_children {
                         return Err(format!("node {n} has {} children", ch.len()));
                     }
                     for &c in ch {
@@ -707,6 +741,16 @@ impl Lsogp {
         check_input(x, dx)?;
         ws.check(self)?;
         self.params.kernel.to_metric(x, &mut ws.zq);
+        if let Some(index) = ws
+            .zq
+            .iter()
+            .position(|v| v.is_nan() || v.abs() > MAX_ABS_METRIC)
+        {
+            return Err(PredictError::InputTooLarge {
+                index,
+                value: x[index],
+            });
+        }
         let prior = self.params.kernel.signal_var();
         if self.learned == 0 || self.count[0] == 0 {
             mean.fill(0.0);
@@ -962,9 +1006,9 @@ impl LeafView<'_> {
     pub fn is_empty(&self) -> bool {
         self.leaf.r == 0
     }
-    /// Basis point `i` in metric coordinates `z = W x`.
-    pub fn point_metric(&self, i: usize) -> &[f64] {
-        self.leaf.point(i)
+    /// Basis point `i` (`0..len()`) in metric coordinates `z = W x`.
+    pub fn point_metric(&self, i: usize) -> Option<&[f64]> {
+        (i < self.leaf.r).then(|| self.leaf.point(i))
     }
     fn compact(&self, m: &[f64]) -> Vec<f64> {
         crate::linalg::sym_full(m, self.leaf.cap, self.leaf.r)
@@ -973,10 +1017,10 @@ impl LeafView<'_> {
     pub fn q(&self) -> Vec<f64> {
         self.compact(&self.leaf.q)
     }
-    /// `Ω` number `o` (0 when outputs share it), full `R × R` row-major.
-    pub fn omega(&self, o: usize) -> Vec<f64> {
+    /// `Ω` number `o` (0 when outputs share it), full `R × R` row-major; `None` past the last.
+    pub fn omega(&self, o: usize) -> Option<Vec<f64>> {
         let c2 = self.leaf.cap * self.leaf.cap;
-        self.compact(&self.leaf.omega[o * c2..(o + 1) * c2])
+        (o < self.leaf.n_omega).then(|| self.compact(&self.leaf.omega[o * c2..(o + 1) * c2]))
     }
     /// `α`, `R × d_y` row-major.
     pub fn alpha(&self) -> Vec<f64> {

@@ -156,3 +156,40 @@ fn bad_parameters_are_refused_with_the_value() {
         }
     ));
 }
+
+#[test]
+fn huge_inputs_are_refused_before_they_reach_the_model() {
+    let p = Params {
+        precision: Precision::Isotropic(4.0),
+        ..small_tree(2, 1, 10, 3)
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
+    feed(&mut m, &mut rng(2), 100, 1.0, 0.01);
+    let before = m.to_bytes();
+    assert!(matches!(
+        m.learn(&[1e101, 0.0], &[0.0]),
+        Err(LearnError::InputTooLarge { index: 0, .. })
+    ));
+    assert!(matches!(
+        m.learn(&[0.0, 0.0], &[-1e101]),
+        Err(LearnError::OutputTooLarge { index: 0, .. })
+    ));
+    let mut ws = Workspace::new(&m);
+    let (mut mean, mut var) = ([0.0], [0.0]);
+    assert!(matches!(
+        m.predict(&[0.0, 1e200], &mut ws, &mut mean, &mut var),
+        Err(PredictError::InputTooLarge { index: 1, .. })
+    ));
+    // A full precision matrix whose W x overflows although x is within bounds.
+    let big = Params {
+        precision: Precision::Full(vec![1e300, 0.0, 0.0, 1e300]),
+        ..small_tree(2, 1, 10, 3)
+    };
+    let mut mb = Lsogp::new(big.check().unwrap());
+    assert!(matches!(
+        mb.learn(&[1e99, 0.0], &[0.0]),
+        Err(LearnError::InputTooLarge { index: 0, .. })
+    ));
+    assert_eq!(mb.learned(), 0);
+    assert_eq!(m.to_bytes(), before);
+}

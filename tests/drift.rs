@@ -56,3 +56,44 @@ fn drift_stays_below_1e_6_after_1e5_updates() {
         assert!(m.drift() < 1e-9, "after rebuild: {:e}", m.drift());
     }
 }
+
+#[test]
+fn health_policy_keeps_drift_near_what_a_rebuild_reaches_on_ill_conditioned_leaves() {
+    // A smooth trajectory (as a robot produces) packs basis points closely, so K is badly
+    // conditioned and even a fresh inverse has a residual far above 1e-12. The policy must keep
+    // the drift (the worst column of the worst leaf) within 1e-6, or 10⁴× of what a rebuild
+    // reaches: the policy rebuilds when a checked column is 100× past its post-rebuild value,
+    // and columns are checked one at a time, so the worst column can run ahead of the checks.
+    let mut m = Lsogp::new(Params::arm().check().unwrap());
+    let mut r = rng(8);
+    let (mut q, mut target) = ([0.0f64; 7], [0.0f64; 7]);
+    for t in 0..30_000 {
+        if t % 200 == 0 {
+            target = std::array::from_fn(|_| r.random_range(-1.5..1.5));
+        }
+        for i in 0..7 {
+            q[i] += 0.05 * (target[i] - q[i]) + 0.01 * r.random_range(-1.0..1.0);
+        }
+        let y = smooth(&q, 3);
+        m.learn(&q, &y).unwrap();
+    }
+    let st = m.stats();
+    assert!(st.leaf_counters.health_checks > 5_000, "{st:?}");
+    let drift = m.drift();
+    let mut rebuilt = m.clone();
+    rebuilt.rebuild();
+    let attainable = rebuilt.drift();
+    assert!(
+        st.repairs_installed > 0,
+        "the amortised repair must complete: {st:?}"
+    );
+    assert!(
+        drift <= 1e-6_f64.max(10_000.0 * attainable),
+        "drift {drift:e}, a rebuild reaches {attainable:e} ({st:?})"
+    );
+    assert!(drift.is_finite() && attainable.is_finite());
+    eprintln!(
+        "drift {drift:e}, attainable {attainable:e}, repairs {} installed / {} abandoned",
+        st.repairs_installed, st.repairs_abandoned
+    );
+}

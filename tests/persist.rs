@@ -114,3 +114,21 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
         let _ = Lsogp::from_bytes(&b);
     }
 }
+
+#[test]
+fn json_round_trip_right_after_a_rebuild() {
+    // A rebuild leaves NaN in the leaves' drift baseline until their next health check; JSON
+    // has no NaN, so the snapshot must carry it some other way.
+    let mut m = model(PredictionMode::Nearest);
+    assert_eq!(m.rebuild(), 0);
+    let back = Lsogp::from_json(&m.to_json()).unwrap();
+    assert!(back == m);
+    assert_same_answers(&m, &back, 4);
+    assert!(matches!(
+        Lsogp::from_json_expecting(&m.to_json(), 4, 3),
+        Err(RestoreError::DimensionMismatch {
+            expected: (4, 3),
+            got: (5, 3)
+        })
+    ));
+}

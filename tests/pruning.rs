@@ -13,8 +13,9 @@ fn gram_from_points(m: &Lsogp) -> DMatrix<f64> {
     DMatrix::from_fn(n, n, |i, j| {
         let d: f64 = leaf
             .point_metric(i)
+            .unwrap()
             .iter()
-            .zip(leaf.point_metric(j))
+            .zip(leaf.point_metric(j).unwrap())
             .map(|(a, b)| (a - b) * (a - b))
             .sum();
         s2 * (-0.5 * d).exp()

@@ -60,7 +60,10 @@ fn learn(c: &mut Criterion) {
         });
         let near: Vec<Vec<f64>> = (0..4096)
             .map(|k| {
-                let leaf = m.leaf(0).map(|l| l.point_metric(k % l.len()).to_vec());
+                // With P = I (the arm preset) metric coordinates are the raw inputs.
+                let leaf = m
+                    .leaf(0)
+                    .and_then(|l| l.point_metric(k % l.len()).map(<[f64]>::to_vec));
                 let base = leaf.unwrap_or_else(|| vec![0.0; 7]);
                 base.iter()
                     .map(|v| v + rng.random_range(-1e-3..1e-3))

@@ -142,7 +142,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut means = vec![vec![0.0; dy]; n_test];
     let mut vars = vec![vec![0.0; dy]; n_test];
     let summary = if a.exact {
-        let noise_var: Vec<f64> = (0..dy).map(|j| params.noise_var(j)).collect();
+        let noise_var: Vec<f64> = (0..dy).filter_map(|j| params.noise_var(j)).collect();
         let t0 = Instant::now();
         let gp = ExactGp::fit(params.kernel().clone(), &train.x, &train.y, &noise_var)?;
         // The exact GP has no per-sample update: its cost for a new sample is a refit.
