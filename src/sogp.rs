@@ -543,6 +543,55 @@ impl Sogp {
         self.add(zq, &a, sc);
     }
 
+    /// Gradients (Eqs. 23–25 in metric coordinates): dot products of the coefficient columns `cₜ` (`d_y + n_Ω` of
+    /// them) with the offset columns `g_d = (zᵢ − z)_d`, each over `R`, in `acc`.
+    #[allow(clippy::too_many_arguments)]
+    fn grad_general(
+        &self,
+        k: &[f64],
+        s: &[f64],
+        scap: usize,
+        zq: &[f64],
+        dmean: &mut [f64],
+        dvar: &mut [f64],
+        acc: &mut [f64],
+        clamped: &[bool],
+    ) {
+        let (r, dy, dx) = (self.r, self.dy, self.dx);
+        // ∂μⱼ/∂z_d = Σᵢ αᵢⱼ kᵢ (zᵢ − z)_d and ∂vₒ/∂z_d = 2 Σᵢ (Ωₒk)ᵢ kᵢ (zᵢ − z)_d
+        // (Eqs. 23–25 in metric coordinates): dot products of the coefficient columns
+        // cₜ (d_y + n_Ω of them) with the offset columns g_d = (zᵢ − z)_d, each over R.
+        let no = self.n_omega;
+        let t_n = dy + no;
+        let (cols, gcols) = acc.split_at_mut(t_n * r);
+        for i in 0..r {
+            let ki = k[i];
+            for j in 0..dy {
+                cols[j * r + i] = self.alpha[i * dy + j] * ki;
+            }
+            for o in 0..no {
+                cols[(dy + o) * r + i] = 2.0 * s[o * scap + i] * ki;
+            }
+            let zi = self.point(i);
+            for d in 0..dx {
+                gcols[d * r + i] = zi[d] - zq[d];
+            }
+        }
+        for d in 0..dx {
+            let g = &gcols[d * r..(d + 1) * r];
+            for j in 0..dy {
+                dmean[j * dx + d] = dot(&cols[j * r..(j + 1) * r], g);
+            }
+            for o in 0..no {
+                dvar[o * dx + d] = if clamped[o] {
+                    0.0
+                } else {
+                    dot(&cols[(dy + o) * r..(dy + o + 1) * r], g)
+                };
+            }
+        }
+    }
+
     /// Predict at `zq`: mean per output into `mean`, latent variance per `Ω` into `var`
     /// (clamped to `[0, s²]`; returns the number of clamps). With `grads`, also the
     /// metric-space gradients: `dmean` (`d_y × d_x`, Eq. 23) and `dvar` (`n_omega × d_x`,
@@ -559,7 +608,7 @@ impl Sogp {
         var: &mut [f64],
         grads: Option<(&mut [f64], &mut [f64], &mut [f64])>,
     ) -> u64 {
-        let (r, dy, dx) = (self.r, self.dy, self.dx);
+        let (r, dy) = (self.r, self.dy);
         let kxx = kern.signal_var();
         self.kernel_vector(kern, zq, k);
         let k = &k[..r];
@@ -586,38 +635,7 @@ impl Sogp {
             }
         }
         if let Some((dmean, dvar, acc)) = grads {
-            // ∂μⱼ/∂z_d = Σᵢ αᵢⱼ kᵢ (zᵢ − z)_d and ∂vₒ/∂z_d = 2 Σᵢ (Ωₒk)ᵢ kᵢ (zᵢ − z)_d
-            // (Eqs. 23–25 in metric coordinates): dot products of the coefficient columns
-            // cₜ (d_y + n_Ω of them) with the offset columns g_d = (zᵢ − z)_d, each over R.
-            let no = self.n_omega;
-            let t_n = dy + no;
-            let (cols, gcols) = acc.split_at_mut(t_n * r);
-            for i in 0..r {
-                let ki = k[i];
-                for j in 0..dy {
-                    cols[j * r + i] = self.alpha[i * dy + j] * ki;
-                }
-                for o in 0..no {
-                    cols[(dy + o) * r + i] = 2.0 * s[o * scap + i] * ki;
-                }
-                let zi = self.point(i);
-                for d in 0..dx {
-                    gcols[d * r + i] = zi[d] - zq[d];
-                }
-            }
-            for d in 0..dx {
-                let g = &gcols[d * r..(d + 1) * r];
-                for j in 0..dy {
-                    dmean[j * dx + d] = dot(&cols[j * r..(j + 1) * r], g);
-                }
-                for o in 0..no {
-                    dvar[o * dx + d] = if clamped[o] {
-                        0.0
-                    } else {
-                        dot(&cols[(dy + o) * r..(dy + o + 1) * r], g)
-                    };
-                }
-            }
+            self.grad_general(k, s, scap, zq, dmean, dvar, acc, &clamped);
         }
         clamps
     }

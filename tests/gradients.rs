@@ -111,3 +111,13 @@ fn single_leaf_gradient_matches_finite_differences() {
     };
     check(p, 9, 150);
 }
+
+#[test]
+fn gradient_matches_finite_differences_in_high_dimension() {
+    // d_x = 10 > 8 and d_y + n_Ω = 9 take the general (column dot product) gradient path.
+    let p = Params {
+        noise_std: vec![0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08],
+        ..small_tree(10, 8, 40, 4)
+    };
+    check(p, 11, 300);
+}
