@@ -120,24 +120,10 @@ fn symv_avx2(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
             }
             d[b] = ((q[0] + q[1]) + (q[2] + q[3])) + tail;
         }
-        for b in 0..4 {
-            let r = i + b;
-            for jj in i..r {
-                d[b] += rows[b][jj] * v[jj];
-                out[jj] += rows[b][jj] * vb[b];
-            }
-            out[r] += d[b] + rows[b][r] * vb[b];
-        }
+        symv_block_finish(i, &rows, &vb, &mut d, v, out);
         i += 4;
     }
-    for r in nb..n {
-        let row = &m[r * stride..r * stride + r + 1];
-        let vr = v[r];
-        for j in 0..r {
-            out[j] += row[j] * vr;
-        }
-        out[r] += dot8_impl(&row[..r], &v[..r]) + row[r] * vr;
-    }
+    symv_rest_rows(m, stride, nb, n, v, out);
 }
 
 dispatch!(
@@ -301,6 +287,40 @@ fn dot8_impl(a: &[f64], b: &[f64]) -> f64 {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
+/// Step 2 of [`symv`]'s block order for rows `i..i+4`: the in-block triangle, then each row's
+/// own entry `out[r] += d_b + M[r][r] v[r]`.
+#[inline(always)]
+fn symv_block_finish(
+    i: usize,
+    rows: &[&[f64]; 4],
+    vb: &[f64; 4],
+    d: &mut [f64; 4],
+    v: &[f64],
+    out: &mut [f64],
+) {
+    for b in 0..4 {
+        let r = i + b;
+        for j in i..r {
+            d[b] += rows[b][j] * v[j];
+            out[j] += rows[b][j] * vb[b];
+        }
+        out[r] += d[b] + rows[b][r] * vb[b];
+    }
+}
+
+/// The rows of [`symv`] after the last whole block of four, one at a time.
+#[inline(always)]
+fn symv_rest_rows(m: &[f64], stride: usize, nb: usize, n: usize, v: &[f64], out: &mut [f64]) {
+    for r in nb..n {
+        let row = &m[r * stride..r * stride + r + 1];
+        let vr = v[r];
+        for j in 0..r {
+            out[j] += row[j] * vr;
+        }
+        out[r] += dot8_impl(&row[..r], &v[..r]) + row[r] * vr;
+    }
+}
+
 /// `out = M v` for the symmetric leading `n × n` block of `m` stored as its lower triangle
 /// (row `i` holds `M[i][0..=i]`, row stride `stride`).
 ///
@@ -332,24 +352,10 @@ fn symv_impl(m: &[f64], stride: usize, n: usize, v: &[f64], out: &mut [f64]) {
         for b in 0..4 {
             d[b] = dot8_impl(&rows[b][..i], &v[..i]);
         }
-        for b in 0..4 {
-            let r = i + b;
-            for j in i..r {
-                d[b] += rows[b][j] * v[j];
-                out[j] += rows[b][j] * vb[b];
-            }
-            out[r] += d[b] + rows[b][r] * vb[b];
-        }
+        symv_block_finish(i, &rows, &vb, &mut d, v, out);
         i += 4;
     }
-    for r in nb..n {
-        let row = &m[r * stride..r * stride + r + 1];
-        let vr = v[r];
-        for j in 0..r {
-            out[j] += row[j] * vr;
-        }
-        out[r] += dot8_impl(&row[..r], &v[..r]) + row[r] * vr;
-    }
+    symv_rest_rows(m, stride, nb, n, v, out);
 }
 
 /// `M += a·u uᵀ` on the lower triangle of the leading `n × n` block.

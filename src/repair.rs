@@ -44,6 +44,17 @@ pub(crate) struct Job {
     pub next: usize,
 }
 
+impl Job {
+    /// Move to the next row/column, or to `next` phase after the last one.
+    fn advance(&mut self, next: Phase) {
+        self.next += 1;
+        if self.next == self.r {
+            self.phase = next;
+            self.next = 0;
+        }
+    }
+}
+
 /// The tree's repair state and buffers.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Repair {
@@ -148,11 +159,7 @@ impl Repair {
                         tail[j] = v / ljj;
                     }
                     spent += (r - j) * (j + s.dx + 1);
-                    job.next += 1;
-                    if job.next == r {
-                        job.phase = Phase::Invert;
-                        job.next = 0;
-                    }
+                    job.advance(Phase::Invert);
                 }
                 Phase::Invert => {
                     // Row i of X = L⁻¹: X[i][..=i] = (e_i − Σ_{k<i} L[i][k] X[k][..=k]) / L[i][i].
@@ -173,11 +180,7 @@ impl Repair {
                         *a *= inv;
                     }
                     spent += i * i / 2 + r;
-                    job.next += 1;
-                    if job.next == r {
-                        job.phase = Phase::Product;
-                        job.next = 0;
-                    }
+                    job.advance(Phase::Product);
                 }
                 Phase::Product => {
                     // Lower row i of Q = XᵀX: Q[i][j] = Σ_{k ≥ i} X[k][i] X[k][j], j ≤ i.
