@@ -1,0 +1,196 @@
+//! `lsogp-sim`: run the paper's experiments in process.
+//!
+//! `lsogp-sim run mecanum|arm [--seed N] [--seeds N] [--goal a,b,c] [--max-iterations N]
+//! [--out DIR] [--predict nearest|mixture:K]`
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use glam::DVec3;
+use lsogp::{LocalLearner, PredictionMode};
+use lsogp_sim::output::{write_run, LatencyUs, Summary};
+use lsogp_sim::runner::{latency_histogram, run};
+use lsogp_sim::Plant;
+
+/// Closed-loop experiments of the LSOGP paper with a learner that starts empty.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run one experiment (or a batch over seeds) in process and write its outputs.
+    Run(RunArgs),
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Which plant: `mecanum` (reach (0, 10, π/4)) or `arm` (touch a random reachable goal).
+    plant: Plant,
+    /// Seed of the noise, the exploration and (arm) the goal.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run this many seeds (seed, seed+1, …) and print a table; each run writes to DIR/seed-N.
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Goal: `x,y,θ` (m, m, rad) for the mecanum robot, `x,y,z` (m) for the arm.
+    #[arg(long, value_parser = parse_goal)]
+    goal: Option<DVec3>,
+    /// Iteration budget (default: 250 mecanum, 500 arm).
+    #[arg(long)]
+    max_iterations: Option<usize>,
+    /// Output folder (default: out/<plant>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Prediction rule of the learner: `nearest` (the paper) or `mixture:K`.
+    #[arg(long, default_value = "nearest", value_parser = parse_mode)]
+    predict: PredictionMode,
+    /// Skip the PNG plots.
+    #[arg(long)]
+    no_plots: bool,
+}
+
+fn parse_goal(s: &str) -> Result<DVec3, String> {
+    let v: Result<Vec<f64>, _> = s.split(',').map(|p| p.trim().parse::<f64>()).collect();
+    match v {
+        Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => {
+            Ok(DVec3::new(v[0], v[1], v[2]))
+        }
+        _ => Err(format!("expected three finite numbers `a,b,c`, got {s:?}")),
+    }
+}
+
+fn parse_mode(s: &str) -> Result<PredictionMode, String> {
+    match s {
+        "nearest" => Ok(PredictionMode::Nearest),
+        _ => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
+            Some(Ok(k)) => Ok(PredictionMode::Mixture { k }),
+            _ => Err(format!("expected `nearest` or `mixture:K`, got {s:?}")),
+        },
+    }
+}
+
+fn run_one(
+    a: &RunArgs,
+    seed: u64,
+    dir: &std::path::Path,
+    bar: bool,
+) -> Result<(Summary, hdrhistogram::Histogram<u64>)> {
+    let params = lsogp::Params {
+        prediction: a.predict,
+        ..a.plant.learner_params()
+    }
+    .check()
+    .context("learner parameters")?;
+    let mut learner = LocalLearner::new(params);
+    let mut task = a.plant.task(seed, a.goal);
+    let max_it = a
+        .max_iterations
+        .unwrap_or_else(|| a.plant.default_max_iterations());
+    if max_it == 0 {
+        bail!("--max-iterations must be at least 1");
+    }
+    let cfg = a.plant.run_config(seed, max_it);
+    let pb = if bar {
+        indicatif::ProgressBar::new(max_it as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut size = |l: &LocalLearner| {
+        pb.inc(1);
+        (l.model().leaf_count(), l.model().basis_points())
+    };
+    let result = run(&mut learner, &mut task, &cfg, &mut size)?;
+    pb.finish_and_clear();
+    let summary = write_run(dir, a.plant.name(), seed, &result, !a.no_plots)?;
+    Ok((summary, result.latency))
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let Cmd::Run(a) = cli.cmd;
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out").join(a.plant.name()));
+    match a.seeds {
+        None => {
+            let (s, _) = run_one(&a, a.seed, &out, true)?;
+            println!("{}", serde_json::to_string(&s)?);
+            eprintln!(
+                "{}: {} in {} iterations (final error {:.4}), iteration time p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; outputs in {}",
+                a.plant.name(),
+                if s.reached { "reached" } else { "NOT reached" },
+                s.iterations,
+                s.final_error,
+                s.latency_us.p50,
+                s.latency_us.p99,
+                s.latency_us.max,
+                out.display()
+            );
+        }
+        Some(n) => {
+            if n == 0 {
+                bail!("--seeds must be at least 1");
+            }
+            let mut pooled = latency_histogram();
+            let mut rows = Vec::new();
+            let bar = indicatif::ProgressBar::new(n);
+            for seed in a.seed..a.seed + n {
+                let (s, h) = run_one(&a, seed, &out.join(format!("seed-{seed}")), false)?;
+                pooled.add(&h).context("merging histograms")?;
+                rows.push(s);
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            let ok: Vec<&Summary> = rows.iter().filter(|s| s.reached).collect();
+            let mut its: Vec<usize> = ok.iter().map(|s| s.iterations).collect();
+            its.sort_unstable();
+            let median = its.get(its.len() / 2).copied().unwrap_or(0);
+            let lat = LatencyUs::of(&pooled);
+            println!("| seed | reached | iterations | final error | p99 µs |");
+            println!("| ---: | :---: | ---: | ---: | ---: |");
+            for s in &rows {
+                println!(
+                    "| {} | {} | {} | {:.4} | {:.1} |",
+                    s.seed,
+                    if s.reached { "yes" } else { "no" },
+                    s.iterations,
+                    s.final_error,
+                    s.latency_us.p99
+                );
+            }
+            println!(
+                "\n{}: {}/{} reached; iterations median {} max {}; iteration time over all runs p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+                a.plant.name(),
+                ok.len(),
+                rows.len(),
+                median,
+                its.last().copied().unwrap_or(0),
+                lat.p50,
+                lat.p99,
+                lat.max
+            );
+            let batch = serde_json::json!({
+                "task": a.plant.name(),
+                "runs": rows.len(),
+                "reached": ok.len(),
+                "median_iterations": median,
+                "max_iterations": its.last().copied().unwrap_or(0),
+                "latency_us": lat,
+                "summaries": rows,
+            });
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(
+                out.join("batch.json"),
+                serde_json::to_string_pretty(&batch)? + "\n",
+            )?;
+            eprintln!("outputs in {}", out.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,230 @@
+//! PNG plots with plotters (pure-Rust rendering, DejaVu Sans embedded, so no system fonts or
+//! libraries are needed): the trajectory (the paper's Fig. 2(b); for the arm the end-effector
+//! path in two projections with the goal sphere), the distance to the goal per iteration
+//! (Fig. 2(c)) and the time per iteration (Fig. 2(d)).
+
+use std::path::Path;
+use std::sync::Once;
+
+use anyhow::{anyhow, Result};
+use plotters::prelude::*;
+
+use crate::runner::RunResult;
+
+static FONT: Once = Once::new();
+
+fn register_font() {
+    FONT.call_once(|| {
+        // The embedded font is valid TTF; if registration failed, text would simply not render.
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            plotters::style::FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
+    });
+}
+
+fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+    anyhow!("plotting failed: {e}")
+}
+
+fn bounds(vals: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let lo = vals.clone().fold(f64::INFINITY, f64::min);
+    let hi = vals.fold(f64::NEG_INFINITY, f64::max);
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-3);
+    (lo - pad, hi + pad)
+}
+
+/// A line plot of `y` against the iteration number.
+pub fn series(file: &Path, title: &str, ylabel: &str, y: &[f64], log: bool) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(file, (900, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let n = y.len().max(2) as f64;
+    let pos = y.iter().copied().filter(|v| *v > 0.0);
+    if log {
+        let lo = pos.clone().fold(f64::INFINITY, f64::min).max(1e-9);
+        let hi = pos.fold(0.0, f64::max).max(lo * 10.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..n, (lo * 0.8..hi * 1.25).log_scale())
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("iteration")
+            .y_desc(ylabel)
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                y.iter()
+                    .enumerate()
+                    .filter(|(_, v)| **v > 0.0)
+                    .map(|(i, v)| (i as f64 + 1.0, *v)),
+                &BLUE,
+            ))
+            .map_err(err)?;
+    } else {
+        let (lo, hi) = bounds(y.iter().copied());
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..n, lo.min(0.0)..hi)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("iteration")
+            .y_desc(ylabel)
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                y.iter().enumerate().map(|(i, v)| (i as f64 + 1.0, *v)),
+                &BLUE,
+            ))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// A 2-D path with its start and goal (and the goal tolerance as a circle if `radius > 0`).
+#[allow(clippy::too_many_arguments)]
+fn path_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    xl: &str,
+    yl: &str,
+    pts: &[(f64, f64)],
+    goal: (f64, f64),
+    radius: f64,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let all = pts.iter().copied().chain(std::iter::once(goal));
+    let (x0, x1) = bounds(all.clone().map(|p| p.0));
+    let (y0, y1) = bounds(all.map(|p| p.1));
+    // Equal scales on both axes, so circles look like circles.
+    let half = ((x1 - x0).max(y1 - y0)) / 2.0;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(xl)
+        .y_desc(yl)
+        .draw()
+        .map_err(err)?;
+    chart
+        .draw_series(LineSeries::new(pts.iter().copied(), &BLUE))
+        .map_err(err)?
+        .label("path")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    if let Some(&s) = pts.first() {
+        chart
+            .draw_series(std::iter::once(Circle::new(s, 5, GREEN.filled())))
+            .map_err(err)?
+            .label("start")
+            .legend(|(x, y)| Circle::new((x + 10, y), 5, GREEN.filled()));
+    }
+    chart
+        .draw_series(std::iter::once(Cross::new(goal, 7, RED.stroke_width(2))))
+        .map_err(err)?
+        .label("goal")
+        .legend(|(x, y)| Cross::new((x + 10, y), 5, RED));
+    if radius > 0.0 {
+        let ring = (0..=64).map(|k| {
+            let a = k as f64 / 64.0 * std::f64::consts::TAU;
+            (goal.0 + radius * a.cos(), goal.1 + radius * a.sin())
+        });
+        chart
+            .draw_series(LineSeries::new(ring, &RED))
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// The three plots of a run: `trajectory.png`, `distance.png`, `time.png`.
+pub fn run_plots(dir: &Path, task: &str, r: &RunResult) -> Result<()> {
+    register_font();
+    let states: Vec<[f64; 3]> = r.iterations.iter().map(|i| i.state).collect();
+    let g = r.goal.to_array();
+    let file = dir.join("trajectory.png");
+    if task == "mecanum" {
+        let root = BitMapBackend::new(&file, (700, 700)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let pts: Vec<(f64, f64)> = states.iter().map(|s| (s[0], s[1])).collect();
+        path_panel(
+            &root,
+            "mecanum robot: path on the plane",
+            "x [m]",
+            "y [m]",
+            &pts,
+            (g[0], g[1]),
+            0.05,
+        )?;
+        root.present().map_err(err)?;
+    } else {
+        let root = BitMapBackend::new(&file, (1200, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (left, right) = root.split_horizontally(600);
+        let xy: Vec<(f64, f64)> = states.iter().map(|s| (s[0], s[1])).collect();
+        let xz: Vec<(f64, f64)> = states.iter().map(|s| (s[0], s[2])).collect();
+        path_panel(
+            &left,
+            "end effector, top view",
+            "x [m]",
+            "y [m]",
+            &xy,
+            (g[0], g[1]),
+            0.02,
+        )?;
+        path_panel(
+            &right,
+            "end effector, side view",
+            "x [m]",
+            "z [m]",
+            &xz,
+            (g[0], g[2]),
+            0.02,
+        )?;
+        root.present().map_err(err)?;
+    }
+    let dist: Vec<f64> = r.iterations.iter().map(|i| i.distance).collect();
+    series(
+        &dir.join("distance.png"),
+        "distance to goal",
+        "distance",
+        &dist,
+        true,
+    )?;
+    let time: Vec<f64> = r.iterations.iter().map(|i| i.total_us).collect();
+    series(
+        &dir.join("time.png"),
+        "time per iteration (learn + jacobian + control)",
+        "µs",
+        &time,
+        false,
+    )?;
+    Ok(())
+}
