@@ -180,3 +180,38 @@ fn bad_arguments_fail_with_a_message() {
         assert!(err.contains(want), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn learned_jacobian_approaches_the_analytic_one_with_local_data() {
+    use lsogp::{Estimate, Learner};
+    use lsogp_sim::plants::SpiralArm;
+    use rand::{Rng, SeedableRng};
+    let arm = SpiralArm::standard();
+    let q0 = [0.2, -0.3, 0.5, 0.1, -0.6, 0.4, 0.3];
+    let mut learner = LocalLearner::new(Plant::Arm.learner_params().check().unwrap());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut est = Estimate::new(7, 3);
+    let mut errors = Vec::new();
+    for n in 1..=2000 {
+        let q: [f64; 7] = std::array::from_fn(|i| q0[i] + rng.random_range(-0.3..0.3));
+        let p = arm.fk(&q);
+        let y = [p.x, p.y, p.z].map(|v| v + rng.random_range(-0.01..0.01));
+        learner.learn(&q, &y).unwrap();
+        if n % 500 == 0 {
+            learner.jacobian(&q0, None, &mut est).unwrap();
+            let jt = arm.jacobian(&q0);
+            let num: f64 = est
+                .jacobian
+                .iter()
+                .zip(&jt)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
+            let den: f64 = jt.iter().map(|b| b * b).sum();
+            errors.push((num / den).sqrt());
+        }
+    }
+    assert!(
+        *errors.last().unwrap() < 0.15,
+        "relative Jacobian error {errors:?}"
+    );
+}
