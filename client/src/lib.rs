@@ -1,0 +1,390 @@
+//! # lsogp-client — talk to an `lsogp-service` over iceoryx2 shared memory
+//!
+//! The wire protocol ([`wire`], documented in client/PROTOCOL.md) and [`Client`], which
+//! implements [`lsogp::Learner`] so a control loop written for the in-process model runs
+//! unchanged against a learner service in another process.
+//!
+//! - `learn` publishes a [`wire::Sample`] on `N/samples` (loaned in shared memory, written in
+//!   place) and returns its sequence number;
+//! - `predict` / `jacobian` send a [`wire::Request`] on `N/query`, optionally naming the
+//!   stream and a `min_learned_seq`, and poll for the [`wire::Response`] until the call's
+//!   timeout. iceoryx2 does not tell a client that its server died, so the timeout is what
+//!   turns a dead service into [`ClientError::Timeout`] instead of a hang.
+//!
+//! ```no_run
+//! use lsogp::{Estimate, Learner};
+//! use lsogp_client::Client;
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let mut c = Client::connect("lsogp", std::time::Duration::from_secs(1))?;
+//! let seq = c.learn(&[0.1, 0.2, 0.0, -0.1], &[0.05, 0.0, 0.01])?;
+//! let mut est = Estimate::new(4, 3);
+//! c.jacobian(&[0.1, 0.2, 0.0, -0.1], Some(seq), &mut est)?;
+//! # Ok(()) }
+//! ```
+
+pub mod wire;
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use lsogp::{Estimate, Learner};
+use wire::{Kind, Request, Response, Sample, Status, WireStats, MAX_DX, MAX_DY, PROTOCOL_VERSION};
+
+/// Why a client call failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// No service of that name appeared within the timeout.
+    #[error("no lsogp service named {name:?} (is lsogp-service running with --name {name}?)")]
+    ServiceNotFound {
+        /// The model name.
+        name: String,
+    },
+    /// No answer within the call's timeout (the service is gone, restarting or overloaded).
+    #[error("no answer from the service within {0:?}")]
+    Timeout(Duration),
+    /// The input or output has the wrong length for the running model.
+    #[error("{what} has {got} components, the running model expects {expected}")]
+    DimensionMismatch {
+        /// `x` or `y`.
+        what: &'static str,
+        /// The model's dimension.
+        expected: usize,
+        /// The given length.
+        got: usize,
+    },
+    /// The service refused the request.
+    #[error("the service refused the request: {reason:?}")]
+    Rejected {
+        /// The status it answered with.
+        reason: Status,
+    },
+    /// An iceoryx2 operation failed.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+}
+
+fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
+    ClientError::Ipc(format!("{e:?}"))
+}
+
+type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
+type ReqClient = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
+
+/// A connection to one learner service. Not `Send` (iceoryx2 ports are not).
+pub struct Client {
+    name: String,
+    timeout: Duration,
+    _node: Node<ipc::Service>,
+    publisher: Pub,
+    client: ReqClient,
+    stream_id: u64,
+    seq: u64,
+    dims: (usize, usize),
+    last: Response,
+}
+
+impl std::fmt::Debug for Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Client")
+            .field("name", &self.name)
+            .field("stream_id", &self.stream_id)
+            .field("seq", &self.seq)
+            .field("dims", &self.dims)
+            .finish()
+    }
+}
+
+/// Open the sample service with the protocol's settings.
+pub fn open_samples(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Sample, ()>,
+    ClientError,
+> {
+    use wire::settings::*;
+    let sname: ServiceName = wire::samples_service(name)
+        .as_str()
+        .try_into()
+        .map_err(ipc)?;
+    node.service_builder(&sname)
+        .publish_subscribe::<Sample>()
+        .max_publishers(SAMPLES_MAX_PUBLISHERS)
+        .max_subscribers(SAMPLES_MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(SAMPLES_BUFFER)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open()
+        .map_err(ipc)
+}
+
+/// Open the query service with the protocol's settings.
+pub fn open_query(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<
+    iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        Request,
+        (),
+        Response,
+        (),
+    >,
+    ClientError,
+> {
+    use wire::settings::*;
+    let qname: ServiceName = wire::query_service(name).as_str().try_into().map_err(ipc)?;
+    node.service_builder(&qname)
+        .request_response::<Request, Response>()
+        .max_clients(QUERY_MAX_CLIENTS)
+        .max_servers(QUERY_MAX_SERVERS)
+        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
+        .open()
+        .map_err(ipc)
+}
+
+fn random_stream_id() -> u64 {
+    // Process id, time and an address mixed through splitmix64: unique enough per client.
+    let t = Instant::now();
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let mut z = nanos ^ (u64::from(std::process::id()) << 32) ^ (&t as *const _ as u64);
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (z ^ (z >> 31)).max(1)
+}
+
+impl Client {
+    /// Connect to the service `name`, waiting up to `timeout` for it to appear; `timeout` is
+    /// also the default per-call timeout.
+    pub fn connect(name: &str, timeout: Duration) -> Result<Self, ClientError> {
+        let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
+        let deadline = Instant::now() + timeout;
+        let (samples, query) = loop {
+            match (open_samples(&node, name), open_query(&node, name)) {
+                (Ok(s), Ok(q)) => break (s, q),
+                _ if Instant::now() >= deadline => {
+                    return Err(ClientError::ServiceNotFound {
+                        name: name.to_string(),
+                    })
+                }
+                _ => std::thread::sleep(Duration::from_millis(5)),
+            }
+        };
+        let publisher = samples.publisher_builder().create().map_err(ipc)?;
+        let client = query.client_builder().create().map_err(ipc)?;
+        let mut c = Self {
+            name: name.to_string(),
+            timeout,
+            _node: node,
+            publisher,
+            client,
+            stream_id: random_stream_id(),
+            seq: 0,
+            dims: (0, 0),
+            last: Response::default(),
+        };
+        let s = c.stats()?;
+        c.dims = (s.input_dim as usize, s.output_dim as usize);
+        Ok(c)
+    }
+
+    /// The model name this client talks to.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// `(input_dim, output_dim)` of the running model.
+    pub fn dims(&self) -> (usize, usize) {
+        self.dims
+    }
+
+    /// This client's stream id.
+    pub fn stream_id(&self) -> u64 {
+        self.stream_id
+    }
+
+    /// The last response received (status, counters, server time).
+    pub fn last_response(&self) -> &Response {
+        &self.last
+    }
+
+    /// Set the per-call timeout.
+    pub fn set_timeout(&mut self, timeout: Duration) {
+        self.timeout = timeout;
+    }
+
+    /// Service statistics.
+    pub fn stats(&mut self) -> Result<WireStats, ClientError> {
+        self.call(Kind::Stats, &[], None)?;
+        Ok(self.last.stats)
+    }
+
+    /// Ask the service to write a snapshot now.
+    pub fn snapshot(&mut self) -> Result<(), ClientError> {
+        self.call(Kind::Snapshot, &[], None).map(|_| ())
+    }
+
+    /// Ask the service to forget everything learned.
+    pub fn reset(&mut self) -> Result<(), ClientError> {
+        self.call(Kind::Reset, &[], None).map(|_| ())
+    }
+
+    fn call(
+        &mut self,
+        kind: Kind,
+        x: &[f64],
+        after: Option<u64>,
+    ) -> Result<&Response, ClientError> {
+        if x.len() > MAX_DX {
+            return Err(ClientError::DimensionMismatch {
+                what: "x",
+                expected: self.dims.0,
+                got: x.len(),
+            });
+        }
+        let start = Instant::now();
+        let req = self.client.loan_uninit().map_err(ipc)?;
+        let mut r = Request {
+            kind: kind as u32,
+            dx: x.len() as u32,
+            wait_ns: self.timeout.as_nanos().min(u128::from(u64::MAX)) as u64,
+            ..Request::default()
+        };
+        r.x[..x.len()].copy_from_slice(x);
+        if let Some(seq) = after {
+            r.stream_id = self.stream_id;
+            r.min_learned_seq = seq;
+        }
+        let pending = req.write_payload(r).send().map_err(ipc)?;
+        let deadline = start + self.timeout;
+        let backoff = crossbeam_utils::Backoff::new();
+        loop {
+            if let Some(resp) = pending.receive().map_err(ipc)? {
+                self.last = *resp.payload();
+                break;
+            }
+            if Instant::now() >= deadline {
+                return Err(ClientError::Timeout(self.timeout));
+            }
+            if backoff.is_completed() {
+                std::thread::yield_now();
+            } else {
+                backoff.snooze();
+            }
+        }
+        match Status::from_u32(self.last.status) {
+            Some(Status::Ok) => Ok(&self.last),
+            Some(Status::DimensionMismatch) => Err(ClientError::DimensionMismatch {
+                what: "x",
+                expected: self.last.dx as usize,
+                got: x.len(),
+            }),
+            Some(Status::Timeout) => Err(ClientError::Timeout(self.timeout)),
+            Some(reason) => Err(ClientError::Rejected { reason }),
+            None => Err(ClientError::Rejected {
+                reason: Status::Failed,
+            }),
+        }
+    }
+
+    fn fill(&self, out: &mut Estimate, grads: bool) {
+        let (dx, dy) = (self.last.dx as usize, self.last.dy as usize);
+        let r = &self.last;
+        for j in 0..dy.min(out.mean.len()) {
+            out.mean[j] = r.mean[j];
+            out.var[j] = r.var[j];
+        }
+        if grads {
+            let n = (dx * dy).min(out.jacobian.len());
+            out.jacobian[..n].copy_from_slice(&r.jacobian[..n]);
+            out.var_grad[..n].copy_from_slice(&r.var_grad[..n]);
+        }
+    }
+
+    fn query(
+        &mut self,
+        kind: Kind,
+        x: &[f64],
+        after: Option<u64>,
+        out: &mut Estimate,
+    ) -> Result<(), ClientError> {
+        if x.len() != self.dims.0 {
+            return Err(ClientError::DimensionMismatch {
+                what: "x",
+                expected: self.dims.0,
+                got: x.len(),
+            });
+        }
+        self.call(kind, x, after)?;
+        self.fill(out, kind == Kind::Jacobian);
+        Ok(())
+    }
+}
+
+impl Learner for Client {
+    type LearnError = ClientError;
+    type QueryError = ClientError;
+
+    fn input_dim(&self) -> usize {
+        self.dims.0
+    }
+
+    fn output_dim(&self) -> usize {
+        self.dims.1
+    }
+
+    fn learn(&mut self, x: &[f64], y: &[f64]) -> Result<u64, ClientError> {
+        let (dx, dy) = self.dims;
+        if x.len() != dx {
+            return Err(ClientError::DimensionMismatch {
+                what: "x",
+                expected: dx,
+                got: x.len(),
+            });
+        }
+        if y.len() != dy || dy > MAX_DY {
+            return Err(ClientError::DimensionMismatch {
+                what: "y",
+                expected: dy,
+                got: y.len(),
+            });
+        }
+        let sample = self.publisher.loan_uninit().map_err(ipc)?;
+        let mut s = Sample {
+            version: PROTOCOL_VERSION,
+            dx: dx as u32,
+            dy: dy as u32,
+            stream_id: self.stream_id,
+            seq: self.seq + 1,
+            ..Sample::default()
+        };
+        s.x[..dx].copy_from_slice(x);
+        s.y[..dy].copy_from_slice(y);
+        sample.write_payload(s).send().map_err(ipc)?;
+        self.seq += 1;
+        Ok(self.seq)
+    }
+
+    fn predict(
+        &mut self,
+        x: &[f64],
+        min_learned_seq: Option<u64>,
+        out: &mut Estimate,
+    ) -> Result<(), ClientError> {
+        self.query(Kind::Predict, x, min_learned_seq, out)
+    }
+
+    fn jacobian(
+        &mut self,
+        x: &[f64],
+        min_learned_seq: Option<u64>,
+        out: &mut Estimate,
+    ) -> Result<(), ClientError> {
+        self.query(Kind::Jacobian, x, min_learned_seq, out)
+    }
+}

@@ -1,0 +1,309 @@
+//! Wire types shared by the service and every client. Fixed-size `#[repr(C)]` structs written
+//! in place into iceoryx2 shared memory; field by field layouts are in client/PROTOCOL.md and
+//! are checked by the unit tests below (offsets and sizes).
+
+use iceoryx2::prelude::*;
+
+/// Protocol version carried by every message. A mismatch is answered with
+/// [`Status::BadVersion`] (requests) or counted as rejected (samples).
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Largest input dimension on the wire.
+pub const MAX_DX: usize = 32;
+/// Largest output dimension on the wire.
+pub const MAX_DY: usize = 8;
+
+/// iceoryx2 service settings. Every participant must use the same values, since opening a
+/// service with other settings fails.
+pub mod settings {
+    /// `N/samples`: publishers (one per streaming client).
+    pub const SAMPLES_MAX_PUBLISHERS: usize = 16;
+    /// `N/samples`: subscribers (the service, plus monitors).
+    pub const SAMPLES_MAX_SUBSCRIBERS: usize = 4;
+    /// `N/samples`: subscriber buffer, samples. 4096 is 4 s of a 1 kHz stream.
+    pub const SAMPLES_BUFFER: usize = 4096;
+    /// `N/query`: clients.
+    pub const QUERY_MAX_CLIENTS: usize = 16;
+    /// `N/query`: servers (the one learner).
+    pub const QUERY_MAX_SERVERS: usize = 2;
+    /// `N/query`: requests in flight per client.
+    pub const QUERY_MAX_ACTIVE_REQUESTS: usize = 4;
+    /// `N/query`: response buffer per pending response.
+    pub const QUERY_RESPONSE_BUFFER: usize = 2;
+}
+
+/// Name of the sample stream service for model name `name`.
+pub fn samples_service(name: &str) -> String {
+    format!("{name}/samples")
+}
+
+/// Name of the query service for model name `name`.
+pub fn query_service(name: &str) -> String {
+    format!("{name}/query")
+}
+
+/// One training sample, published on `N/samples`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lsogp::Sample")]
+#[repr(C)]
+pub struct Sample {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// Input dimension used in `x`.
+    pub dx: u32,
+    /// Output dimension used in `y`.
+    pub dy: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Random per client: identifies the stream for read-your-writes.
+    pub stream_id: u64,
+    /// Sequence number within the stream, from 1.
+    pub seq: u64,
+    /// Sender's monotonic clock, ns (informational).
+    pub timestamp_ns: u64,
+    /// Input; entries past `dx` are ignored.
+    pub x: [f64; MAX_DX],
+    /// Observed output; entries past `dy` are ignored.
+    pub y: [f64; MAX_DY],
+}
+
+impl Default for Sample {
+    fn default() -> Self {
+        Self {
+            version: PROTOCOL_VERSION,
+            dx: 0,
+            dy: 0,
+            reserved: 0,
+            stream_id: 0,
+            seq: 0,
+            timestamp_ns: 0,
+            x: [0.0; MAX_DX],
+            y: [0.0; MAX_DY],
+        }
+    }
+}
+
+/// What a request asks for.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// Mean and variance per output.
+    Predict = 1,
+    /// Mean, variance, Jacobian of the mean, gradient of the variance.
+    Jacobian = 2,
+    /// Service statistics.
+    Stats = 3,
+    /// Write a snapshot now.
+    Snapshot = 4,
+    /// Forget everything learned.
+    Reset = 5,
+}
+
+impl Kind {
+    /// Decode a wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            1 => Self::Predict,
+            2 => Self::Jacobian,
+            3 => Self::Stats,
+            4 => Self::Snapshot,
+            5 => Self::Reset,
+            _ => return None,
+        })
+    }
+}
+
+/// A query on `N/query`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lsogp::Request")]
+#[repr(C)]
+pub struct Request {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// A [`Kind`].
+    pub kind: u32,
+    /// Input dimension used in `x`.
+    pub dx: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Stream whose progress the request waits for (0: none).
+    pub stream_id: u64,
+    /// Answer only once `stream_id` has been processed up to this seq (0: do not wait).
+    pub min_learned_seq: u64,
+    /// Longest the service may hold the request waiting for `min_learned_seq`, ns.
+    pub wait_ns: u64,
+    /// Query input; entries past `dx` are ignored.
+    pub x: [f64; MAX_DX],
+}
+
+impl Default for Request {
+    fn default() -> Self {
+        Self {
+            version: PROTOCOL_VERSION,
+            kind: 0,
+            dx: 0,
+            reserved: 0,
+            stream_id: 0,
+            min_learned_seq: 0,
+            wait_ns: 0,
+            x: [0.0; MAX_DX],
+        }
+    }
+}
+
+/// Response status.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    /// Answered.
+    Ok = 0,
+    /// `version` is not [`PROTOCOL_VERSION`].
+    BadVersion = 1,
+    /// Unknown `kind`.
+    UnknownKind = 2,
+    /// `dx` differs from the model's input dimension.
+    DimensionMismatch = 3,
+    /// `x` has a NaN, ±Inf or too large component.
+    BadInput = 4,
+    /// `min_learned_seq` was not reached within `wait_ns`.
+    Timeout = 5,
+    /// The operation failed in the service (e.g. no snapshot path configured).
+    Failed = 6,
+}
+
+impl Status {
+    /// Decode a wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Self::Ok,
+            1 => Self::BadVersion,
+            2 => Self::UnknownKind,
+            3 => Self::DimensionMismatch,
+            4 => Self::BadInput,
+            5 => Self::Timeout,
+            6 => Self::Failed,
+            _ => return None,
+        })
+    }
+}
+
+/// Service counters carried by every response (filled in full for [`Kind::Stats`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("lsogp::WireStats")]
+#[repr(C)]
+pub struct WireStats {
+    /// Samples received.
+    pub received: u64,
+    /// Samples learned.
+    pub learned: u64,
+    /// Samples rejected (bad dimensions, values or version).
+    pub rejected: u64,
+    /// Samples missing from a stream (gaps in `seq`).
+    pub dropped: u64,
+    /// Requests answered.
+    pub requests: u64,
+    /// Requests answered with an error status.
+    pub bad_requests: u64,
+    /// Leaves of the model.
+    pub leaves: u64,
+    /// Basis points of the model.
+    pub basis_points: u64,
+    /// Depth of the tree.
+    pub depth: u64,
+    /// Time since the service started, ns.
+    pub uptime_ns: u64,
+    /// Model input dimension.
+    pub input_dim: u64,
+    /// Model output dimension.
+    pub output_dim: u64,
+}
+
+/// The answer to a [`Request`].
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lsogp::Response")]
+#[repr(C)]
+pub struct Response {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// A [`Status`].
+    pub status: u32,
+    /// The request's kind, echoed.
+    pub kind: u32,
+    /// Model input dimension.
+    pub dx: u32,
+    /// Model output dimension.
+    pub dy: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Samples learned in total.
+    pub learned_total: u64,
+    /// Processed seq of the request's stream (0 if it named none).
+    pub stream_seq: u64,
+    /// Service time from receiving the request to answering it, ns.
+    pub server_ns: u64,
+    /// Mean per output.
+    pub mean: [f64; MAX_DY],
+    /// Latent variance per output.
+    pub var: [f64; MAX_DY],
+    /// Jacobian of the mean, `dy × dx` row-major (`jacobian[j·dx + i]`), for `Jacobian`.
+    pub jacobian: [f64; MAX_DY * MAX_DX],
+    /// Gradient of the variance, `dy × dx` row-major, for `Jacobian`.
+    pub var_grad: [f64; MAX_DY * MAX_DX],
+    /// Counters.
+    pub stats: WireStats,
+}
+
+impl Default for Response {
+    fn default() -> Self {
+        Self {
+            version: PROTOCOL_VERSION,
+            status: Status::Ok as u32,
+            kind: 0,
+            dx: 0,
+            dy: 0,
+            reserved: 0,
+            learned_total: 0,
+            stream_seq: 0,
+            server_ns: 0,
+            mean: [0.0; MAX_DY],
+            var: [0.0; MAX_DY],
+            jacobian: [0.0; MAX_DY * MAX_DX],
+            var_grad: [0.0; MAX_DY * MAX_DX],
+            stats: WireStats::default(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod layout {
+    use super::*;
+    use std::mem::{offset_of, size_of};
+
+    #[test]
+    fn layouts_match_protocol_md() {
+        assert_eq!(offset_of!(Sample, stream_id), 16);
+        assert_eq!(offset_of!(Sample, x), 40);
+        assert_eq!(offset_of!(Sample, y), 40 + 8 * MAX_DX);
+        assert_eq!(size_of::<Sample>(), 40 + 8 * (MAX_DX + MAX_DY));
+        assert_eq!(offset_of!(Request, stream_id), 16);
+        assert_eq!(offset_of!(Request, wait_ns), 32);
+        assert_eq!(offset_of!(Request, x), 40);
+        assert_eq!(size_of::<Request>(), 40 + 8 * MAX_DX);
+        assert_eq!(offset_of!(Response, learned_total), 24);
+        assert_eq!(offset_of!(Response, mean), 48);
+        assert_eq!(offset_of!(Response, var), 48 + 8 * MAX_DY);
+        assert_eq!(offset_of!(Response, jacobian), 48 + 16 * MAX_DY);
+        assert_eq!(
+            offset_of!(Response, var_grad),
+            48 + 16 * MAX_DY + 8 * MAX_DX * MAX_DY
+        );
+        assert_eq!(
+            offset_of!(Response, stats),
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
+        );
+        assert_eq!(size_of::<WireStats>(), 12 * 8);
+        assert_eq!(
+            size_of::<Response>(),
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 12 * 8
+        );
+    }
+}

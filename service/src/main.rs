@@ -1,0 +1,144 @@
+//! `lsogp-service`: the learner process, and `lsogp-service ctl` for operators.
+
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use lsogp::{Estimate, Learner, Params};
+use lsogp_client::Client;
+
+/// The LSOGP learner service: owns the model, learns the samples streamed to `NAME/samples`
+/// and answers predict/jacobian/stats requests on `NAME/query` over iceoryx2 shared memory.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Model name N: the service opens N/samples and N/query.
+    #[arg(long, default_value = "lsogp")]
+    name: String,
+    /// Table I preset: `mecanum` (d_x 4, d_y 3, σ_ε 0.05) or `arm` (d_x 7, d_y 3, σ_ε 0.01).
+    #[arg(long, value_enum, default_value = "arm")]
+    preset: Preset,
+    /// Waiting strategy: `spin` busy-polls (lowest latency, uses a core).
+    #[arg(long, value_enum, default_value = "spin")]
+    wait: Wait,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Preset {
+    Mecanum,
+    Arm,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Wait {
+    /// Busy-poll both ports with exponential backoff.
+    Spin,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Talk to a running service and print JSON.
+    Ctl {
+        /// Model name of the running service.
+        #[arg(long, default_value = "lsogp")]
+        name: String,
+        /// Timeout of each call, ms.
+        #[arg(long, default_value_t = 1000)]
+        timeout_ms: u64,
+        /// What to do.
+        #[command(subcommand)]
+        op: CtlOp,
+    },
+}
+
+#[derive(Subcommand)]
+enum CtlOp {
+    /// Service statistics.
+    Stats,
+    /// Forget everything learned.
+    Reset,
+    /// Predict at a point: comma-separated input.
+    Predict {
+        /// The input, e.g. `0.1,0.2,0.3,0.4`.
+        #[arg(allow_hyphen_values = true)]
+        x: String,
+    },
+}
+
+fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
+    let mut c = Client::connect(name, timeout)?;
+    match op {
+        CtlOp::Stats => {
+            let s = c.stats()?;
+            let j = serde_json::json!({
+                "received": s.received, "learned": s.learned, "rejected": s.rejected,
+                "dropped": s.dropped, "requests": s.requests, "bad_requests": s.bad_requests,
+                "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
+                "uptime_s": s.uptime_ns as f64 * 1e-9,
+                "input_dim": s.input_dim, "output_dim": s.output_dim,
+            });
+            println!("{j}");
+        }
+        CtlOp::Reset => {
+            c.reset()?;
+            println!("{}", serde_json::json!({"reset": true}));
+        }
+        CtlOp::Predict { x } => {
+            let x: Vec<f64> = x
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .context("x must be comma-separated numbers")?;
+            let (dx, dy) = c.dims();
+            if x.len() != dx {
+                bail!("the running model takes {dx} inputs, got {}", x.len());
+            }
+            let mut est = Estimate::new(dx, dy);
+            c.predict(&x, None, &mut est)?;
+            println!("{}", serde_json::json!({"mean": est.mean, "var": est.var}));
+        }
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    if let Some(Cmd::Ctl {
+        name,
+        timeout_ms,
+        op,
+    }) = cli.cmd
+    {
+        return ctl(&name, Duration::from_millis(timeout_ms), op);
+    }
+    let a = cli.serve;
+    let params = match a.preset {
+        Preset::Mecanum => Params::mecanum(),
+        Preset::Arm => Params::arm(),
+    }
+    .check()?;
+    let Wait::Spin = a.wait;
+    let cfg = lsogp_service::Config {
+        name: a.name,
+        params,
+    };
+    let stop = AtomicBool::new(false);
+    lsogp_service::run(&cfg, &stop)?;
+    Ok(())
+}

@@ -1,0 +1,252 @@
+//! Black-box tests of `lsogp-service` over real iceoryx2 shared memory: the service binary is
+//! spawned as a child process under a unique name, with a watchdog, and reaped at the end.
+//! No test asserts a latency.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lsogp::{Estimate, Learner, LocalLearner, Params};
+use lsogp_client::wire::Status;
+use lsogp_client::{Client, ClientError};
+use rand::{Rng, SeedableRng};
+
+/// A running service, killed and reaped on drop.
+struct Service {
+    child: Child,
+    name: String,
+    reaped: bool,
+}
+
+impl Service {
+    fn start(test: &str) -> Self {
+        let name = format!("lsogp-test-{}-{test}", std::process::id());
+        let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+            .args(["--name", &name, "--preset", "arm"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        Self {
+            child,
+            name,
+            reaped: false,
+        }
+    }
+
+    fn client(&self) -> Client {
+        Client::connect(&self.name, Duration::from_secs(5)).unwrap()
+    }
+
+    fn kill9(&mut self) {
+        let _ = self.child.kill(); // SIGKILL
+        let _ = self.child.wait();
+        self.reaped = true;
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        if self.reaped {
+            return;
+        }
+        // SIGTERM first (clean shutdown), then SIGKILL; always reap.
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        let deadline = Instant::now() + Duration::from_secs(3);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        self.kill9();
+    }
+}
+
+/// One spinning service at a time: the machine has two cores, and each service busy-polls.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Fail the test instead of hanging forever; also serialises the tests (see above).
+fn watchdog(secs: u64) -> impl Drop {
+    let lock = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    struct Guard(
+        std::sync::Arc<std::sync::atomic::AtomicBool>,
+        #[allow(dead_code)] std::sync::MutexGuard<'static, ()>,
+    );
+    impl Drop for Guard {
+        fn drop(&mut self) {
+            self.0.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+    }
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let d = done.clone();
+    std::thread::spawn(move || {
+        let end = Instant::now() + Duration::from_secs(secs);
+        while Instant::now() < end {
+            if d.load(std::sync::atomic::Ordering::SeqCst) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        eprintln!("watchdog: test exceeded {secs} s");
+        std::process::exit(101);
+    });
+    Guard(done, lock)
+}
+
+fn arm_like(q: &[f64]) -> [f64; 3] {
+    let s: f64 = q.iter().sum();
+    [
+        q[0].cos() + 0.3 * s.sin(),
+        q[1].sin() * q[2].cos(),
+        0.2 * (q[3] - q[4] + q[5] * q[6]).sin(),
+    ]
+}
+
+fn samples(n: usize, seed: u64) -> Vec<([f64; 7], [f64; 3])> {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let q: [f64; 7] = std::array::from_fn(|_| r.random_range(-1.5..1.5));
+            (q, arm_like(&q))
+        })
+        .collect()
+}
+
+#[test]
+fn ipc_answers_equal_the_in_process_model_bit_for_bit() {
+    let _w = watchdog(60);
+    let svc = Service::start("equal");
+    let mut remote = svc.client();
+    assert_eq!(remote.dims(), (7, 3));
+    let mut local = LocalLearner::new(Params::arm().check().unwrap());
+    let data = samples(600, 1);
+    let (mut er, mut el) = (Estimate::new(7, 3), Estimate::new(7, 3));
+    for (i, (x, y)) in data.iter().enumerate() {
+        let seq = remote.learn(x, y).unwrap();
+        assert_eq!(seq, i as u64 + 1);
+        local.learn(x, y).unwrap();
+        if i % 50 == 49 {
+            // Read-your-writes: the answer reflects every sample up to `seq`.
+            remote.jacobian(x, Some(seq), &mut er).unwrap();
+            local.jacobian(x, None, &mut el).unwrap();
+            assert!(remote.last_response().stream_seq >= seq);
+            assert_eq!(remote.last_response().learned_total, seq);
+            let bits = |v: &[f64]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&er.mean), bits(&el.mean));
+            assert_eq!(bits(&er.var), bits(&el.var));
+            assert_eq!(bits(&er.jacobian), bits(&el.jacobian));
+            assert_eq!(bits(&er.var_grad), bits(&el.var_grad));
+        }
+    }
+    let st = remote.stats().unwrap();
+    assert_eq!(
+        (st.received, st.learned, st.rejected, st.dropped),
+        (600, 600, 0, 0)
+    );
+    assert_eq!(st.basis_points as usize, local.model().basis_points());
+    assert_eq!(st.leaves as usize, local.model().leaf_count());
+}
+
+#[test]
+fn bad_input_is_refused_and_the_model_is_unchanged() {
+    let _w = watchdog(60);
+    let svc = Service::start("bad");
+    let mut c = svc.client();
+    for (x, y) in samples(100, 2) {
+        c.learn(&x, &y).unwrap();
+    }
+    let probe = [0.1; 7];
+    let mut before = Estimate::new(7, 3);
+    c.predict(&probe, Some(100), &mut before).unwrap();
+    // Wrong dimensions are refused by the client before anything is sent …
+    let mut e = Estimate::new(7, 3);
+    assert!(matches!(
+        c.predict(&[0.0; 3], None, &mut e),
+        Err(ClientError::DimensionMismatch {
+            expected: 7,
+            got: 3,
+            ..
+        })
+    ));
+    assert!(matches!(
+        c.learn(&[0.0; 7], &[0.0; 2]),
+        Err(ClientError::DimensionMismatch { .. })
+    ));
+    // … non-finite values are refused by the service with a status.
+    let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert!(matches!(
+        c.predict(&nan, None, &mut e),
+        Err(ClientError::Rejected {
+            reason: Status::BadInput
+        })
+    ));
+    let seq = c.learn(&nan, &[0.0; 3]).unwrap();
+    let mut after = Estimate::new(7, 3);
+    c.predict(&probe, Some(seq), &mut after).unwrap();
+    assert_eq!(before, after, "a rejected sample must not change the model");
+    let st = c.stats().unwrap();
+    assert_eq!((st.learned, st.rejected), (100, 1));
+    assert!(st.bad_requests >= 1);
+}
+
+#[test]
+fn two_clients_stream_and_query_at_once() {
+    let _w = watchdog(60);
+    let svc = Service::start("two");
+    let name = svc.name.clone();
+    let other = std::thread::spawn(move || {
+        let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+        let mut e = Estimate::new(7, 3);
+        for (x, y) in samples(300, 3) {
+            let seq = c.learn(&x, &y).unwrap();
+            c.predict(&x, Some(seq), &mut e).unwrap();
+            assert!(c.last_response().stream_seq >= seq);
+        }
+    });
+    let mut c = svc.client();
+    let mut e = Estimate::new(7, 3);
+    for (x, y) in samples(300, 4) {
+        let seq = c.learn(&x, &y).unwrap();
+        c.jacobian(&x, Some(seq), &mut e).unwrap();
+    }
+    other.join().unwrap();
+    let st = c.stats().unwrap();
+    assert_eq!(st.learned, 600);
+}
+
+#[test]
+fn a_killed_service_gives_timeout_not_a_hang() {
+    let _w = watchdog(60);
+    let mut svc = Service::start("kill");
+    let mut c = svc.client();
+    c.set_timeout(Duration::from_millis(300));
+    for (x, y) in samples(50, 5) {
+        c.learn(&x, &y).unwrap();
+    }
+    let mut e = Estimate::new(7, 3);
+    c.predict(&[0.0; 7], Some(50), &mut e).unwrap();
+    svc.kill9();
+    let t = Instant::now();
+    assert!(matches!(
+        c.predict(&[0.0; 7], None, &mut e),
+        Err(ClientError::Timeout(_))
+    ));
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "the call must return, not hang"
+    );
+    drop(c);
+    lsogp_service::cleanup_dead_nodes();
+}
+
+#[test]
+fn connecting_to_a_missing_service_says_so() {
+    let _w = watchdog(30);
+    let name = format!("lsogp-test-{}-missing", std::process::id());
+    assert!(matches!(
+        Client::connect(&name, Duration::from_millis(200)),
+        Err(ClientError::ServiceNotFound { .. })
+    ));
+}
