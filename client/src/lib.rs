@@ -177,6 +177,18 @@ impl Client {
         };
         let publisher = samples.publisher_builder().create().map_err(ipc)?;
         let client = query.client_builder().create().map_err(ipc)?;
+        // A request sent before the server port exists reaches no one, and a sample published
+        // before the subscriber exists is lost: wait until the service's ports are up.
+        while query.dynamic_config().number_of_servers() == 0
+            || samples.dynamic_config().number_of_subscribers() == 0
+        {
+            if Instant::now() >= deadline {
+                return Err(ClientError::ServiceNotFound {
+                    name: name.to_string(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let mut c = Self {
             name: name.to_string(),
             timeout,

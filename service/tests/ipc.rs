@@ -24,7 +24,9 @@ impl Service {
         let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
             .args(["--name", &name, "--preset", "arm"])
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(
+                std::fs::File::create(std::env::temp_dir().join(format!("{name}.log"))).unwrap(),
+            )
             .spawn()
             .unwrap();
         Self {
@@ -35,7 +37,15 @@ impl Service {
     }
 
     fn client(&self) -> Client {
-        Client::connect(&self.name, Duration::from_secs(5)).unwrap()
+        match Client::connect(&self.name, Duration::from_secs(5)) {
+            Ok(c) => c,
+            Err(e) => {
+                let log = std::fs::read_to_string(
+                    std::env::temp_dir().join(format!("{}.log", self.name)),
+                );
+                panic!("connect to {}: {e}; service log: {log:?}", self.name)
+            }
+        }
     }
 
     fn kill9(&mut self) {
