@@ -7,12 +7,16 @@
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
 //!   learner and reports per-sample learn / predict / jacobian latency at checkpoints, to show
 //!   that the cost per sample stays flat as the stream grows.
+//! - `latency` spawns `lsogp-service` and measures predict and jacobian round trips over
+//!   iceoryx2, idle and while a 1 kHz sample stream is being learned, against the same calls
+//!   in process; writes `.hgrm` files.
 //!
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
 //! micro-benchmarks are criterion benches in `benches/kernels.rs`.
 
 mod csvio;
 mod exact;
+mod latency;
 mod replay;
 mod stream;
 
@@ -32,6 +36,8 @@ enum Cmd {
     Replay(replay::Args),
     /// Stream a long synthetic trajectory and report per-sample cost at checkpoints.
     Stream(stream::Args),
+    /// Spawn lsogp-service and measure predict/jacobian round trips over IPC.
+    Latency(latency::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -39,6 +45,7 @@ fn main() -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Replay(a) => replay::run(a),
         Cmd::Stream(a) => stream::run(a),
+        Cmd::Latency(a) => latency::run(a),
     }
 }
 

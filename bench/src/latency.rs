@@ -1,0 +1,242 @@
+//! `lsogp-bench latency`: IPC round trips against the same calls in process.
+//!
+//! Spawns `lsogp-service --wait spin` (the binary next to this one; build both with
+//! `cargo build --release -p lsogp-service -p lsogp-bench`), warms the model up with arm-like
+//! samples, then times back-to-back `predict` and `jacobian` calls (a) with the service idle
+//! and (b) while another client streams samples at a fixed rate (absolute deadlines, sleeping
+//! between them), and the same calls on an in-process model fed the same samples.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use lsogp::{Estimate, Learner, LocalLearner, Params};
+use lsogp_client::Client;
+
+use crate::stream::Trajectory;
+use crate::{histogram, record, Micros};
+
+/// Arguments of `latency`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Calls timed per measurement.
+    #[arg(long, default_value_t = 20_000)]
+    calls: usize,
+    /// Samples learned before measuring.
+    #[arg(long, default_value_t = 5_000)]
+    warmup: usize,
+    /// Rate of the concurrent learning stream, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    stream_hz: f64,
+    /// Folder for the .hgrm files.
+    #[arg(long, default_value = "bench/results/latency")]
+    out: PathBuf,
+    /// Path of the lsogp-service binary (default: next to this executable).
+    #[arg(long)]
+    service: Option<PathBuf>,
+}
+
+struct Child9(Child);
+
+impl Drop for Child9 {
+    fn drop(&mut self) {
+        let pid = self.0.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        let end = Instant::now() + Duration::from_secs(3);
+        while Instant::now() < end {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn time_calls<L: Learner>(
+    l: &mut L,
+    xs: &[[f64; 7]],
+    calls: usize,
+    jac: bool,
+) -> Result<hdrhistogram::Histogram<u64>>
+where
+    L::QueryError: Send + Sync,
+{
+    let mut h = histogram();
+    let mut est = Estimate::new(7, 3);
+    for i in 0..calls {
+        let x = &xs[i % xs.len()];
+        let t = Instant::now();
+        if jac {
+            l.jacobian(x, None, &mut est)
+        } else {
+            l.predict(x, None, &mut est)
+        }
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        record(&mut h, t.elapsed());
+    }
+    Ok(h)
+}
+
+fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64>) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("{name}.hgrm")))?);
+    writeln!(
+        f,
+        "{:>12} {:>14} {:>10} {:>14}\n",
+        "Value", "Percentile", "TotalCount", "1/(1-Percentile)"
+    )?;
+    let mut total = 0u64;
+    for v in h.iter_quantiles(5) {
+        total += v.count_since_last_iteration();
+        let q = v.quantile_iterated_to();
+        let us = v.value_iterated_to() as f64 / 1000.0;
+        if q < 1.0 {
+            writeln!(f, "{us:12.3} {q:2.12} {total:10} {:14.2}", 1.0 / (1.0 - q))?;
+        } else {
+            writeln!(f, "{us:12.3} {q:2.12} {total:10}")?;
+        }
+    }
+    writeln!(
+        f,
+        "#[Mean    = {:12.3}, StdDeviation   = {:12.3}]",
+        h.mean() / 1000.0,
+        h.stdev() / 1000.0
+    )?;
+    writeln!(
+        f,
+        "#[Max     = {:12.3}, Total count    = {:12}]",
+        h.max() as f64 / 1000.0,
+        h.len()
+    )?;
+    writeln!(
+        f,
+        "#[Buckets = {:12}, SubBuckets     = {:12}]",
+        h.buckets(),
+        h.distinct_values()
+    )?;
+    Ok(())
+}
+
+/// Run `latency`.
+pub fn run(a: Args) -> Result<()> {
+    let exe = match a.service {
+        Some(p) => p,
+        None => std::env::current_exe()?
+            .parent()
+            .context("no parent folder")?
+            .join("lsogp-service"),
+    };
+    let name = format!("lsogp-bench-{}", std::process::id());
+    let _svc = Child9(
+        Command::new(&exe)
+            .args(["--name", &name, "--preset", "arm", "--wait", "spin"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .with_context(|| {
+                format!(
+                    "cannot start {} (build it with cargo build --release -p lsogp-service)",
+                    exe.display()
+                )
+            })?,
+    );
+    let mut remote = Client::connect(&name, Duration::from_secs(10))?;
+    let mut local = LocalLearner::new(Params::arm().check()?);
+    let mut traj = Trajectory::new(7, false);
+    let mut last = 0;
+    for _ in 0..a.warmup {
+        let (x, y) = traj.next_sample();
+        last = remote.learn(&x, &y)?;
+        local.learn(&x, &y)?;
+    }
+    let mut est = Estimate::new(7, 3);
+    remote.predict(&[0.0; 7], Some(last), &mut est)?;
+    let mut held = Trajectory::new(8, false);
+    let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
+    std::fs::create_dir_all(&a.out)?;
+    let mut rows = Vec::new();
+    let mut measure = |label: &str, h: hdrhistogram::Histogram<u64>| -> Result<()> {
+        write_hgrm(&a.out, label, &h)?;
+        rows.push((
+            label.to_string(),
+            Micros::of(&h),
+            h.value_at_quantile(0.999) as f64 / 1000.0,
+        ));
+        Ok(())
+    };
+    measure(
+        "inproc-predict",
+        time_calls(&mut local, &xs, a.calls, false)?,
+    )?;
+    measure(
+        "inproc-jacobian",
+        time_calls(&mut local, &xs, a.calls, true)?,
+    )?;
+    measure(
+        "ipc-idle-predict",
+        time_calls(&mut remote, &xs, a.calls, false)?,
+    )?;
+    measure(
+        "ipc-idle-jacobian",
+        time_calls(&mut remote, &xs, a.calls, true)?,
+    )?;
+    // A concurrent stream from a second client (its own thread and iceoryx2 node).
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s2, n2, hz) = (stop.clone(), name.clone(), a.stream_hz);
+    let streamer = std::thread::spawn(move || -> Result<(u64, u64)> {
+        let mut c = Client::connect(&n2, Duration::from_secs(5))?;
+        let mut t = Trajectory::new(9, false);
+        let period = Duration::from_secs_f64(1.0 / hz);
+        let start = Instant::now();
+        let (mut k, mut missed) = (0u64, 0u64);
+        while !s2.load(Ordering::Relaxed) {
+            let due = start + period * k as u32;
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            } else if now > due + period {
+                missed += 1;
+            }
+            let (x, y) = t.next_sample();
+            c.learn(&x, &y)?;
+            k += 1;
+        }
+        Ok((k, missed))
+    });
+    std::thread::sleep(Duration::from_millis(200));
+    measure(
+        "ipc-stream-predict",
+        time_calls(&mut remote, &xs, a.calls, false)?,
+    )?;
+    measure(
+        "ipc-stream-jacobian",
+        time_calls(&mut remote, &xs, a.calls, true)?,
+    )?;
+    stop.store(true, Ordering::Relaxed);
+    let (sent, missed) = streamer
+        .join()
+        .map_err(|_| anyhow::anyhow!("streamer panicked"))??;
+    let st = remote.stats()?;
+    println!("| call | p50 µs | p99 µs | p99.9 µs | max µs |");
+    println!("| --- | ---: | ---: | ---: | ---: |");
+    for (label, m, p999) in &rows {
+        println!(
+            "| {label} | {:.1} | {:.1} | {p999:.1} | {:.1} |",
+            m.p50, m.p99, m.max
+        );
+    }
+    println!(
+        "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}",
+        st.learned,
+        st.received,
+        st.dropped,
+        st.rejected,
+        a.out.display()
+    );
+    Ok(())
+}
