@@ -236,9 +236,12 @@ impl Client {
         Ok(self.last.stats)
     }
 
-    /// Ask the service to write a snapshot now.
+    /// Ask the service to write a snapshot now, once every sample this client sent has been
+    /// processed (the file is written from a copy on a service thread shortly after).
     pub fn snapshot(&mut self) -> Result<(), ClientError> {
-        self.call(Kind::Snapshot, &[], None).map(|_| ())
+        let seq = self.seq;
+        self.call(Kind::Snapshot, &[], (seq > 0).then_some(seq))
+            .map(|_| ())
     }
 
     /// Ask the service to forget everything learned.

@@ -16,6 +16,8 @@
 //! Waiting: spin (busy poll with exponential backoff, then yielding), for a dedicated core.
 
 use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -32,6 +34,11 @@ pub struct Config {
     pub name: String,
     /// Learner parameters.
     pub params: ValidParams,
+    /// Snapshot file: restored at start if present, written every `snapshot_every`, on a
+    /// snapshot request and on SIGINT/SIGTERM.
+    pub snapshot: Option<PathBuf>,
+    /// Period of the automatic snapshots (`None`: only on request and at exit).
+    pub snapshot_every: Option<Duration>,
 }
 
 /// Why the service could not start or stopped.
@@ -49,6 +56,84 @@ pub enum ServiceError {
     /// An iceoryx2 operation failed.
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// The snapshot file could not be read or does not fit the configured model.
+    #[error("snapshot {path}: {reason}")]
+    Snapshot {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Write `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename,
+/// fsync of the folder. A crash leaves either the old or the new file, never a torn one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+/// The snapshot file's content: the model (binary format) and the per-stream progress, so a
+/// restarted service keeps answering read-your-writes queries of the clients it had.
+fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, u64>) -> Vec<u8> {
+    let m = model.to_bytes();
+    let mut out = Vec::with_capacity(16 + m.len() + streams.len() * 16);
+    out.extend_from_slice(b"LSOGPSV1");
+    out.extend_from_slice(&(m.len() as u64).to_le_bytes());
+    out.extend_from_slice(&m);
+    out.extend_from_slice(&(streams.len() as u64).to_le_bytes());
+    for (id, seq) in streams {
+        out.extend_from_slice(&id.to_le_bytes());
+        out.extend_from_slice(&seq.to_le_bytes());
+    }
+    out
+}
+
+fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<(Lsogp, HashMap<u64, u64>), String> {
+    let u64_at = |o: usize| -> Result<u64, String> {
+        b.get(o..o + 8)
+            .and_then(|s| s.try_into().ok())
+            .map(u64::from_le_bytes)
+            .ok_or_else(|| "truncated".to_string())
+    };
+    if b.get(..8) != Some(b"LSOGPSV1".as_slice()) {
+        return Err("not an lsogp-service snapshot".into());
+    }
+    let n = u64_at(8)? as usize;
+    let model_bytes = b.get(16..16 + n).ok_or("truncated model")?;
+    let model = Lsogp::from_bytes_expecting(model_bytes, dx, dy).map_err(|e| e.to_string())?;
+    let k = u64_at(16 + n)? as usize;
+    let mut streams = HashMap::with_capacity(k);
+    for i in 0..k {
+        let o = 24 + n + 16 * i;
+        streams.insert(u64_at(o)?, u64_at(o + 8)?);
+    }
+    Ok((model, streams))
+}
+
+/// Restore a snapshot for a model of dimensions `(dx, dy)`.
+pub fn read_snapshot(path: &Path, dx: usize, dy: usize) -> Result<Lsogp, ServiceError> {
+    let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    decode_snapshot(&b, dx, dy)
+        .map(|(m, _)| m)
+        .map_err(|reason| ServiceError::Snapshot {
+            path: path.to_path_buf(),
+            reason,
+        })
 }
 
 fn ipc<E: std::fmt::Debug>(e: E) -> ServiceError {
@@ -90,9 +175,44 @@ struct State {
     counters: Counters,
     started: Instant,
     resp: Box<Response>,
+    snapshot: Option<PathBuf>,
+    writer: Option<std::thread::JoinHandle<()>>,
 }
 
 impl State {
+    /// Snapshot from a copy of the model: the copy is taken here (a memory copy), encoding and
+    /// the atomic write happen on a helper thread, so learning does not stall on the disk.
+    /// Returns `false` when no snapshot path is configured.
+    fn snapshot(&mut self, wait: bool) -> bool {
+        let Some(path) = self.snapshot.clone() else {
+            return false;
+        };
+        if let Some(w) = self.writer.take() {
+            if !w.is_finished() && !wait {
+                self.writer = Some(w);
+                return true; // the previous one is still being written
+            }
+            let _ = w.join();
+        }
+        let model = self.model.clone();
+        let streams = self.streams.clone();
+        let handle = std::thread::spawn(move || {
+            let bytes = encode_snapshot(&model, &streams);
+            match write_atomically(&path, &bytes) {
+                Ok(()) => {
+                    tracing::info!(path = %path.display(), bytes = bytes.len(), learned = model.learned(), "snapshot written")
+                }
+                Err(e) => tracing::error!(path = %path.display(), error = %e, "snapshot failed"),
+            }
+        });
+        if wait {
+            let _ = handle.join();
+        } else {
+            self.writer = Some(handle);
+        }
+        true
+    }
+
     fn stats(&self) -> WireStats {
         let st = self.model.stats();
         let c = self.counters;
@@ -146,12 +266,12 @@ impl State {
             self.streams.get(&r.stream_id).copied().unwrap_or(0)
         };
         let kind = Kind::from_u32(r.kind);
-        let waits = matches!(kind, Some(Kind::Predict | Kind::Jacobian))
-            && r.stream_id != 0
-            && stream_seq < r.min_learned_seq;
+        let waits = r.stream_id != 0 && stream_seq < r.min_learned_seq;
         if waits {
             return None;
         }
+        let snapshot_ok =
+            r.version == PROTOCOL_VERSION && kind == Some(Kind::Snapshot) && self.snapshot(false);
         let resp = &mut *self.resp;
         resp.version = PROTOCOL_VERSION;
         resp.kind = r.kind;
@@ -195,7 +315,13 @@ impl State {
                     self.model.reset();
                     Status::Ok
                 }
-                Some(Kind::Snapshot) => Status::Failed,
+                Some(Kind::Snapshot) => {
+                    if snapshot_ok {
+                        Status::Ok
+                    } else {
+                        Status::Failed
+                    }
+                }
             }
         };
         resp.status = status as u32;
@@ -228,6 +354,14 @@ fn send(active: ActiveReq, resp: &Response, received: Instant) -> Result<(), Ser
         let _ = slot.write_payload(out).send();
     }
     Ok(())
+}
+
+fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
+    *count += 1;
+    // Log the first few and then every 1000th, never per sample.
+    if *count <= 5 || *count % 1000 == 0 {
+        tracing::warn!(port, error = ?e, count = *count, "iceoryx2 port error (ignored)");
+    }
 }
 
 fn timeout_response(resp: &mut Response, r: &Request, dx: usize, dy: usize) {
@@ -284,31 +418,63 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         .create()
         .map_err(ipc)?;
     let server = query.server_builder().create().map_err(ipc)?;
-    let model = Lsogp::new(cfg.params.clone());
+    let (model, streams) = match &cfg.snapshot {
+        Some(path) if path.exists() => {
+            let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+            let (m, s) = decode_snapshot(&b, dx, dy).map_err(|reason| ServiceError::Snapshot {
+                path: path.clone(),
+                reason,
+            })?;
+            tracing::info!(path = %path.display(), learned = m.learned(), leaves = m.leaf_count(), "restored snapshot");
+            (m, s)
+        }
+        _ => (Lsogp::new(cfg.params.clone()), HashMap::new()),
+    };
     let ws = Workspace::new(&model);
     let mut st = State {
         model,
         ws,
-        streams: HashMap::new(),
+        streams,
         counters: Counters::default(),
         started: Instant::now(),
         resp: Box::default(),
+        snapshot: cfg.snapshot.clone(),
+        writer: None,
     };
+    let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     let mut deferred: Vec<(ActiveReq, Instant, Instant)> = Vec::with_capacity(64);
     let backoff = crossbeam_utils::Backoff::new();
     let mut tick = 0u32;
+    let mut port_errors = 0u64;
     while !stop.load(Ordering::Relaxed) {
         tick = tick.wrapping_add(1);
-        if tick % 4096 == 0 && node.wait(Duration::ZERO).is_err() {
-            tracing::info!("termination requested");
-            break;
+        if tick % 4096 == 0 {
+            if node.wait(Duration::ZERO).is_err() {
+                tracing::info!("termination requested");
+                break;
+            }
+            if let (Some(t), Some(every)) = (next_snapshot, cfg.snapshot_every) {
+                if Instant::now() >= t {
+                    st.snapshot(false);
+                    next_snapshot = Some(Instant::now() + every);
+                }
+            }
         }
         let mut busy = false;
         // At most one sample between two looks at the requests.
-        if let Some(sample) = subscriber.receive().map_err(ipc)? {
-            st.on_sample(sample.payload());
-            busy = true;
+        // Port errors (a peer that died mid-operation, a connection being torn down) must not
+        // stop the service: count them and go on.
+        match subscriber.receive() {
+            Ok(Some(sample)) => {
+                st.on_sample(sample.payload());
+                busy = true;
+            }
+            Ok(None) => {}
+            Err(e) => port_error(&mut port_errors, "samples", &e),
         }
         // Held requests whose stream has caught up, or whose wait ran out.
         let mut i = 0;
@@ -329,7 +495,15 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 i += 1;
             }
         }
-        while let Some(active) = server.receive().map_err(ipc)? {
+        loop {
+            let active = match server.receive() {
+                Ok(Some(a)) => a,
+                Ok(None) => break,
+                Err(e) => {
+                    port_error(&mut port_errors, "query", &e);
+                    break;
+                }
+            };
             busy = true;
             let t0 = Instant::now();
             let req = *active.payload();
@@ -348,6 +522,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             backoff.snooze();
         }
     }
+    st.snapshot(true);
     let c = st.counters;
     tracing::info!(
         received = c.received,

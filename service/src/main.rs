@@ -30,6 +30,13 @@ struct ServeArgs {
     /// Waiting strategy: `spin` busy-polls (lowest latency, uses a core).
     #[arg(long, value_enum, default_value = "spin")]
     wait: Wait,
+    /// Snapshot file: restored at start if it exists (refused if its dimensions differ from
+    /// the preset's), written periodically, on `ctl snapshot` and on SIGINT/SIGTERM.
+    #[arg(long)]
+    snapshot: Option<std::path::PathBuf>,
+    /// Period of the automatic snapshots, seconds (0: only on request and at exit).
+    #[arg(long, default_value_t = 10.0)]
+    snapshot_every: f64,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -66,6 +73,8 @@ enum CtlOp {
     Stats,
     /// Forget everything learned.
     Reset,
+    /// Write a snapshot now.
+    Snapshot,
     /// Predict at a point: comma-separated input.
     Predict {
         /// The input, e.g. `0.1,0.2,0.3,0.4`.
@@ -91,6 +100,10 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
         CtlOp::Reset => {
             c.reset()?;
             println!("{}", serde_json::json!({"reset": true}));
+        }
+        CtlOp::Snapshot => {
+            c.snapshot()?;
+            println!("{}", serde_json::json!({"snapshot": true}));
         }
         CtlOp::Predict { x } => {
             let x: Vec<f64> = x
@@ -134,9 +147,14 @@ fn main() -> Result<()> {
     }
     .check()?;
     let Wait::Spin = a.wait;
+    if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
+        bail!("--snapshot-every must be a non-negative number of seconds");
+    }
     let cfg = lsogp_service::Config {
         name: a.name,
         params,
+        snapshot: a.snapshot,
+        snapshot_every: (a.snapshot_every > 0.0).then(|| Duration::from_secs_f64(a.snapshot_every)),
     };
     let stop = AtomicBool::new(false);
     lsogp_service::run(&cfg, &stop)?;

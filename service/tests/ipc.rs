@@ -20,9 +20,14 @@ struct Service {
 
 impl Service {
     fn start(test: &str) -> Self {
-        let name = format!("lsogp-test-{}-{test}", std::process::id());
+        Self::start_with(&format!("lsogp-test-{}-{test}", std::process::id()), &[])
+    }
+
+    fn start_with(name: &str, extra: &[&str]) -> Self {
+        let name = name.to_string();
         let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
             .args(["--name", &name, "--preset", "arm"])
+            .args(extra)
             .stdout(Stdio::null())
             .stderr(
                 std::fs::File::create(std::env::temp_dir().join(format!("{name}.log"))).unwrap(),
@@ -46,6 +51,15 @@ impl Service {
                 panic!("connect to {}: {e}; service log: {log:?}", self.name)
             }
         }
+    }
+
+    /// SIGTERM and wait for the process to exit; returns its exit status.
+    fn terminate(&mut self) -> std::process::ExitStatus {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        let status = self.child.wait().unwrap();
+        self.reaped = true;
+        status
     }
 
     fn kill9(&mut self) {
@@ -259,4 +273,119 @@ fn connecting_to_a_missing_service_says_so() {
         Client::connect(&name, Duration::from_millis(200)),
         Err(ClientError::ServiceNotFound { .. })
     ));
+}
+
+fn snapshot_path(test: &str) -> std::path::PathBuf {
+    let p = std::env::temp_dir().join(format!("lsogp-test-{}-{test}.snap", std::process::id()));
+    let _ = std::fs::remove_file(&p);
+    p
+}
+
+#[test]
+fn sigterm_writes_a_snapshot_and_a_restarted_service_answers_identically() {
+    let _w = watchdog(60);
+    let snap = snapshot_path("term");
+    let name = format!("lsogp-test-{}-term", std::process::id());
+    let args = [
+        "--snapshot",
+        snap.to_str().unwrap(),
+        "--snapshot-every",
+        "0",
+    ];
+    let mut svc = Service::start_with(&name, &args);
+    let mut c = svc.client();
+    let mut last = 0;
+    for (x, y) in samples(400, 6) {
+        last = c.learn(&x, &y).unwrap();
+    }
+    let probe = [0.2, -0.1, 0.4, 0.0, 0.3, -0.5, 0.1];
+    let mut before = Estimate::new(7, 3);
+    c.jacobian(&probe, Some(last), &mut before).unwrap();
+    drop(c);
+    let status = svc.terminate();
+    assert!(
+        snap.exists(),
+        "SIGTERM must write the snapshot (exit status {status:?})"
+    );
+    let svc2 = Service::start_with(&name, &args);
+    let mut c2 = svc2.client();
+    let mut after = Estimate::new(7, 3);
+    c2.jacobian(&probe, None, &mut after).unwrap();
+    assert_eq!(before, after);
+    assert_eq!(c2.last_response().learned_total, 400);
+    drop(c2);
+    drop(svc2);
+    // A snapshot of other dimensions is refused with a clear error.
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args([
+            "--name",
+            &format!("{name}-m"),
+            "--preset",
+            "mecanum",
+            "--snapshot",
+            snap.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("dimensions"), "{err}");
+    let _ = std::fs::remove_file(&snap);
+}
+
+#[test]
+fn after_kill_9_a_restarted_service_serves_the_same_client_objects() {
+    let _w = watchdog(60);
+    let snap = snapshot_path("restart");
+    let name = format!("lsogp-test-{}-restart", std::process::id());
+    let args = [
+        "--snapshot",
+        snap.to_str().unwrap(),
+        "--snapshot-every",
+        "0",
+    ];
+    let mut svc = Service::start_with(&name, &args);
+    let mut c = svc.client();
+    c.set_timeout(Duration::from_millis(500));
+    let data = samples(200, 7);
+    for (x, y) in &data[..150] {
+        c.learn(x, y).unwrap();
+    }
+    c.snapshot().unwrap();
+    // The snapshot is written from a copy on a helper thread: wait for the file.
+    let t = Instant::now();
+    while !snap.exists() && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for (x, y) in &data[150..] {
+        c.learn(x, y).unwrap();
+    }
+    let mut e = Estimate::new(7, 3);
+    c.predict(&[0.0; 7], Some(200), &mut e).unwrap();
+    svc.kill9();
+    assert!(matches!(
+        c.predict(&[0.0; 7], None, &mut e),
+        Err(ClientError::Timeout(_))
+    ));
+    // Restart from the snapshot: the same client object is served again.
+    let svc2 = Service::start_with(&name, &args);
+    let t = Instant::now();
+    let mut served = false;
+    while t.elapsed() < Duration::from_secs(10) {
+        if c.predict(&[0.0; 7], None, &mut e).is_ok() {
+            served = true;
+            break;
+        }
+    }
+    assert!(served, "the restarted service must answer the old client");
+    // The 50 samples after the snapshot are lost; stats say so once the stream continues.
+    assert_eq!(c.last_response().learned_total, 150);
+    let seq = c.learn(&data[0].0, &data[0].1).unwrap();
+    c.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
+    let st = c.stats().unwrap();
+    assert_eq!(st.dropped, 50, "{st:?}");
+    assert_eq!(c.last_response().learned_total, 151);
+    drop(c);
+    drop(svc2); // writes its own snapshot on the way out
+    let _ = std::fs::remove_file(&snap);
 }
