@@ -215,6 +215,12 @@ pub struct WireStats {
     pub input_dim: u64,
     /// Model output dimension.
     pub output_dim: u64,
+    /// Service-side request time (receive → answer), median over the requests so far, ns.
+    pub request_p50_ns: u64,
+    /// 99th percentile of the same, ns.
+    pub request_p99_ns: u64,
+    /// Maximum of the same, ns.
+    pub request_max_ns: u64,
 }
 
 /// The answer to a [`Request`].
@@ -300,10 +306,10 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 12 * 8);
+        assert_eq!(size_of::<WireStats>(), 15 * 8);
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 12 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 15 * 8
         );
     }
 }

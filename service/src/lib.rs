@@ -177,6 +177,8 @@ struct State {
     resp: Box<Response>,
     snapshot: Option<PathBuf>,
     writer: Option<std::thread::JoinHandle<()>>,
+    /// Service-side request times, ns (allocated once; recording does not allocate).
+    request_ns: hdrhistogram::Histogram<u64>,
 }
 
 impl State {
@@ -229,6 +231,9 @@ impl State {
             uptime_ns: self.started.elapsed().as_nanos() as u64,
             input_dim: self.model.input_dim() as u64,
             output_dim: self.model.output_dim() as u64,
+            request_p50_ns: self.request_ns.value_at_quantile(0.5),
+            request_p99_ns: self.request_ns.value_at_quantile(0.99),
+            request_max_ns: self.request_ns.max(),
         }
     }
 
@@ -346,9 +351,15 @@ fn predict_status(e: &PredictError) -> Status {
     }
 }
 
-fn send(active: ActiveReq, resp: &Response, received: Instant) -> Result<(), ServiceError> {
+fn send(
+    active: ActiveReq,
+    resp: &Response,
+    received: Instant,
+    hist: &mut hdrhistogram::Histogram<u64>,
+) -> Result<(), ServiceError> {
     let mut out = *resp;
     out.server_ns = received.elapsed().as_nanos() as u64;
+    hist.saturating_record(out.server_ns.max(1));
     // A client that died mid-request leaves a broken connection: ignore that send error.
     if let Ok(slot) = active.loan_uninit() {
         let _ = slot.write_payload(out).send();
@@ -443,6 +454,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         resp: Box::default(),
         snapshot: cfg.snapshot.clone(),
         writer: None,
+        request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
+            .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
@@ -483,14 +496,14 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let req = *deferred[i].0.payload();
             if st.answer(&req).is_some() {
                 let (a, t0, _) = deferred.swap_remove(i);
-                send(a, &st.resp, t0)?;
+                send(a, &st.resp, t0, &mut st.request_ns)?;
                 busy = true;
             } else if now >= deferred[i].2 {
                 let (a, t0, _) = deferred.swap_remove(i);
                 timeout_response(&mut st.resp, &req, dx, dy);
                 st.counters.requests += 1;
                 st.counters.bad_requests += 1;
-                send(a, &st.resp, t0)?;
+                send(a, &st.resp, t0, &mut st.request_ns)?;
             } else {
                 i += 1;
             }
@@ -508,7 +521,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let t0 = Instant::now();
             let req = *active.payload();
             if st.answer(&req).is_some() {
-                send(active, &st.resp, t0)?;
+                send(active, &st.resp, t0, &mut st.request_ns)?;
             } else {
                 let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
                 deferred.push((active, t0, t0 + wait));

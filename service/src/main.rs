@@ -25,8 +25,13 @@ struct ServeArgs {
     #[arg(long, default_value = "lsogp")]
     name: String,
     /// Table I preset: `mecanum` (d_x 4, d_y 3, σ_ε 0.05) or `arm` (d_x 7, d_y 3, σ_ε 0.01).
-    #[arg(long, value_enum, default_value = "arm")]
+    #[arg(long, value_enum, default_value = "arm", conflicts_with = "config")]
     preset: Preset,
+    /// Learner parameters from a TOML file instead of a preset (keys as in `lsogp::Params`,
+    /// kebab-case: `input-dim`, `output-dim`, `precision`, `signal-var`, `noise-std`, `nu`,
+    /// `r-max`, `max-children`, `prune-after`, `prediction`, …; see service/README.md).
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
     /// Waiting strategy: `spin` busy-polls (lowest latency, uses a core).
     #[arg(long, value_enum, default_value = "spin")]
     wait: Wait,
@@ -94,6 +99,11 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
                 "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
                 "uptime_s": s.uptime_ns as f64 * 1e-9,
                 "input_dim": s.input_dim, "output_dim": s.output_dim,
+                "request_us": {
+                    "p50": s.request_p50_ns as f64 / 1e3,
+                    "p99": s.request_p99_ns as f64 / 1e3,
+                    "max": s.request_max_ns as f64 / 1e3,
+                },
             });
             println!("{j}");
         }
@@ -141,11 +151,20 @@ fn main() -> Result<()> {
         return ctl(&name, Duration::from_millis(timeout_ms), op);
     }
     let a = cli.serve;
-    let params = match a.preset {
-        Preset::Mecanum => Params::mecanum(),
-        Preset::Arm => Params::arm(),
+    let params = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            toml::from_str::<Params>(&text)
+                .with_context(|| format!("{}: not a valid learner configuration", path.display()))?
+        }
+        None => match a.preset {
+            Preset::Mecanum => Params::mecanum(),
+            Preset::Arm => Params::arm(),
+        },
     }
-    .check()?;
+    .check()
+    .context("invalid learner parameters")?;
     let Wait::Spin = a.wait;
     if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
         bail!("--snapshot-every must be a non-negative number of seconds");

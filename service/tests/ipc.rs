@@ -389,3 +389,71 @@ fn after_kill_9_a_restarted_service_serves_the_same_client_objects() {
     drop(svc2); // writes its own snapshot on the way out
     let _ = std::fs::remove_file(&snap);
 }
+
+#[test]
+fn config_file_and_ctl_stats() {
+    let _w = watchdog(60);
+    let cfg = std::env::temp_dir().join(format!("lsogp-test-{}-cfg.toml", std::process::id()));
+    std::fs::write(
+        &cfg,
+        "input-dim = 5\noutput-dim = 2\nnoise-std = [0.02]\nr-max = 50\n\
+         precision = { diagonal = [1, 2, 3, 4, 5] }\nprediction = { mixture = { k = 3 } }\n",
+    )
+    .unwrap();
+    let name = format!("lsogp-test-{}-cfg", std::process::id());
+    let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["--name", &name, "--config", cfg.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _svc = Service {
+        child,
+        name: name.clone(),
+        reaped: false,
+    };
+    let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+    assert_eq!(c.dims(), (5, 2));
+    let seq = c.learn(&[0.1, 0.2, 0.3, 0.4, 0.5], &[1.0, 2.0]).unwrap();
+    let mut e = Estimate::new(5, 2);
+    c.predict(&[0.1, 0.2, 0.3, 0.4, 0.5], Some(seq), &mut e)
+        .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["ctl", "--name", &name, "stats"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in [
+        "received",
+        "learned",
+        "rejected",
+        "dropped",
+        "leaves",
+        "basis_points",
+        "requests",
+        "uptime_s",
+        "request_us",
+    ] {
+        assert!(j.get(k).is_some(), "ctl stats lacks {k}: {j}");
+    }
+    assert_eq!(j["learned"], 1);
+    // A configuration that does not validate is refused with a message.
+    std::fs::write(&cfg, "input-dim = 5\noutput-dim = 2\nnu = -1\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args([
+            "--name",
+            &format!("{name}-bad"),
+            "--config",
+            cfg.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nu"));
+    let _ = std::fs::remove_file(&cfg);
+}
