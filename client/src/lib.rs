@@ -69,6 +69,7 @@ fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
 }
 
 type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
+type Notifier = iceoryx2::port::notifier::Notifier<ipc::Service>;
 type ReqClient = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
 
 /// A connection to one learner service. Not `Send` (iceoryx2 ports are not).
@@ -82,6 +83,9 @@ pub struct Client {
     seq: u64,
     dims: (usize, usize),
     last: Response,
+    /// Set when the service waits on events: every sample and request is followed by a
+    /// notification on `N/wake`.
+    wake: Option<Notifier>,
 }
 
 impl std::fmt::Debug for Client {
@@ -199,9 +203,24 @@ impl Client {
             seq: 0,
             dims: (0, 0),
             last: Response::default(),
+            wake: None,
         };
+        // An event-mode service wakes at least every 10 ms, so this first call is answered
+        // even before the client knows it must notify.
         let s = c.stats()?;
         c.dims = (s.input_dim as usize, s.output_dim as usize);
+        if s.wait_mode == 1 {
+            let ename: ServiceName = wire::wake_service(name).as_str().try_into().map_err(ipc)?;
+            let wake = c
+                ._node
+                .service_builder(&ename)
+                .event()
+                .max_notifiers(wire::settings::WAKE_MAX_NOTIFIERS)
+                .max_listeners(wire::settings::WAKE_MAX_LISTENERS)
+                .open()
+                .map_err(ipc)?;
+            c.wake = Some(wake.notifier_builder().create().map_err(ipc)?);
+        }
         Ok(c)
     }
 
@@ -276,6 +295,7 @@ impl Client {
             r.min_learned_seq = seq;
         }
         let pending = req.write_payload(r).send().map_err(ipc)?;
+        self.notify(wire::EVENT_REQUEST);
         let deadline = start + self.timeout;
         let backoff = crossbeam_utils::Backoff::new();
         loop {
@@ -304,6 +324,13 @@ impl Client {
             None => Err(ClientError::Rejected {
                 reason: Status::Failed,
             }),
+        }
+    }
+
+    fn notify(&self, id: usize) {
+        if let Some(n) = &self.wake {
+            // A failed wake-up only delays the answer to the service's next 10 ms tick.
+            let _ = n.notify_with_custom_event_id(EventId::new(id));
         }
     }
 
@@ -381,6 +408,7 @@ impl Learner for Client {
         s.x[..dx].copy_from_slice(x);
         s.y[..dy].copy_from_slice(y);
         sample.write_payload(s).send().map_err(ipc)?;
+        self.notify(wire::EVENT_SAMPLE);
         self.seq += 1;
         Ok(self.seq)
     }

@@ -29,12 +29,26 @@ pub mod settings {
     pub const QUERY_MAX_ACTIVE_REQUESTS: usize = 4;
     /// `N/query`: response buffer per pending response.
     pub const QUERY_RESPONSE_BUFFER: usize = 2;
+    /// `N/wake`: notifiers (one per client).
+    pub const WAKE_MAX_NOTIFIERS: usize = 32;
+    /// `N/wake`: listeners (the service).
+    pub const WAKE_MAX_LISTENERS: usize = 2;
 }
 
 /// Name of the sample stream service for model name `name`.
 pub fn samples_service(name: &str) -> String {
     format!("{name}/samples")
 }
+
+/// Name of the wake-up event service for model name `name` (event mode).
+pub fn wake_service(name: &str) -> String {
+    format!("{name}/wake")
+}
+
+/// Event id a client notifies after publishing a sample.
+pub const EVENT_SAMPLE: usize = 1;
+/// Event id a client notifies after sending a request.
+pub const EVENT_REQUEST: usize = 2;
 
 /// Name of the query service for model name `name`.
 pub fn query_service(name: &str) -> String {
@@ -221,6 +235,8 @@ pub struct WireStats {
     pub request_p99_ns: u64,
     /// Maximum of the same, ns.
     pub request_max_ns: u64,
+    /// How the service waits: 0 spin, 1 event (clients must then notify `N/wake`).
+    pub wait_mode: u64,
 }
 
 /// The answer to a [`Request`].
@@ -306,10 +322,10 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 15 * 8);
+        assert_eq!(size_of::<WireStats>(), 16 * 8);
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 15 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8
         );
     }
 }

@@ -13,7 +13,9 @@
 //! counted as `dropped` and logged. Bad input over IPC is answered with an error status and
 //! counted; the model is untouched.
 //!
-//! Waiting: spin (busy poll with exponential backoff, then yielding), for a dedicated core.
+//! Waiting: `Spin` (busy poll with exponential backoff, then yielding), for a dedicated core;
+//! `Event` (an iceoryx2 WaitSet on the `N/wake` event service, which clients notify), near
+//! 0 % CPU when idle.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -39,6 +41,20 @@ pub struct Config {
     pub snapshot: Option<PathBuf>,
     /// Period of the automatic snapshots (`None`: only on request and at exit).
     pub snapshot_every: Option<Duration>,
+    /// How the service waits for work.
+    pub wait: Wait,
+}
+
+/// How the service waits for samples and requests.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wait {
+    /// Busy-poll both ports (exponential backoff, then yielding): the lowest latency, for a
+    /// dedicated core.
+    Spin,
+    /// Sleep on an iceoryx2 WaitSet until a client notifies `N/wake` (clients do so after
+    /// every sample and request when the service reports this mode): near 0 % CPU when idle,
+    /// at the price of a cross-core wake-up per burst.
+    Event,
 }
 
 /// Why the service could not start or stopped.
@@ -179,6 +195,8 @@ struct State {
     writer: Option<std::thread::JoinHandle<()>>,
     /// Service-side request times, ns (allocated once; recording does not allocate).
     request_ns: hdrhistogram::Histogram<u64>,
+    /// 0 spin, 1 event (reported to clients).
+    wait_mode: u64,
 }
 
 impl State {
@@ -234,6 +252,7 @@ impl State {
             request_p50_ns: self.request_ns.value_at_quantile(0.5),
             request_p99_ns: self.request_ns.value_at_quantile(0.99),
             request_max_ns: self.request_ns.max(),
+            wait_mode: self.wait_mode,
         }
     }
 
@@ -356,7 +375,7 @@ fn send(
     resp: &Response,
     received: Instant,
     hist: &mut hdrhistogram::Histogram<u64>,
-) -> Result<(), ServiceError> {
+) {
     let mut out = *resp;
     out.server_ns = received.elapsed().as_nanos() as u64;
     hist.saturating_record(out.server_ns.max(1));
@@ -364,7 +383,6 @@ fn send(
     if let Ok(slot) = active.loan_uninit() {
         let _ = slot.write_payload(out).send();
     }
-    Ok(())
 }
 
 fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
@@ -456,29 +474,16 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         writer: None,
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
+        wait_mode: u64::from(cfg.wait == Wait::Event),
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     let mut deferred: Vec<(ActiveReq, Instant, Instant)> = Vec::with_capacity(64);
-    let backoff = crossbeam_utils::Backoff::new();
-    let mut tick = 0u32;
     let mut port_errors = 0u64;
-    while !stop.load(Ordering::Relaxed) {
-        tick = tick.wrapping_add(1);
-        if tick % 4096 == 0 {
-            if node.wait(Duration::ZERO).is_err() {
-                tracing::info!("termination requested");
-                break;
-            }
-            if let (Some(t), Some(every)) = (next_snapshot, cfg.snapshot_every) {
-                if Instant::now() >= t {
-                    st.snapshot(false);
-                    next_snapshot = Some(Instant::now() + every);
-                }
-            }
-        }
+    // One pass over both ports: at most one sample, then held and new requests. Returns
+    // whether anything was done.
+    let mut pump = |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant)>| -> bool {
         let mut busy = false;
-        // At most one sample between two looks at the requests.
         // Port errors (a peer that died mid-operation, a connection being torn down) must not
         // stop the service: count them and go on.
         match subscriber.receive() {
@@ -496,14 +501,14 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let req = *deferred[i].0.payload();
             if st.answer(&req).is_some() {
                 let (a, t0, _) = deferred.swap_remove(i);
-                send(a, &st.resp, t0, &mut st.request_ns)?;
+                send(a, &st.resp, t0, &mut st.request_ns);
                 busy = true;
             } else if now >= deferred[i].2 {
                 let (a, t0, _) = deferred.swap_remove(i);
                 timeout_response(&mut st.resp, &req, dx, dy);
                 st.counters.requests += 1;
                 st.counters.bad_requests += 1;
-                send(a, &st.resp, t0, &mut st.request_ns)?;
+                send(a, &st.resp, t0, &mut st.request_ns);
             } else {
                 i += 1;
             }
@@ -521,18 +526,82 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let t0 = Instant::now();
             let req = *active.payload();
             if st.answer(&req).is_some() {
-                send(active, &st.resp, t0, &mut st.request_ns)?;
+                send(active, &st.resp, t0, &mut st.request_ns);
             } else {
                 let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
                 deferred.push((active, t0, t0 + wait));
             }
         }
-        if busy {
-            backoff.reset();
-        } else if backoff.is_completed() {
-            std::thread::yield_now();
-        } else {
-            backoff.snooze();
+        busy
+    };
+    let mut housekeeping = |st: &mut State| {
+        if let (Some(t), Some(every)) = (next_snapshot, cfg.snapshot_every) {
+            if Instant::now() >= t {
+                st.snapshot(false);
+                next_snapshot = Some(Instant::now() + every);
+            }
+        }
+    };
+    match cfg.wait {
+        Wait::Spin => {
+            let backoff = crossbeam_utils::Backoff::new();
+            let mut tick = 0u32;
+            while !stop.load(Ordering::Relaxed) {
+                tick = tick.wrapping_add(1);
+                if tick % 4096 == 0 {
+                    if node.wait(Duration::ZERO).is_err() {
+                        tracing::info!("termination requested");
+                        break;
+                    }
+                    housekeeping(&mut st);
+                }
+                if pump(&mut st, &mut deferred) {
+                    backoff.reset();
+                } else if backoff.is_completed() {
+                    std::thread::yield_now();
+                } else {
+                    backoff.snooze();
+                }
+            }
+        }
+        Wait::Event => {
+            let ename: ServiceName = wire::wake_service(&cfg.name)
+                .as_str()
+                .try_into()
+                .map_err(ipc)?;
+            let wake = node
+                .service_builder(&ename)
+                .event()
+                .max_notifiers(WAKE_MAX_NOTIFIERS)
+                .max_listeners(WAKE_MAX_LISTENERS)
+                .open_or_create()
+                .map_err(ipc)?;
+            let listener = wake.listener_builder().create().map_err(ipc)?;
+            let waitset = WaitSetBuilder::new()
+                .create::<ipc::Service>()
+                .map_err(ipc)?;
+            let _guard = waitset.attach_notification(&listener).map_err(ipc)?;
+            while !stop.load(Ordering::Relaxed) {
+                // Sleep until a client notifies, or 10 ms pass (held requests' timeouts,
+                // snapshots, signals).
+                let r = waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        Duration::from_millis(10),
+                    )
+                    .map_err(ipc)?;
+                if matches!(
+                    r,
+                    iceoryx2::waitset::WaitSetRunResult::TerminationRequest
+                        | iceoryx2::waitset::WaitSetRunResult::Interrupt
+                ) {
+                    tracing::info!("termination requested");
+                    break;
+                }
+                let _ = listener.try_wait(|_| {});
+                while pump(&mut st, &mut deferred) {}
+                housekeeping(&mut st);
+            }
         }
     }
     st.snapshot(true);

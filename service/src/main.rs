@@ -32,8 +32,9 @@ struct ServeArgs {
     /// `r-max`, `max-children`, `prune-after`, `prediction`, …; see service/README.md).
     #[arg(long)]
     config: Option<std::path::PathBuf>,
-    /// Waiting strategy: `spin` busy-polls (lowest latency, uses a core).
-    #[arg(long, value_enum, default_value = "spin")]
+    /// Waiting strategy: `event` sleeps on an iceoryx2 WaitSet until a client notifies (near
+    /// 0 % CPU idle); `spin` busy-polls (lowest latency, takes a core).
+    #[arg(long, value_enum, default_value = "event")]
     wait: Wait,
     /// Snapshot file: restored at start if it exists (refused if its dimensions differ from
     /// the preset's), written periodically, on `ctl snapshot` and on SIGINT/SIGTERM.
@@ -52,6 +53,8 @@ enum Preset {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Wait {
+    /// Sleep until a client notifies the `N/wake` event service.
+    Event,
     /// Busy-poll both ports with exponential backoff.
     Spin,
 }
@@ -165,7 +168,6 @@ fn main() -> Result<()> {
     }
     .check()
     .context("invalid learner parameters")?;
-    let Wait::Spin = a.wait;
     if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
         bail!("--snapshot-every must be a non-negative number of seconds");
     }
@@ -174,6 +176,10 @@ fn main() -> Result<()> {
         params,
         snapshot: a.snapshot,
         snapshot_every: (a.snapshot_every > 0.0).then(|| Duration::from_secs_f64(a.snapshot_every)),
+        wait: match a.wait {
+            Wait::Event => lsogp_service::Wait::Event,
+            Wait::Spin => lsogp_service::Wait::Spin,
+        },
     };
     let stop = AtomicBool::new(false);
     lsogp_service::run(&cfg, &stop)?;

@@ -141,7 +141,14 @@ fn samples(n: usize, seed: u64) -> Vec<([f64; 7], [f64; 3])> {
 #[test]
 fn ipc_answers_equal_the_in_process_model_bit_for_bit() {
     let _w = watchdog(60);
-    let svc = Service::start("equal");
+    for wait in ["event", "spin"] {
+        let name = format!("lsogp-test-{}-equal-{wait}", std::process::id());
+        let svc = Service::start_with(&name, &["--wait", wait]);
+        equal_to_in_process(&svc);
+    }
+}
+
+fn equal_to_in_process(svc: &Service) {
     let mut remote = svc.client();
     assert_eq!(remote.dims(), (7, 3));
     let mut local = LocalLearner::new(Params::arm().check().unwrap());
