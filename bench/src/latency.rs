@@ -1,6 +1,6 @@
 //! `lsogp-bench latency`: IPC round trips against the same calls in process.
 //!
-//! Spawns `lsogp-service --wait spin` (the binary next to this one; build both with
+//! Spawns `lsogp-service --wait spin|event` (the binary next to this one; build both with
 //! `cargo build --release -p lsogp-service -p lsogp-bench`), warms the model up with arm-like
 //! samples, then times back-to-back `predict` and `jacobian` calls (a) with the service idle
 //! and (b) while another client streams samples at a fixed rate (absolute deadlines, sleeping
@@ -37,6 +37,21 @@ pub struct Args {
     /// Path of the lsogp-service binary (default: next to this executable).
     #[arg(long)]
     service: Option<PathBuf>,
+    /// The service's waiting strategy: `spin` or `event`.
+    #[arg(long, default_value = "spin")]
+    wait: String,
+}
+
+/// CPU time (user + system) of a process so far, from /proc/PID/stat, seconds.
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (which is in parentheses and may contain spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = f.get(11)?.parse().ok()?;
+    let stime: f64 = f.get(12)?.parse().ok()?;
+    // Clock ticks are 100 per second on Linux (USER_HZ).
+    Some((utime + stime) / 100.0)
 }
 
 struct Child9(Child);
@@ -134,7 +149,7 @@ pub fn run(a: Args) -> Result<()> {
     let name = format!("lsogp-bench-{}", std::process::id());
     let _svc = Child9(
         Command::new(&exe)
-            .args(["--name", &name, "--preset", "arm", "--wait", "spin"])
+            .args(["--name", &name, "--preset", "arm", "--wait", &a.wait])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -156,6 +171,14 @@ pub fn run(a: Args) -> Result<()> {
     }
     let mut est = Estimate::new(7, 3);
     remote.predict(&[0.0; 7], Some(last), &mut est)?;
+    // Idle CPU of the service over 3 s with no traffic.
+    let pid = _svc.0.id();
+    let c0 = cpu_seconds(pid);
+    std::thread::sleep(Duration::from_secs(3));
+    let idle_cpu = match (c0, cpu_seconds(pid)) {
+        (Some(a0), Some(a1)) => Some((a1 - a0) / 3.0 * 100.0),
+        _ => None,
+    };
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
     std::fs::create_dir_all(&a.out)?;
@@ -229,6 +252,9 @@ pub fn run(a: Args) -> Result<()> {
             "| {label} | {:.1} | {:.1} | {p999:.1} | {:.1} |",
             m.p50, m.p99, m.max
         );
+    }
+    if let Some(c) = idle_cpu {
+        println!("\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s", a.wait);
     }
     println!(
         "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}",
