@@ -254,7 +254,10 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     if let Some(c) = idle_cpu {
-        println!("\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s", a.wait);
+        println!(
+            "\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s",
+            a.wait
+        );
     }
     println!(
         "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}",
