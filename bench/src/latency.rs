@@ -208,6 +208,17 @@ pub fn run(a: Args) -> Result<()> {
         "ipc-idle-jacobian",
         time_calls(&mut remote, &xs, a.calls, true)?,
     )?;
+    // Batches of 1000 points on N/batch.
+    let flat: Vec<f64> = xs.iter().flat_map(|x| x.iter().copied()).collect();
+    let batch = &flat[..1000 * 7];
+    let (mut bm, mut bv) = (vec![0.0; 1000 * 3], vec![0.0; 1000 * 3]);
+    let mut hb = histogram();
+    for _ in 0..(a.calls / 100).max(10) {
+        let t = Instant::now();
+        remote.predict_batch(batch, &mut bm, &mut bv)?;
+        record(&mut hb, t.elapsed());
+    }
+    measure("ipc-idle-batch-1000", hb)?;
     // A concurrent stream from a second client (its own thread and iceoryx2 node).
     let stop = Arc::new(AtomicBool::new(false));
     let (s2, n2, hz) = (stop.clone(), name.clone(), a.stream_hz);

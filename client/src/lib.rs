@@ -28,7 +28,10 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 use lsogp::{Estimate, Learner};
-use wire::{Kind, Request, Response, Sample, Status, WireStats, MAX_DX, MAX_DY, PROTOCOL_VERSION};
+use wire::{
+    BatchHeader, Kind, Request, Response, Sample, Status, WireStats, MAX_BATCH, MAX_DX, MAX_DY,
+    PROTOCOL_VERSION,
+};
 
 /// Why a client call failed.
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +73,8 @@ fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
 
 type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
 type Notifier = iceoryx2::port::notifier::Notifier<ipc::Service>;
+type BatchClient =
+    iceoryx2::port::client::Client<ipc::Service, [f64], BatchHeader, [f64], BatchHeader>;
 type ReqClient = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
 
 /// A connection to one learner service. Not `Send` (iceoryx2 ports are not).
@@ -86,6 +91,7 @@ pub struct Client {
     /// Set when the service waits on events: every sample and request is followed by a
     /// notification on `N/wake`.
     wake: Option<Notifier>,
+    batch: BatchClient,
 }
 
 impl std::fmt::Debug for Client {
@@ -149,6 +155,31 @@ pub fn open_query(
         .map_err(ipc)
 }
 
+/// The port factory of `N/batch`.
+pub type BatchFactory = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    [f64],
+    BatchHeader,
+    [f64],
+    BatchHeader,
+>;
+
+/// Open the batch prediction service with the protocol's settings.
+pub fn open_batch(node: &Node<ipc::Service>, name: &str) -> Result<BatchFactory, ClientError> {
+    use wire::settings::*;
+    let bname: ServiceName = wire::batch_service(name).as_str().try_into().map_err(ipc)?;
+    node.service_builder(&bname)
+        .request_response::<[f64], [f64]>()
+        .request_user_header::<BatchHeader>()
+        .response_user_header::<BatchHeader>()
+        .max_clients(QUERY_MAX_CLIENTS)
+        .max_servers(QUERY_MAX_SERVERS)
+        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
+        .open()
+        .map_err(ipc)
+}
+
 fn random_stream_id() -> u64 {
     // Process id, time and an address mixed through splitmix64: unique enough per client.
     let t = Instant::now();
@@ -168,9 +199,13 @@ impl Client {
     pub fn connect(name: &str, timeout: Duration) -> Result<Self, ClientError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
         let deadline = Instant::now() + timeout;
-        let (samples, query) = loop {
-            match (open_samples(&node, name), open_query(&node, name)) {
-                (Ok(s), Ok(q)) => break (s, q),
+        let (samples, query, batch) = loop {
+            match (
+                open_samples(&node, name),
+                open_query(&node, name),
+                open_batch(&node, name),
+            ) {
+                (Ok(s), Ok(q), Ok(b)) => break (s, q, b),
                 _ if Instant::now() >= deadline => {
                     return Err(ClientError::ServiceNotFound {
                         name: name.to_string(),
@@ -181,6 +216,11 @@ impl Client {
         };
         let publisher = samples.publisher_builder().create().map_err(ipc)?;
         let client = query.client_builder().create().map_err(ipc)?;
+        let batch = batch
+            .client_builder()
+            .initial_max_slice_len(MAX_BATCH * MAX_DX)
+            .create()
+            .map_err(ipc)?;
         // A request sent before the server port exists reaches no one, and a sample published
         // before the subscriber exists is lost: wait until the service's ports are up.
         while query.dynamic_config().number_of_servers() == 0
@@ -204,6 +244,7 @@ impl Client {
             dims: (0, 0),
             last: Response::default(),
             wake: None,
+            batch,
         };
         // An event-mode service wakes at least every 10 ms, so this first call is answered
         // even before the client knows it must notify.
@@ -324,6 +365,80 @@ impl Client {
             None => Err(ClientError::Rejected {
                 reason: Status::Failed,
             }),
+        }
+    }
+
+    /// Predict `n = xs.len() / d_x` points (`xs` row-major, `n ≤ 1024`) in one request on
+    /// `N/batch`: `means` and `vars` receive `n × d_y` values, row-major.
+    pub fn predict_batch(
+        &mut self,
+        xs: &[f64],
+        means: &mut [f64],
+        vars: &mut [f64],
+    ) -> Result<(), ClientError> {
+        let (dx, dy) = self.dims;
+        if dx == 0 || xs.len() % dx != 0 || xs.len() / dx > MAX_BATCH {
+            return Err(ClientError::DimensionMismatch {
+                what: "xs",
+                expected: dx,
+                got: xs.len(),
+            });
+        }
+        let n = xs.len() / dx;
+        if means.len() != n * dy || vars.len() != n * dy {
+            return Err(ClientError::DimensionMismatch {
+                what: "means/vars",
+                expected: n * dy,
+                got: means.len().min(vars.len()),
+            });
+        }
+        let start = Instant::now();
+        let mut req = self.batch.loan_slice_uninit(xs.len()).map_err(ipc)?;
+        *req.user_header_mut() = BatchHeader {
+            version: PROTOCOL_VERSION,
+            n: n as u32,
+            dx: dx as u32,
+            ..BatchHeader::default()
+        };
+        let pending = req.write_from_slice(xs).send().map_err(ipc)?;
+        self.notify(wire::EVENT_REQUEST);
+        let deadline = start + self.timeout;
+        let backoff = crossbeam_utils::Backoff::new();
+        loop {
+            if let Some(resp) = pending.receive().map_err(ipc)? {
+                let h = *resp.user_header();
+                match Status::from_u32(h.status) {
+                    Some(Status::Ok) => {}
+                    Some(reason) => return Err(ClientError::Rejected { reason }),
+                    None => {
+                        return Err(ClientError::Rejected {
+                            reason: Status::Failed,
+                        })
+                    }
+                }
+                let p = resp.payload();
+                if p.len() != n * 2 * dy {
+                    return Err(ClientError::Ipc(format!(
+                        "batch response has {} values, expected {}",
+                        p.len(),
+                        n * 2 * dy
+                    )));
+                }
+                for i in 0..n {
+                    means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
+                    vars[i * dy..(i + 1) * dy]
+                        .copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
+                }
+                return Ok(());
+            }
+            if Instant::now() >= deadline {
+                return Err(ClientError::Timeout(self.timeout));
+            }
+            if backoff.is_completed() {
+                std::thread::yield_now();
+            } else {
+                backoff.snooze();
+            }
         }
     }
 

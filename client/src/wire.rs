@@ -45,9 +45,42 @@ pub fn wake_service(name: &str) -> String {
     format!("{name}/wake")
 }
 
+/// Name of the batch prediction service for model name `name`.
+pub fn batch_service(name: &str) -> String {
+    format!("{name}/batch")
+}
+
+/// Largest number of points in one batch request.
+pub const MAX_BATCH: usize = 1024;
+
+/// User header of both the request and the response on `N/batch` (request-response with
+/// `[f64]` slice payloads). Request payload: `n × dx` inputs, row-major. Response payload:
+/// `n × 2·dy`: for each point its `dy` means, then its `dy` latent variances.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("lsogp::BatchHeader")]
+#[repr(C)]
+pub struct BatchHeader {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// A [`Status`] (responses; 0 in requests).
+    pub status: u32,
+    /// Number of points.
+    pub n: u32,
+    /// Input dimension.
+    pub dx: u32,
+    /// Output dimension (responses).
+    pub dy: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Samples learned in total (responses).
+    pub learned_total: u64,
+    /// Service time, ns (responses).
+    pub server_ns: u64,
+}
+
 /// Event id a client notifies after publishing a sample.
 pub const EVENT_SAMPLE: usize = 1;
-/// Event id a client notifies after sending a request.
+/// Event id a client notifies after sending a request (either query service).
 pub const EVENT_REQUEST: usize = 2;
 
 /// Name of the query service for model name `name`.
@@ -323,6 +356,8 @@ mod layout {
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
         assert_eq!(size_of::<WireStats>(), 16 * 8);
+        assert_eq!(size_of::<BatchHeader>(), 40);
+        assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             size_of::<Response>(),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8

@@ -26,7 +26,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use lsogp::{Lsogp, PredictError, ValidParams, Workspace};
 use lsogp_client::wire::{
-    self, Kind, Request, Response, Sample, Status, WireStats, MAX_DX, MAX_DY, PROTOCOL_VERSION,
+    self, BatchHeader, Kind, Request, Response, Sample, Status, WireStats, MAX_BATCH, MAX_DX,
+    MAX_DY, PROTOCOL_VERSION,
 };
 
 /// Service settings.
@@ -447,6 +448,28 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         .create()
         .map_err(ipc)?;
     let server = query.server_builder().create().map_err(ipc)?;
+    let bname: ServiceName = wire::batch_service(&cfg.name)
+        .as_str()
+        .try_into()
+        .map_err(ipc)?;
+    let batch = node
+        .service_builder(&bname)
+        .request_response::<[f64], [f64]>()
+        .request_user_header::<BatchHeader>()
+        .response_user_header::<BatchHeader>()
+        .max_clients(QUERY_MAX_CLIENTS)
+        .max_servers(QUERY_MAX_SERVERS)
+        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
+        .open_or_create()
+        .map_err(ipc)?;
+    let batch_server = batch
+        .server_builder()
+        .initial_max_slice_len(MAX_BATCH * 2 * MAX_DY)
+        .create()
+        .map_err(ipc)?;
+    // Scratch for one batch answer, allocated once.
+    let mut batch_out = vec![0.0f64; MAX_BATCH * 2 * dy];
     let (model, streams) = match &cfg.snapshot {
         Some(path) if path.exists() => {
             let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
@@ -531,6 +554,59 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
                 deferred.push((active, t0, t0 + wait));
             }
+        }
+        loop {
+            let active = match batch_server.receive() {
+                Ok(Some(a)) => a,
+                Ok(None) => break,
+                Err(e) => {
+                    port_error(&mut port_errors, "batch", &e);
+                    break;
+                }
+            };
+            busy = true;
+            let t0 = Instant::now();
+            let h = *active.user_header();
+            let xs = active.payload();
+            let n = h.n as usize;
+            let status = if h.version != PROTOCOL_VERSION {
+                Status::BadVersion
+            } else if h.dx as usize != dx || n > MAX_BATCH || xs.len() != n * dx {
+                Status::DimensionMismatch
+            } else {
+                let mut status = Status::Ok;
+                for i in 0..n {
+                    let (m, v) = batch_out[i * 2 * dy..(i + 1) * 2 * dy].split_at_mut(dy);
+                    if let Err(e) = st
+                        .model
+                        .predict(&xs[i * dx..(i + 1) * dx], &mut st.ws, m, v)
+                    {
+                        status = predict_status(&e);
+                        break;
+                    }
+                }
+                status
+            };
+            st.counters.requests += 1;
+            if status != Status::Ok {
+                st.counters.bad_requests += 1;
+            }
+            let len = if status == Status::Ok { n * 2 * dy } else { 0 };
+            if let Ok(mut slot) = active.loan_slice_uninit(len) {
+                *slot.user_header_mut() = BatchHeader {
+                    version: PROTOCOL_VERSION,
+                    status: status as u32,
+                    n: h.n,
+                    dx: dx as u32,
+                    dy: dy as u32,
+                    reserved: 0,
+                    learned_total: st.model.learned(),
+                    server_ns: t0.elapsed().as_nanos() as u64,
+                };
+                let _ = slot.write_from_slice(&batch_out[..len]).send();
+            }
+            st.request_ns
+                .saturating_record(t0.elapsed().as_nanos().max(1) as u64);
         }
         busy
     };

@@ -464,3 +464,32 @@ fn config_file_and_ctl_stats() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("nu"));
     let _ = std::fs::remove_file(&cfg);
 }
+
+#[test]
+fn batch_predict_equals_single_predictions() {
+    let _w = watchdog(60);
+    let svc = Service::start("batch");
+    let mut c = svc.client();
+    let mut last = 0;
+    for (x, y) in samples(300, 9) {
+        last = c.learn(&x, &y).unwrap();
+    }
+    let mut e = Estimate::new(7, 3);
+    c.predict(&[0.0; 7], Some(last), &mut e).unwrap();
+    let pts = samples(1024, 10);
+    let xs: Vec<f64> = pts.iter().flat_map(|(x, _)| x.iter().copied()).collect();
+    let (mut means, mut vars) = (vec![0.0; 1024 * 3], vec![0.0; 1024 * 3]);
+    c.predict_batch(&xs, &mut means, &mut vars).unwrap();
+    for (i, (x, _)) in pts.iter().enumerate().step_by(97) {
+        c.predict(x, None, &mut e).unwrap();
+        assert_eq!(&means[i * 3..i * 3 + 3], e.mean.as_slice());
+        assert_eq!(&vars[i * 3..i * 3 + 3], e.var.as_slice());
+    }
+    // Ragged input and over-long batches are refused by the client.
+    assert!(c
+        .predict_batch(&xs[..10], &mut means[..3], &mut vars[..3])
+        .is_err());
+    let too_many = vec![0.0; 1025 * 7];
+    let (mut m2, mut v2) = (vec![0.0; 1025 * 3], vec![0.0; 1025 * 3]);
+    assert!(c.predict_batch(&too_many, &mut m2, &mut v2).is_err());
+}
