@@ -493,3 +493,60 @@ fn batch_predict_equals_single_predictions() {
     let (mut m2, mut v2) = (vec![0.0; 1025 * 3], vec![0.0; 1025 * 3]);
     assert!(c.predict_batch(&too_many, &mut m2, &mut v2).is_err());
 }
+
+/// Not a test of its own: the child process of
+/// `a_client_dying_mid_request_does_not_disturb_the_service` (the test binary re-runs itself
+/// with this filter and an environment variable; without the variable it returns at once).
+/// It connects, sends a request the service must hold (it waits for a sample that never
+/// comes), and blocks on it until it is killed.
+#[test]
+fn helper_child_holding_a_request() {
+    let Ok(name) = std::env::var("LSOGP_TEST_CHILD_SERVICE") else {
+        return; // only meaningful when spawned by the test below
+    };
+    let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+    c.set_timeout(Duration::from_secs(30));
+    let mut e = Estimate::new(7, 3);
+    println!("sending");
+    let _ = c.jacobian(&[0.0; 7], Some(1_000_000), &mut e);
+}
+
+#[test]
+fn a_client_dying_mid_request_does_not_disturb_the_service() {
+    let _w = watchdog(60);
+    let svc = Service::start("dying");
+    let mut c = svc.client();
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "helper_child_holding_a_request", "--nocapture"])
+        .args(["--test-threads", "1"])
+        .env("LSOGP_TEST_CHILD_SERVICE", &svc.name)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait until the child is about to send its request, give it time to be held, then kill
+    // the child mid-request.
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("sending") {
+        line.clear();
+        if std::io::BufRead::read_line(&mut out, &mut line).unwrap() == 0 {
+            panic!("child exited before sending its request");
+        }
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let _ = child.kill();
+    let _ = child.wait();
+    let before = c.stats().unwrap().requests;
+    // The service goes on serving.
+    let mut e = Estimate::new(7, 3);
+    for (x, y) in samples(50, 11) {
+        let seq = c.learn(&x, &y).unwrap();
+        c.predict(&x, Some(seq), &mut e).unwrap();
+    }
+    let st = c.stats().unwrap();
+    assert_eq!(st.learned, 50);
+    assert!(st.requests > before + 50);
+    drop(c);
+    lsogp_service::cleanup_dead_nodes();
+}
