@@ -81,9 +81,32 @@ fn time_calls<L: Learner>(
 where
     L::QueryError: Send + Sync,
 {
+    time_calls_at(l, xs, calls, jac, None)
+}
+
+/// As [`time_calls`], optionally paced at `rate_hz` (absolute deadlines, sleeping between
+/// calls, as a control loop does), timing only the call itself.
+fn time_calls_at<L: Learner>(
+    l: &mut L,
+    xs: &[[f64; 7]],
+    calls: usize,
+    jac: bool,
+    rate_hz: Option<f64>,
+) -> Result<hdrhistogram::Histogram<u64>>
+where
+    L::QueryError: Send + Sync,
+{
     let mut h = histogram();
     let mut est = Estimate::new(7, 3);
+    let start = Instant::now();
     for i in 0..calls {
+        if let Some(hz) = rate_hz {
+            let due = start + Duration::from_secs_f64(i as f64 / hz);
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            }
+        }
         let x = &xs[i % xs.len()];
         let t = Instant::now();
         if jac {
@@ -250,6 +273,16 @@ pub fn run(a: Args) -> Result<()> {
     measure(
         "ipc-stream-jacobian",
         time_calls(&mut remote, &xs, a.calls, true)?,
+    )?;
+    // The same at a control loop's pace: one call per millisecond.
+    let paced = (a.calls / 4).max(100);
+    measure(
+        "ipc-stream-predict-1khz",
+        time_calls_at(&mut remote, &xs, paced, false, Some(1000.0))?,
+    )?;
+    measure(
+        "ipc-stream-jacobian-1khz",
+        time_calls_at(&mut remote, &xs, paced, true, Some(1000.0))?,
     )?;
     stop.store(true, Ordering::Relaxed);
     let (sent, missed) = streamer
