@@ -92,6 +92,8 @@ pub struct Client {
     /// notification on `N/wake`.
     wake: Option<Notifier>,
     batch: BatchClient,
+    /// Origin of the samples' monotonic timestamps.
+    epoch: Instant,
 }
 
 impl std::fmt::Debug for Client {
@@ -245,6 +247,7 @@ impl Client {
             last: Response::default(),
             wake: None,
             batch,
+            epoch: Instant::now(),
         };
         // An event-mode service wakes at least every 10 ms, so this first call is answered
         // even before the client knows it must notify.
@@ -323,19 +326,18 @@ impl Client {
             });
         }
         let start = Instant::now();
-        let req = self.client.loan_uninit().map_err(ipc)?;
-        let mut r = Request {
-            kind: kind as u32,
-            dx: x.len() as u32,
-            wait_ns: self.timeout.as_nanos().min(u128::from(u64::MAX)) as u64,
-            ..Request::default()
-        };
+        // Loaned in shared memory (default-initialised) and filled in place.
+        let mut req = self.client.loan().map_err(ipc)?;
+        let r = req.payload_mut();
+        r.kind = kind as u32;
+        r.dx = x.len() as u32;
+        r.wait_ns = self.timeout.as_nanos().min(u128::from(u64::MAX)) as u64;
         r.x[..x.len()].copy_from_slice(x);
         if let Some(seq) = after {
             r.stream_id = self.stream_id;
             r.min_learned_seq = seq;
         }
-        let pending = req.write_payload(r).send().map_err(ipc)?;
+        let pending = req.send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
         let deadline = start + self.timeout;
         let backoff = crossbeam_utils::Backoff::new();
@@ -511,18 +513,18 @@ impl Learner for Client {
                 got: y.len(),
             });
         }
-        let sample = self.publisher.loan_uninit().map_err(ipc)?;
-        let mut s = Sample {
-            version: PROTOCOL_VERSION,
-            dx: dx as u32,
-            dy: dy as u32,
-            stream_id: self.stream_id,
-            seq: self.seq + 1,
-            ..Sample::default()
-        };
+        // Loaned in shared memory (default-initialised) and filled in place.
+        let mut sample = self.publisher.loan().map_err(ipc)?;
+        let s = sample.payload_mut();
+        s.version = PROTOCOL_VERSION;
+        s.dx = dx as u32;
+        s.dy = dy as u32;
+        s.stream_id = self.stream_id;
+        s.seq = self.seq + 1;
+        s.timestamp_ns = self.epoch.elapsed().as_nanos() as u64;
         s.x[..dx].copy_from_slice(x);
         s.y[..dy].copy_from_slice(y);
-        sample.write_payload(s).send().map_err(ipc)?;
+        sample.send().map_err(ipc)?;
         self.notify(wire::EVENT_SAMPLE);
         self.seq += 1;
         Ok(self.seq)

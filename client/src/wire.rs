@@ -105,7 +105,7 @@ pub struct Sample {
     pub stream_id: u64,
     /// Sequence number within the stream, from 1.
     pub seq: u64,
-    /// Sender's monotonic clock, ns (informational).
+    /// Sender's monotonic clock, ns (the Rust client: since it connected; informational).
     pub timestamp_ns: u64,
     /// Input; entries past `dx` are ignored.
     pub x: [f64; MAX_DX],

@@ -191,7 +191,6 @@ struct State {
     streams: HashMap<u64, u64>,
     counters: Counters,
     started: Instant,
-    resp: Box<Response>,
     snapshot: Option<PathBuf>,
     writer: Option<std::thread::JoinHandle<()>>,
     /// Service-side request times, ns (allocated once; recording does not allocate).
@@ -282,22 +281,27 @@ impl State {
         }
     }
 
-    /// Fill `self.resp` for a request; `None` if it must wait for its stream.
-    fn answer(&mut self, r: &Request) -> Option<()> {
-        let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
-        let stream_seq = if r.stream_id == 0 {
+    fn stream_seq(&self, r: &Request) -> u64 {
+        if r.stream_id == 0 {
             0
         } else {
             self.streams.get(&r.stream_id).copied().unwrap_or(0)
-        };
-        let kind = Kind::from_u32(r.kind);
-        let waits = r.stream_id != 0 && stream_seq < r.min_learned_seq;
-        if waits {
-            return None;
         }
+    }
+
+    /// Whether a request must be held until its stream has been processed further.
+    fn must_wait(&self, r: &Request) -> bool {
+        r.stream_id != 0 && self.stream_seq(r) < r.min_learned_seq
+    }
+
+    /// Answer `r` into `resp`, the response loaned in shared memory (default-initialised), in
+    /// place.
+    fn answer(&mut self, r: &Request, resp: &mut Response) {
+        let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
+        let stream_seq = self.stream_seq(r);
+        let kind = Kind::from_u32(r.kind);
         let snapshot_ok =
             r.version == PROTOCOL_VERSION && kind == Some(Kind::Snapshot) && self.snapshot(false);
-        let resp = &mut *self.resp;
         resp.version = PROTOCOL_VERSION;
         resp.kind = r.kind;
         resp.dx = dx as u32;
@@ -355,9 +359,38 @@ impl State {
             self.counters.bad_requests += 1;
         }
         resp.learned_total = self.model.learned();
-        let stats = self.stats();
-        self.resp.stats = stats;
-        Some(())
+        resp.stats = self.stats();
+    }
+
+    /// A held request whose wait ran out: a `Timeout` status.
+    fn timeout_into(&mut self, r: &Request, resp: &mut Response) {
+        resp.version = PROTOCOL_VERSION;
+        resp.kind = r.kind;
+        resp.status = Status::Timeout as u32;
+        resp.dx = self.model.input_dim() as u32;
+        resp.dy = self.model.output_dim() as u32;
+        resp.stream_seq = self.stream_seq(r);
+        resp.learned_total = self.model.learned();
+        self.counters.requests += 1;
+        self.counters.bad_requests += 1;
+        resp.stats = self.stats();
+    }
+
+    /// Loan the response in shared memory, write it in place, send it. A client that died
+    /// mid-request leaves a broken connection: the loan or send fails and is ignored.
+    fn reply(&mut self, active: ActiveReq, r: &Request, received: Instant, timed_out: bool) {
+        if let Ok(mut slot) = active.loan() {
+            let out = slot.payload_mut();
+            if timed_out {
+                self.timeout_into(r, out);
+            } else {
+                self.answer(r, out);
+            }
+            let ns = received.elapsed().as_nanos() as u64;
+            out.server_ns = ns;
+            self.request_ns.saturating_record(ns.max(1));
+            let _ = slot.send();
+        }
     }
 }
 
@@ -371,35 +404,12 @@ fn predict_status(e: &PredictError) -> Status {
     }
 }
 
-fn send(
-    active: ActiveReq,
-    resp: &Response,
-    received: Instant,
-    hist: &mut hdrhistogram::Histogram<u64>,
-) {
-    let mut out = *resp;
-    out.server_ns = received.elapsed().as_nanos() as u64;
-    hist.saturating_record(out.server_ns.max(1));
-    // A client that died mid-request leaves a broken connection: ignore that send error.
-    if let Ok(slot) = active.loan_uninit() {
-        let _ = slot.write_payload(out).send();
-    }
-}
-
 fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
     *count += 1;
     // Log the first few and then every 1000th, never per sample.
     if *count <= 5 || *count % 1000 == 0 {
         tracing::warn!(port, error = ?e, count = *count, "iceoryx2 port error (ignored)");
     }
-}
-
-fn timeout_response(resp: &mut Response, r: &Request, dx: usize, dy: usize) {
-    resp.version = PROTOCOL_VERSION;
-    resp.kind = r.kind;
-    resp.status = Status::Timeout as u32;
-    resp.dx = dx as u32;
-    resp.dy = dy as u32;
 }
 
 /// Run the service until `stop` is set or the process receives SIGINT/SIGTERM.
@@ -492,7 +502,6 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         streams,
         counters: Counters::default(),
         started: Instant::now(),
-        resp: Box::default(),
         snapshot: cfg.snapshot.clone(),
         writer: None,
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
@@ -522,16 +531,13 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         while i < deferred.len() {
             let now = Instant::now();
             let req = *deferred[i].0.payload();
-            if st.answer(&req).is_some() {
+            if !st.must_wait(&req) {
                 let (a, t0, _) = deferred.swap_remove(i);
-                send(a, &st.resp, t0, &mut st.request_ns);
+                st.reply(a, &req, t0, false);
                 busy = true;
             } else if now >= deferred[i].2 {
                 let (a, t0, _) = deferred.swap_remove(i);
-                timeout_response(&mut st.resp, &req, dx, dy);
-                st.counters.requests += 1;
-                st.counters.bad_requests += 1;
-                send(a, &st.resp, t0, &mut st.request_ns);
+                st.reply(a, &req, t0, true);
             } else {
                 i += 1;
             }
@@ -548,8 +554,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             busy = true;
             let t0 = Instant::now();
             let req = *active.payload();
-            if st.answer(&req).is_some() {
-                send(active, &st.resp, t0, &mut st.request_ns);
+            if !st.must_wait(&req) {
+                st.reply(active, &req, t0, false);
             } else {
                 let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
                 deferred.push((active, t0, t0 + wait));
