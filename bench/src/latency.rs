@@ -121,42 +121,9 @@ where
 }
 
 fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64>) -> Result<()> {
-    use std::io::Write;
     let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("{name}.hgrm")))?);
-    writeln!(
-        f,
-        "{:>12} {:>14} {:>10} {:>14}\n",
-        "Value", "Percentile", "TotalCount", "1/(1-Percentile)"
-    )?;
-    let mut total = 0u64;
-    for v in h.iter_quantiles(5) {
-        total += v.count_since_last_iteration();
-        let q = v.quantile_iterated_to();
-        let us = v.value_iterated_to() as f64 / 1000.0;
-        if q < 1.0 {
-            writeln!(f, "{us:12.3} {q:2.12} {total:10} {:14.2}", 1.0 / (1.0 - q))?;
-        } else {
-            writeln!(f, "{us:12.3} {q:2.12} {total:10}")?;
-        }
-    }
-    writeln!(
-        f,
-        "#[Mean    = {:12.3}, StdDeviation   = {:12.3}]",
-        h.mean() / 1000.0,
-        h.stdev() / 1000.0
-    )?;
-    writeln!(
-        f,
-        "#[Max     = {:12.3}, Total count    = {:12}]",
-        h.max() as f64 / 1000.0,
-        h.len()
-    )?;
-    writeln!(
-        f,
-        "#[Buckets = {:12}, SubBuckets     = {:12}]",
-        h.buckets(),
-        h.distinct_values()
-    )?;
+    lsogp_sim::output::write_hgrm(h, &mut f)?;
+    std::io::Write::flush(&mut f)?;
     Ok(())
 }
 

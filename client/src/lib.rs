@@ -107,10 +107,20 @@ impl std::fmt::Debug for Client {
     }
 }
 
+/// Whether a participant only opens a service (clients) or may create it (the learner).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Open an existing service; fail if there is none.
+    Open,
+    /// Open it, or create it if it does not exist yet.
+    OpenOrCreate,
+}
+
 /// Open the sample service with the protocol's settings.
 pub fn open_samples(
     node: &Node<ipc::Service>,
     name: &str,
+    access: Access,
 ) -> Result<
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Sample, ()>,
     ClientError,
@@ -120,21 +130,25 @@ pub fn open_samples(
         .as_str()
         .try_into()
         .map_err(ipc)?;
-    node.service_builder(&sname)
+    let b = node
+        .service_builder(&sname)
         .publish_subscribe::<Sample>()
         .max_publishers(SAMPLES_MAX_PUBLISHERS)
         .max_subscribers(SAMPLES_MAX_SUBSCRIBERS)
         .subscriber_max_buffer_size(SAMPLES_BUFFER)
         .history_size(0)
-        .enable_safe_overflow(true)
-        .open()
-        .map_err(ipc)
+        .enable_safe_overflow(true);
+    match access {
+        Access::Open => b.open().map_err(ipc),
+        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
+    }
 }
 
 /// Open the query service with the protocol's settings.
 pub fn open_query(
     node: &Node<ipc::Service>,
     name: &str,
+    access: Access,
 ) -> Result<
     iceoryx2::service::port_factory::request_response::PortFactory<
         ipc::Service,
@@ -147,14 +161,17 @@ pub fn open_query(
 > {
     use wire::settings::*;
     let qname: ServiceName = wire::query_service(name).as_str().try_into().map_err(ipc)?;
-    node.service_builder(&qname)
+    let b = node
+        .service_builder(&qname)
         .request_response::<Request, Response>()
         .max_clients(QUERY_MAX_CLIENTS)
         .max_servers(QUERY_MAX_SERVERS)
         .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
-        .open()
-        .map_err(ipc)
+        .max_response_buffer_size(QUERY_RESPONSE_BUFFER);
+    match access {
+        Access::Open => b.open().map_err(ipc),
+        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
+    }
 }
 
 /// The port factory of `N/batch`.
@@ -167,19 +184,45 @@ pub type BatchFactory = iceoryx2::service::port_factory::request_response::PortF
 >;
 
 /// Open the batch prediction service with the protocol's settings.
-pub fn open_batch(node: &Node<ipc::Service>, name: &str) -> Result<BatchFactory, ClientError> {
+pub fn open_batch(
+    node: &Node<ipc::Service>,
+    name: &str,
+    access: Access,
+) -> Result<BatchFactory, ClientError> {
     use wire::settings::*;
     let bname: ServiceName = wire::batch_service(name).as_str().try_into().map_err(ipc)?;
-    node.service_builder(&bname)
+    let b = node
+        .service_builder(&bname)
         .request_response::<[f64], [f64]>()
         .request_user_header::<BatchHeader>()
         .response_user_header::<BatchHeader>()
         .max_clients(QUERY_MAX_CLIENTS)
         .max_servers(QUERY_MAX_SERVERS)
         .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
-        .open()
-        .map_err(ipc)
+        .max_response_buffer_size(QUERY_RESPONSE_BUFFER);
+    match access {
+        Access::Open => b.open().map_err(ipc),
+        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
+    }
+}
+
+/// Open the wake-up event service (event mode) with the protocol's settings.
+pub fn open_wake(
+    node: &Node<ipc::Service>,
+    name: &str,
+    access: Access,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, ClientError> {
+    use wire::settings::*;
+    let ename: ServiceName = wire::wake_service(name).as_str().try_into().map_err(ipc)?;
+    let b = node
+        .service_builder(&ename)
+        .event()
+        .max_notifiers(WAKE_MAX_NOTIFIERS)
+        .max_listeners(WAKE_MAX_LISTENERS);
+    match access {
+        Access::Open => b.open().map_err(ipc),
+        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
+    }
 }
 
 fn random_stream_id() -> u64 {
@@ -203,9 +246,9 @@ impl Client {
         let deadline = Instant::now() + timeout;
         let (samples, query, batch) = loop {
             match (
-                open_samples(&node, name),
-                open_query(&node, name),
-                open_batch(&node, name),
+                open_samples(&node, name, Access::Open),
+                open_query(&node, name, Access::Open),
+                open_batch(&node, name, Access::Open),
             ) {
                 (Ok(s), Ok(q), Ok(b)) => break (s, q, b),
                 _ if Instant::now() >= deadline => {
@@ -254,15 +297,7 @@ impl Client {
         let s = c.stats()?;
         c.dims = (s.input_dim as usize, s.output_dim as usize);
         if s.wait_mode == 1 {
-            let ename: ServiceName = wire::wake_service(name).as_str().try_into().map_err(ipc)?;
-            let wake = c
-                ._node
-                .service_builder(&ename)
-                .event()
-                .max_notifiers(wire::settings::WAKE_MAX_NOTIFIERS)
-                .max_listeners(wire::settings::WAKE_MAX_LISTENERS)
-                .open()
-                .map_err(ipc)?;
+            let wake = open_wake(&c._node, name, Access::Open)?;
             c.wake = Some(wake.notifier_builder().create().map_err(ipc)?);
         }
         Ok(c)

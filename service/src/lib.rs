@@ -425,54 +425,17 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     }
     // iceoryx2's default signal handling records SIGINT/SIGTERM; the loop polls it.
     let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
-    let sname: ServiceName = wire::samples_service(&cfg.name)
-        .as_str()
-        .try_into()
-        .map_err(ipc)?;
-    let qname: ServiceName = wire::query_service(&cfg.name)
-        .as_str()
-        .try_into()
-        .map_err(ipc)?;
-    let samples = node
-        .service_builder(&sname)
-        .publish_subscribe::<Sample>()
-        .max_publishers(SAMPLES_MAX_PUBLISHERS)
-        .max_subscribers(SAMPLES_MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(SAMPLES_BUFFER)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(ipc)?;
-    let query = node
-        .service_builder(&qname)
-        .request_response::<Request, Response>()
-        .max_clients(QUERY_MAX_CLIENTS)
-        .max_servers(QUERY_MAX_SERVERS)
-        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
-        .open_or_create()
-        .map_err(ipc)?;
+    // The protocol's service settings are defined once, in the client crate.
+    let access = lsogp_client::Access::OpenOrCreate;
+    let samples = lsogp_client::open_samples(&node, &cfg.name, access).map_err(ipc)?;
+    let query = lsogp_client::open_query(&node, &cfg.name, access).map_err(ipc)?;
     let subscriber = samples
         .subscriber_builder()
         .buffer_size(SAMPLES_BUFFER)
         .create()
         .map_err(ipc)?;
     let server = query.server_builder().create().map_err(ipc)?;
-    let bname: ServiceName = wire::batch_service(&cfg.name)
-        .as_str()
-        .try_into()
-        .map_err(ipc)?;
-    let batch = node
-        .service_builder(&bname)
-        .request_response::<[f64], [f64]>()
-        .request_user_header::<BatchHeader>()
-        .response_user_header::<BatchHeader>()
-        .max_clients(QUERY_MAX_CLIENTS)
-        .max_servers(QUERY_MAX_SERVERS)
-        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER)
-        .open_or_create()
-        .map_err(ipc)?;
+    let batch = lsogp_client::open_batch(&node, &cfg.name, access).map_err(ipc)?;
     let batch_server = batch
         .server_builder()
         .initial_max_slice_len(MAX_BATCH * 2 * MAX_DY)
@@ -647,17 +610,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             }
         }
         Wait::Event => {
-            let ename: ServiceName = wire::wake_service(&cfg.name)
-                .as_str()
-                .try_into()
-                .map_err(ipc)?;
-            let wake = node
-                .service_builder(&ename)
-                .event()
-                .max_notifiers(WAKE_MAX_NOTIFIERS)
-                .max_listeners(WAKE_MAX_LISTENERS)
-                .open_or_create()
-                .map_err(ipc)?;
+            let wake = lsogp_client::open_wake(&node, &cfg.name, access).map_err(ipc)?;
             let listener = wake.listener_builder().create().map_err(ipc)?;
             let waitset = WaitSetBuilder::new()
                 .create::<ipc::Service>()
