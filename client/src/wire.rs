@@ -233,7 +233,9 @@ impl Status {
     }
 }
 
-/// Service counters carried by every response (filled in full for [`Kind::Stats`]).
+/// Service counters carried by every response. Only a [`Kind::Stats`] response fills the
+/// model fields (`leaves`, `basis_points`, `depth`) and the request percentiles; the others
+/// leave them 0, since they cost a walk over the tree.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("lsogp::WireStats")]
 #[repr(C)]

@@ -233,6 +233,25 @@ impl State {
         true
     }
 
+    /// The service counters without the model's (which cost a walk over the tree): what every
+    /// response other than `Stats` carries.
+    fn counters_only(&self) -> WireStats {
+        let c = self.counters;
+        WireStats {
+            received: c.received,
+            learned: c.learned,
+            rejected: c.rejected,
+            dropped: c.dropped,
+            requests: c.requests,
+            bad_requests: c.bad_requests,
+            uptime_ns: self.started.elapsed().as_nanos() as u64,
+            input_dim: self.model.input_dim() as u64,
+            output_dim: self.model.output_dim() as u64,
+            wait_mode: self.wait_mode,
+            ..WireStats::default()
+        }
+    }
+
     fn stats(&self) -> WireStats {
         let st = self.model.stats();
         let c = self.counters;
@@ -359,7 +378,11 @@ impl State {
             self.counters.bad_requests += 1;
         }
         resp.learned_total = self.model.learned();
-        resp.stats = self.stats();
+        resp.stats = if kind == Some(Kind::Stats) {
+            self.stats()
+        } else {
+            self.counters_only()
+        };
     }
 
     /// A held request whose wait ran out: a `Timeout` status.
@@ -373,7 +396,7 @@ impl State {
         resp.learned_total = self.model.learned();
         self.counters.requests += 1;
         self.counters.bad_requests += 1;
-        resp.stats = self.stats();
+        resp.stats = self.counters_only();
     }
 
     /// Loan the response in shared memory, write it in place, send it. A client that died
