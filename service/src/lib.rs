@@ -427,6 +427,17 @@ fn predict_status(e: &PredictError) -> Status {
     }
 }
 
+/// The item a port's `receive` returned, or `None` after counting (and logging) its error.
+fn take<T, E: std::fmt::Debug>(r: Result<Option<T>, E>, count: &mut u64, port: &str) -> Option<T> {
+    match r {
+        Ok(v) => v,
+        Err(e) => {
+            port_error(count, port, &e);
+            None
+        }
+    }
+}
+
 fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
     *count += 1;
     // Log the first few and then every 1000th, never per sample.
@@ -504,13 +515,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         let mut busy = false;
         // Port errors (a peer that died mid-operation, a connection being torn down) must not
         // stop the service: count them and go on.
-        match subscriber.receive() {
-            Ok(Some(sample)) => {
-                st.on_sample(sample.payload());
-                busy = true;
-            }
-            Ok(None) => {}
-            Err(e) => port_error(&mut port_errors, "samples", &e),
+        if let Some(sample) = take(subscriber.receive(), &mut port_errors, "samples") {
+            st.on_sample(sample.payload());
+            busy = true;
         }
         // Held requests whose stream has caught up, or whose wait ran out.
         let mut i = 0;
@@ -528,15 +535,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 i += 1;
             }
         }
-        loop {
-            let active = match server.receive() {
-                Ok(Some(a)) => a,
-                Ok(None) => break,
-                Err(e) => {
-                    port_error(&mut port_errors, "query", &e);
-                    break;
-                }
-            };
+        while let Some(active) = take(server.receive(), &mut port_errors, "query") {
             busy = true;
             let t0 = Instant::now();
             let req = *active.payload();
@@ -547,15 +546,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 deferred.push((active, t0, t0 + wait));
             }
         }
-        loop {
-            let active = match batch_server.receive() {
-                Ok(Some(a)) => a,
-                Ok(None) => break,
-                Err(e) => {
-                    port_error(&mut port_errors, "batch", &e);
-                    break;
-                }
-            };
+        while let Some(active) = take(batch_server.receive(), &mut port_errors, "batch") {
             busy = true;
             let t0 = Instant::now();
             let h = *active.user_header();
