@@ -51,6 +51,21 @@ pub enum PredictionMode {
     },
 }
 
+impl std::str::FromStr for PredictionMode {
+    type Err = String;
+
+    /// `nearest` or `mixture:K` (the command-line spelling).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nearest" => Ok(Self::Nearest),
+            _ => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
+                Some(Ok(k)) => Ok(Self::Mixture { k }),
+                _ => Err(format!("expected `nearest` or `mixture:K`, got {s:?}")),
+            },
+        }
+    }
+}
+
 /// Whether the model is a tree of local models or one local model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -301,5 +316,19 @@ impl ValidParams {
     /// Whether all outputs share one `Ω` (equal noise on every output).
     pub fn shared_omega(&self) -> bool {
         self.n_omega == 1
+    }
+}
+
+#[cfg(test)]
+mod unit {
+    use super::*;
+
+    #[test]
+    fn prediction_mode_parses_its_command_line_spelling() {
+        assert_eq!("nearest".parse(), Ok(PredictionMode::Nearest));
+        assert_eq!("mixture:4".parse(), Ok(PredictionMode::Mixture { k: 4 }));
+        for bad in ["", "mixture", "mixture:x", "Nearest"] {
+            assert!(bad.parse::<PredictionMode>().is_err(), "{bad}");
+        }
     }
 }

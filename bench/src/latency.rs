@@ -17,7 +17,8 @@ use lsogp::{Estimate, Learner, LocalLearner, Params};
 use lsogp_client::Client;
 
 use crate::stream::Trajectory;
-use crate::{histogram, record, Micros};
+use lsogp_sim::output::LatencyUs;
+use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `latency`.
 #[derive(clap::Args)]
@@ -96,7 +97,7 @@ fn time_calls_at<L: Learner>(
 where
     L::QueryError: Send + Sync,
 {
-    let mut h = histogram();
+    let mut h = latency_histogram();
     let mut est = Estimate::new(7, 3);
     let start = Instant::now();
     for i in 0..calls {
@@ -175,11 +176,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut rows = Vec::new();
     let mut measure = |label: &str, h: hdrhistogram::Histogram<u64>| -> Result<()> {
         write_hgrm(&a.out, label, &h)?;
-        rows.push((
-            label.to_string(),
-            Micros::of(&h),
-            h.value_at_quantile(0.999) as f64 / 1000.0,
-        ));
+        rows.push((label.to_string(), LatencyUs::of(&h)));
         Ok(())
     };
     measure(
@@ -202,7 +199,7 @@ pub fn run(a: Args) -> Result<()> {
     let flat: Vec<f64> = xs.iter().flat_map(|x| x.iter().copied()).collect();
     let batch = &flat[..1000 * 7];
     let (mut bm, mut bv) = (vec![0.0; 1000 * 3], vec![0.0; 1000 * 3]);
-    let mut hb = histogram();
+    let mut hb = latency_histogram();
     for _ in 0..(a.calls / 100).max(10) {
         let t = Instant::now();
         remote.predict_batch(batch, &mut bm, &mut bv)?;
@@ -258,10 +255,10 @@ pub fn run(a: Args) -> Result<()> {
     let st = remote.stats()?;
     println!("| call | p50 µs | p99 µs | p99.9 µs | max µs |");
     println!("| --- | ---: | ---: | ---: | ---: |");
-    for (label, m, p999) in &rows {
+    for (label, m) in &rows {
         println!(
-            "| {label} | {:.1} | {:.1} | {p999:.1} | {:.1} |",
-            m.p50, m.p99, m.max
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            m.p50, m.p99, m.p999, m.max
         );
     }
     if let Some(c) = idle_cpu {

@@ -48,38 +48,3 @@ fn main() -> anyhow::Result<()> {
         Cmd::Latency(a) => latency::run(a),
     }
 }
-
-/// Percentile summary of a latency histogram recorded in nanoseconds, reported in µs.
-#[derive(serde::Serialize)]
-pub struct Micros {
-    /// Median.
-    pub p50: f64,
-    /// 99th percentile.
-    pub p99: f64,
-    /// Maximum.
-    pub max: f64,
-}
-
-impl Micros {
-    /// Summarise a histogram of nanoseconds.
-    pub fn of(h: &hdrhistogram::Histogram<u64>) -> Self {
-        let us = |ns: u64| ns as f64 / 1000.0;
-        Self {
-            p50: us(h.value_at_quantile(0.5)),
-            p99: us(h.value_at_quantile(0.99)),
-            max: us(h.max()),
-        }
-    }
-}
-
-/// A histogram for nanosecond latencies up to 100 s with 3 significant digits.
-#[allow(clippy::expect_used)]
-pub fn histogram() -> hdrhistogram::Histogram<u64> {
-    hdrhistogram::Histogram::new_with_bounds(1, 100_000_000_000, 3)
-        .expect("constant bounds are valid (low 1, high ≥ 2·low, 3 significant digits)")
-}
-
-/// Record a duration (saturating into the histogram's range).
-pub fn record(h: &mut hdrhistogram::Histogram<u64>, d: std::time::Duration) {
-    h.saturating_record(d.as_nanos().clamp(1, u128::from(u64::MAX)) as u64);
-}

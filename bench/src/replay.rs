@@ -6,7 +6,10 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use crate::{csvio, exact::ExactGp, histogram, record, Micros};
+use crate::csvio;
+use crate::exact::ExactGp;
+use lsogp_sim::output::LatencyUs;
+use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `replay`.
 #[derive(clap::Args)]
@@ -42,7 +45,7 @@ pub struct Args {
     #[arg(long, default_value_t = 100)]
     prune_after: usize,
     /// Prediction rule: `nearest` or `mixture:K`.
-    #[arg(long, default_value = "nearest", value_parser = parse_mode)]
+    #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
     predict: PredictionMode,
     /// One SOGP capped at r_max (Algorithm 1), no tree.
     #[arg(long, conflicts_with = "exact")]
@@ -50,16 +53,6 @@ pub struct Args {
     /// The exact batch GP (Cholesky on all training data) with the same hyperparameters.
     #[arg(long)]
     exact: bool,
-}
-
-fn parse_mode(s: &str) -> Result<PredictionMode, String> {
-    match s {
-        "nearest" => Ok(PredictionMode::Nearest),
-        _ => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
-            Some(Ok(k)) => Ok(PredictionMode::Mixture { k }),
-            _ => Err(format!("expected `nearest` or `mixture:K`, got {s:?}")),
-        },
-    }
 }
 
 #[derive(serde::Serialize)]
@@ -71,8 +64,8 @@ struct Summary {
     basis_points: usize,
     depth: usize,
     nmse: Vec<f64>,
-    update_us: Micros,
-    predict_us: Micros,
+    update_us: LatencyUs,
+    predict_us: LatencyUs,
     heap_bytes: usize,
 }
 
@@ -137,8 +130,8 @@ pub fn run(a: Args) -> Result<()> {
     .check()
     .context("invalid learner parameters")?;
     let (dy, n_test) = (train.dy, test.x.len());
-    let mut upd = histogram();
-    let mut pre = histogram();
+    let mut upd = latency_histogram();
+    let mut pre = latency_histogram();
     let mut means = vec![vec![0.0; dy]; n_test];
     let mut vars = vec![vec![0.0; dy]; n_test];
     let summary = if a.exact {
@@ -160,8 +153,8 @@ pub fn run(a: Args) -> Result<()> {
             basis_points: train.x.len(),
             depth: 0,
             nmse: nmse(&means, &test.y),
-            update_us: Micros::of(&upd),
-            predict_us: Micros::of(&pre),
+            update_us: LatencyUs::of(&upd),
+            predict_us: LatencyUs::of(&pre),
             heap_bytes: 8 * train.x.len() * train.x.len(),
         }
     } else {
@@ -187,8 +180,8 @@ pub fn run(a: Args) -> Result<()> {
             basis_points: st.basis_points,
             depth: st.depth,
             nmse: nmse(&means, &test.y),
-            update_us: Micros::of(&upd),
-            predict_us: Micros::of(&pre),
+            update_us: LatencyUs::of(&upd),
+            predict_us: LatencyUs::of(&pre),
             heap_bytes: st.heap_bytes,
         }
     };

@@ -13,7 +13,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
 
-use crate::{histogram, record, Micros};
+use lsogp_sim::output::LatencyUs;
+use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `stream`.
 #[derive(clap::Args)]
@@ -32,8 +33,8 @@ pub struct Args {
     #[arg(long, default_value_t = 200)]
     r_max: usize,
     /// Prediction rule: `nearest` or `mixture:K`.
-    #[arg(long, default_value = "nearest")]
-    predict: String,
+    #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
+    predict: PredictionMode,
     /// Random seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -127,9 +128,9 @@ impl Trajectory {
 #[derive(serde::Serialize)]
 struct Checkpoint {
     samples: usize,
-    learn_us: Micros,
-    predict_us: Micros,
-    jacobian_us: Micros,
+    learn_us: LatencyUs,
+    predict_us: LatencyUs,
+    jacobian_us: LatencyUs,
     leaves: usize,
     depth: usize,
     basis_points: usize,
@@ -142,13 +143,7 @@ struct Checkpoint {
 
 /// Run `stream`.
 pub fn run(a: Args) -> Result<()> {
-    let mode = match a.predict.as_str() {
-        "nearest" => PredictionMode::Nearest,
-        s => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
-            Some(Ok(k)) => PredictionMode::Mixture { k },
-            _ => anyhow::bail!("--predict: expected `nearest` or `mixture:K`, got {s:?}"),
-        },
-    };
+    let mode = a.predict;
     let params = Params {
         r_max: a.r_max,
         max_children: a.r_max,
@@ -174,7 +169,7 @@ pub fn run(a: Args) -> Result<()> {
     let held_out: Vec<([f64; 7], [f64; 3])> = (0..1000).map(|_| held.next_sample()).collect();
     let queries: Vec<[f64; 7]> = held_out.iter().map(|s| s.0).collect();
     let truth: Vec<Vec<f64>> = held_out.iter().map(|s| chain_fk(&s.0).to_vec()).collect();
-    let mut window = histogram();
+    let mut window = latency_histogram();
     let mut out = Vec::new();
     let (mut mean, mut var, mut jac, mut vg) = ([0.0; 3], [0.0; 3], [0.0; 21], [0.0; 21]);
     eprintln!(
@@ -201,7 +196,7 @@ pub fn run(a: Args) -> Result<()> {
             record(&mut window, d);
         }
         if checkpoints.contains(&t) {
-            let (mut hp, mut hj) = (histogram(), histogram());
+            let (mut hp, mut hj) = (latency_histogram(), latency_histogram());
             let mut preds = Vec::with_capacity(queries.len());
             for q in &queries {
                 let t1 = Instant::now();
@@ -215,9 +210,9 @@ pub fn run(a: Args) -> Result<()> {
             let st = m.stats();
             let c = Checkpoint {
                 samples: t,
-                learn_us: Micros::of(&window),
-                predict_us: Micros::of(&hp),
-                jacobian_us: Micros::of(&hj),
+                learn_us: LatencyUs::of(&window),
+                predict_us: LatencyUs::of(&hp),
+                jacobian_us: LatencyUs::of(&hj),
                 leaves: st.leaves,
                 depth: st.depth,
                 basis_points: st.basis_points,

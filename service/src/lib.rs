@@ -252,26 +252,17 @@ impl State {
         }
     }
 
+    /// Everything, for a `Stats` request: the counters plus the model and request figures.
     fn stats(&self) -> WireStats {
         let st = self.model.stats();
-        let c = self.counters;
         WireStats {
-            received: c.received,
-            learned: c.learned,
-            rejected: c.rejected,
-            dropped: c.dropped,
-            requests: c.requests,
-            bad_requests: c.bad_requests,
             leaves: st.leaves as u64,
             basis_points: st.basis_points as u64,
             depth: st.depth as u64,
-            uptime_ns: self.started.elapsed().as_nanos() as u64,
-            input_dim: self.model.input_dim() as u64,
-            output_dim: self.model.output_dim() as u64,
             request_p50_ns: self.request_ns.value_at_quantile(0.5),
             request_p99_ns: self.request_ns.value_at_quantile(0.99),
             request_max_ns: self.request_ns.max(),
-            wait_mode: self.wait_mode,
+            ..self.counters_only()
         }
     }
 

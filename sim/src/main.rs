@@ -47,7 +47,7 @@ struct RunArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Prediction rule of the learner: `nearest` (the paper) or `mixture:K`.
-    #[arg(long, default_value = "nearest", value_parser = parse_mode)]
+    #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
     predict: PredictionMode,
     /// Skip the PNG plots.
     #[arg(long)]
@@ -61,16 +61,6 @@ fn parse_goal(s: &str) -> Result<DVec3, String> {
             Ok(DVec3::new(v[0], v[1], v[2]))
         }
         _ => Err(format!("expected three finite numbers `a,b,c`, got {s:?}")),
-    }
-}
-
-fn parse_mode(s: &str) -> Result<PredictionMode, String> {
-    match s {
-        "nearest" => Ok(PredictionMode::Nearest),
-        _ => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
-            Some(Ok(k)) => Ok(PredictionMode::Mixture { k }),
-            _ => Err(format!("expected `nearest` or `mixture:K`, got {s:?}")),
-        },
     }
 }
 

@@ -108,6 +108,11 @@ pub fn latency_histogram() -> hdrhistogram::Histogram<u64> {
         .expect("constant bounds are valid (low 1, high ≥ 2·low, 3 significant digits)")
 }
 
+/// Record a duration in nanoseconds (saturating into the histogram's range).
+pub fn record(h: &mut hdrhistogram::Histogram<u64>, d: std::time::Duration) {
+    h.saturating_record(d.as_nanos().clamp(1, u128::from(u64::MAX)) as u64);
+}
+
 fn frobenius_error(est: &[f64], truth: &[f64]) -> f64 {
     let num: f64 = est.iter().zip(truth).map(|(a, b)| (a - b) * (a - b)).sum();
     let den: f64 = truth.iter().map(|b| b * b).sum();
@@ -172,7 +177,7 @@ where
         }
         let t4 = Instant::now();
         let total = (t2 - t0) + (t4 - t3);
-        latency.saturating_record(total.as_nanos().clamp(1, u128::from(u64::MAX)) as u64);
+        record(&mut latency, total);
         let (leaves, basis_points) = model_size(learner);
         let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
         iterations.push(Iteration {
