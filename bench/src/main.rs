@@ -42,6 +42,7 @@ enum Cmd {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    lsogp_client::quiet_iceoryx2_logs();
     match cli.cmd {
         Cmd::Replay(a) => replay::run(a),
         Cmd::Stream(a) => stream::run(a),

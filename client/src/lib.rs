@@ -76,6 +76,15 @@ type Notifier = iceoryx2::port::notifier::Notifier<ipc::Service>;
 type BatchClient =
     iceoryx2::port::client::Client<ipc::Service, [f64], BatchHeader, [f64], BatchHeader>;
 type ReqClient = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
+type SamplesFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Sample, ()>;
+type QueryFactory = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    Request,
+    (),
+    Response,
+    (),
+>;
 
 /// A connection to one learner service. Not `Send` (iceoryx2 ports are not).
 pub struct Client {
@@ -94,6 +103,9 @@ pub struct Client {
     batch: BatchClient,
     /// Origin of the samples' monotonic timestamps.
     epoch: Instant,
+    /// The two services, kept to see whether the learner's ports are present.
+    samples: SamplesFactory,
+    query: QueryFactory,
 }
 
 impl std::fmt::Debug for Client {
@@ -238,6 +250,49 @@ fn random_stream_id() -> u64 {
     (z ^ (z >> 31)).max(1)
 }
 
+/// Remove the iceoryx2 resources of nodes whose processes died (a `kill -9` leaves them
+/// behind, and with them a dead service's ports). Returns how many nodes were removed.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut removed = 0;
+    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                removed += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    removed
+}
+
+/// Let iceoryx2 log only errors unless the environment variable `IOX2_LOG_LEVEL` says
+/// otherwise (its default level warns on every start that no config file was found, which
+/// is the normal case: the protocol sets every service setting itself).
+pub fn quiet_iceoryx2_logs() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
+
+/// Whether any of the four services of model `name` (`N/samples`, `N/query`, `N/batch`,
+/// `N/wake`) exists: a running service, or a client still holding them open. After every
+/// participant has exited (or its dead node was cleaned up) this is `false`.
+pub fn service_exists(name: &str) -> bool {
+    use iceoryx2::service::messaging_pattern::MessagingPattern as P;
+    let cfg = iceoryx2::config::Config::global_config();
+    [
+        (wire::samples_service(name), P::PublishSubscribe),
+        (wire::query_service(name), P::RequestResponse),
+        (wire::batch_service(name), P::RequestResponse),
+        (wire::wake_service(name), P::Event),
+    ]
+    .iter()
+    .any(|(n, p)| {
+        ServiceName::new(n)
+            .ok()
+            .and_then(|sn| ipc::Service::does_exist(&sn, cfg, *p).ok())
+            .unwrap_or(false)
+    })
+}
+
 impl Client {
     /// Connect to the service `name`, waiting up to `timeout` for it to appear; `timeout` is
     /// also the default per-call timeout.
@@ -279,6 +334,8 @@ impl Client {
             std::thread::sleep(Duration::from_millis(1));
         }
         let mut c = Self {
+            samples,
+            query,
             name: name.to_string(),
             timeout,
             _node: node,
@@ -321,6 +378,29 @@ impl Client {
     /// The last response received (status, counters, server time).
     pub fn last_response(&self) -> &Response {
         &self.last
+    }
+
+    /// Whether a learner is attached: a subscriber on `N/samples` and a server on `N/query`.
+    /// A service that was killed (`kill -9`) stays attached until its dead node's resources
+    /// are removed, by [`cleanup_dead_nodes`] or by the next service's start; a restarted
+    /// service attaches to this client's existing ports, so calls succeed again without
+    /// reconnecting.
+    pub fn service_available(&self) -> bool {
+        self.query.dynamic_config().number_of_servers() > 0
+            && self.samples.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Whether this process received SIGINT or SIGTERM. Creating an iceoryx2 node (as
+    /// [`Client::connect`] does) installs iceoryx2's termination handlers, so Ctrl-C no longer
+    /// ends the process by itself: a long-running loop polls this and returns.
+    pub fn termination_requested(&self) -> bool {
+        self._node.wait(Duration::ZERO).is_err()
+    }
+
+    /// The part of a query's round trip `rtt` spent waiting for this client's sample to be
+    /// learned, from the last response (PROTOCOL.md: `min(max(held_ns, learn_ns), rtt)`).
+    pub fn wait_for_learned(&self, rtt: Duration) -> Duration {
+        Duration::from_nanos(self.last.held_ns.max(self.last.learn_ns)).min(rtt)
     }
 
     /// Set the per-call timeout.

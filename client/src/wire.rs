@@ -6,7 +6,7 @@ use iceoryx2::prelude::*;
 
 /// Protocol version carried by every message. A mismatch is answered with
 /// [`Status::BadVersion`] (requests) or counted as rejected (samples).
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Largest input dimension on the wire.
 pub const MAX_DX: usize = 32;
 /// Largest output dimension on the wire.
@@ -307,6 +307,12 @@ pub struct Response {
     pub var_grad: [f64; MAX_DY * MAX_DX],
     /// Counters.
     pub stats: WireStats,
+    /// How long the service held the request until its stream had been processed up to
+    /// `min_learned_seq`, ns (0 when it was answerable on arrival).
+    pub held_ns: u64,
+    /// Service time spent learning the stream's sample `stream_seq` (the last one processed),
+    /// ns; 0 for a request that names no stream.
+    pub learn_ns: u64,
 }
 
 impl Default for Response {
@@ -326,6 +332,8 @@ impl Default for Response {
             jacobian: [0.0; MAX_DY * MAX_DX],
             var_grad: [0.0; MAX_DY * MAX_DX],
             stats: WireStats::default(),
+            held_ns: 0,
+            learn_ns: 0,
         }
     }
 }
@@ -361,8 +369,16 @@ mod layout {
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
-            size_of::<Response>(),
+            offset_of!(Response, held_ns),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8
+        );
+        assert_eq!(
+            offset_of!(Response, learn_ns),
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8 + 8
+        );
+        assert_eq!(
+            size_of::<Response>(),
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8 + 16
         );
     }
 }

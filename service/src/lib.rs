@@ -157,19 +157,7 @@ fn ipc<E: std::fmt::Debug>(e: E) -> ServiceError {
     ServiceError::Ipc(format!("{e:?}"))
 }
 
-/// Remove the iceoryx2 resources of nodes whose processes died (a `kill -9` leaves them).
-pub fn cleanup_dead_nodes() -> usize {
-    let mut removed = 0;
-    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            if view.try_remove_stale_resources().is_ok() {
-                removed += 1;
-            }
-        }
-        CallbackProgression::Continue
-    });
-    removed
-}
+pub use lsogp_client::cleanup_dead_nodes;
 
 /// Counters of a running service.
 #[derive(Debug, Clone, Copy, Default)]
@@ -197,6 +185,8 @@ struct State {
     request_ns: hdrhistogram::Histogram<u64>,
     /// 0 spin, 1 event (reported to clients).
     wait_mode: u64,
+    /// Per stream: service time spent learning its last processed sample, ns.
+    learn_ns: HashMap<u64, u64>,
 }
 
 impl State {
@@ -270,7 +260,9 @@ impl State {
         self.counters.received += 1;
         let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
         let ok_shape = s.version == PROTOCOL_VERSION && s.dx as usize == dx && s.dy as usize == dy;
+        let t0 = Instant::now();
         let learned = ok_shape && self.model.learn(&s.x[..dx], &s.y[..dy]).is_ok();
+        let ns = t0.elapsed().as_nanos() as u64;
         if learned {
             self.counters.learned += 1;
         } else {
@@ -288,6 +280,7 @@ impl State {
                 );
             }
             *prev = (*prev).max(s.seq);
+            *self.learn_ns.entry(s.stream_id).or_insert(0) = ns;
         }
     }
 
@@ -392,9 +385,23 @@ impl State {
 
     /// Loan the response in shared memory, write it in place, send it. A client that died
     /// mid-request leaves a broken connection: the loan or send fails and is ignored.
-    fn reply(&mut self, active: ActiveReq, r: &Request, received: Instant, timed_out: bool) {
+    /// `held` is how long the request waited for its stream (zero if answered on arrival).
+    fn reply(
+        &mut self,
+        active: ActiveReq,
+        r: &Request,
+        received: Instant,
+        held: Duration,
+        timed_out: bool,
+    ) {
         if let Ok(mut slot) = active.loan() {
             let out = slot.payload_mut();
+            out.held_ns = held.as_nanos() as u64;
+            out.learn_ns = if r.stream_id == 0 {
+                0
+            } else {
+                self.learn_ns.get(&r.stream_id).copied().unwrap_or(0)
+            };
             if timed_out {
                 self.timeout_into(r, out);
             } else {
@@ -495,6 +502,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
         wait_mode: u64::from(cfg.wait == Wait::Event),
+        learn_ns: HashMap::new(),
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
@@ -517,11 +525,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let req = *deferred[i].0.payload();
             if !st.must_wait(&req) {
                 let (a, t0, _) = deferred.swap_remove(i);
-                st.reply(a, &req, t0, false);
+                st.reply(a, &req, t0, now - t0, false);
                 busy = true;
             } else if now >= deferred[i].2 {
                 let (a, t0, _) = deferred.swap_remove(i);
-                st.reply(a, &req, t0, true);
+                st.reply(a, &req, t0, now - t0, true);
             } else {
                 i += 1;
             }
@@ -531,7 +539,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let t0 = Instant::now();
             let req = *active.payload();
             if !st.must_wait(&req) {
-                st.reply(active, &req, t0, false);
+                st.reply(active, &req, t0, Duration::ZERO, false);
             } else {
                 let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
                 deferred.push((active, t0, t0 + wait));

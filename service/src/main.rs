@@ -137,6 +137,7 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    lsogp_client::quiet_iceoryx2_logs();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -10,15 +10,21 @@
 //!   proportional to the distance to the goal, and the two tasks.
 //! - [`runner`]: the loop, written against [`lsogp::Learner`], so the same code runs with the
 //!   in-process model and over IPC.
+//! - [`stream`]: the simulator as its own process, streaming to `lsogp-service` at a fixed
+//!   rate with absolute deadlines and closing the same loop over iceoryx2 IPC.
+//! - [`demo`]: the learner service as a child process of the simulator binary (started,
+//!   watched and stopped), used by `lsogp-sim demo`.
 //! - [`output`] and [`plot`]: `iterations.csv`, `summary.json`, `latency.hgrm`, PNG plots.
 //!
 //! [`Plant`] bundles each experiment's settings (Table I and the documented controller gains).
 
 pub mod control;
+pub mod demo;
 pub mod output;
 pub mod plants;
 pub mod plot;
 pub mod runner;
+pub mod stream;
 
 use control::{ArmTask, Dls, MecanumTask, Task};
 use glam::DVec3;
@@ -99,6 +105,24 @@ impl Plant {
             seed,
             noise_std: self.noise_std(),
             dls: self.controller(),
+        }
+    }
+
+    /// A new random goal after one was reached (`--duration` runs): for the mecanum robot a
+    /// pose 2–5 m from the current position in a random direction with a random heading; for
+    /// the arm a random reachable point at least 0.3 m from the end effector.
+    pub fn next_goal<R: rand::Rng>(self, state: DVec3, rng: &mut R) -> DVec3 {
+        match self {
+            Plant::Mecanum => {
+                let r = rng.random_range(2.0..5.0);
+                let phi = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                let heading = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                DVec3::new(state.x + r * phi.cos(), state.y + r * phi.sin(), heading)
+            }
+            Plant::Arm => {
+                let arm = plants::SpiralArm::standard();
+                ArmTask::random_goal(&arm, state, 0.3, rng)
+            }
         }
     }
 

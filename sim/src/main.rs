@@ -1,7 +1,15 @@
-//! `lsogp-sim`: run the paper's experiments in process.
+//! `lsogp-sim`: run the paper's experiments in process, or as a separate process streaming
+//! to the learner service over IPC.
 //!
-//! `lsogp-sim run mecanum|arm [--seed N] [--seeds N] [--goal a,b,c] [--max-iterations N]
-//! [--out DIR] [--predict nearest|mixture:K]`
+//! - `lsogp-sim run mecanum|arm [--seed N] [--seeds N] [--goal a,b,c] [--max-iterations N]
+//!   [--out DIR] [--predict nearest|mixture:K]`: in process.
+//! - `lsogp-sim stream mecanum|arm --service NAME --rate-hz HZ [--seed N] [--seeds N]
+//!   [--duration S | --until-goal] [--open-loop] [--out DIR]`: over IPC at a fixed rate.
+//! - `lsogp-sim demo`: start the service as a child, run both tasks through it, print a table.
+//! - `lsogp-sim serve --name N --plant P [--wait event|spin]`: the learner service in this
+//!   binary (what the demo starts).
+//! - `lsogp-sim timer [--rate-hz HZ] [--duration S]`: the scheduler alone, to see how
+//!   precisely this machine wakes a thread.
 
 use std::path::PathBuf;
 
@@ -12,6 +20,8 @@ use lsogp::{LocalLearner, PredictionMode};
 use lsogp_sim::output::{write_run, LatencyUs, Summary};
 use lsogp_sim::runner::{latency_histogram, run};
 use lsogp_sim::Plant;
+
+mod cli;
 
 /// Closed-loop experiments of the LSOGP paper with a learner that starts empty.
 #[derive(Parser)]
@@ -25,6 +35,16 @@ struct Cli {
 enum Cmd {
     /// Run one experiment (or a batch over seeds) in process and write its outputs.
     Run(RunArgs),
+    /// Stream to a running learner service at a fixed rate and close the loop over IPC.
+    Stream(cli::StreamArgs),
+    /// Start the learner service as a child, run the mecanum and the arm task through it at
+    /// 100 Hz and at 1 kHz, stop it, print a table against the paper's figures.
+    Demo(cli::DemoArgs),
+    /// Run the learner service for a plant in this process (Table I parameters).
+    Serve(cli::ServeArgs),
+    /// The fixed-rate scheduler alone (no IPC): how late this machine wakes a sleeping
+    /// thread, the floor under the stream's deadline misses.
+    Timer(cli::TimerArgs),
 }
 
 #[derive(clap::Args)]
@@ -54,7 +74,7 @@ struct RunArgs {
     no_plots: bool,
 }
 
-fn parse_goal(s: &str) -> Result<DVec3, String> {
+pub(crate) fn parse_goal(s: &str) -> Result<DVec3, String> {
     let v: Result<Vec<f64>, _> = s.split(',').map(|p| p.trim().parse::<f64>()).collect();
     match v {
         Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => {
@@ -102,7 +122,14 @@ fn run_one(
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    let Cmd::Run(a) = cli.cmd;
+    lsogp_client::quiet_iceoryx2_logs();
+    let a = match cli.cmd {
+        Cmd::Run(a) => a,
+        Cmd::Stream(a) => return cli::stream(a),
+        Cmd::Demo(a) => return cli::demo(a),
+        Cmd::Serve(a) => return cli::serve(a),
+        Cmd::Timer(a) => return cli::timer(a),
+    };
     let out = a
         .out
         .clone()

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use crate::plot;
-use crate::runner::RunResult;
+use crate::runner::{Parts, RunResult};
 
 /// Latency percentiles in µs.
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize, PartialEq)]
@@ -37,6 +37,31 @@ impl LatencyUs {
     }
 }
 
+/// Per-part latency percentiles (see [`crate::runner::Iteration`] for the parts).
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct PartsUs {
+    /// `learn` (publish over IPC).
+    pub learn: LatencyUs,
+    /// Waiting for the sample to be learned.
+    pub wait: LatencyUs,
+    /// The rest of the Jacobian query.
+    pub jacobian: LatencyUs,
+    /// The controller step.
+    pub control: LatencyUs,
+}
+
+impl PartsUs {
+    /// Percentiles of each part.
+    pub fn of(p: &Parts) -> Self {
+        Self {
+            learn: LatencyUs::of(&p.learn),
+            wait: LatencyUs::of(&p.wait),
+            jacobian: LatencyUs::of(&p.jacobian),
+            control: LatencyUs::of(&p.control),
+        }
+    }
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct Summary {
@@ -46,14 +71,16 @@ pub struct Summary {
     pub seed: u64,
     /// Whether the goal was reached.
     pub reached: bool,
-    /// Iterations run (the iteration that reached the goal, if it was reached).
+    /// Iterations until the (first) goal was reached, or all iterations run if it was not.
     pub iterations: usize,
     /// Distance to the goal at the end.
     pub final_error: f64,
     /// The goal.
     pub goal: [f64; 3],
-    /// Per-iteration time (learn + jacobian + control).
+    /// Per-iteration time, from taking the sample to applying the control.
     pub latency_us: LatencyUs,
+    /// Its parts.
+    pub latency_parts_us: PartsUs,
     /// Leaves at the end.
     pub leaves: usize,
     /// Basis points at the end.
@@ -70,10 +97,11 @@ impl Summary {
             task: task.to_string(),
             seed,
             reached: r.reached,
-            iterations: r.iterations.len(),
+            iterations: r.first_goal_iterations,
             final_error: r.final_error,
             goal: r.goal.to_array(),
             latency_us: LatencyUs::of(&r.latency),
+            latency_parts_us: PartsUs::of(&r.parts),
             leaves: last.map_or(0, |i| i.leaves),
             basis_points: last.map_or(0, |i| i.basis_points),
             final_jacobian_error: last.map_or(f64::NAN, |i| i.jacobian_error),
@@ -126,20 +154,19 @@ pub fn write_hgrm(h: &hdrhistogram::Histogram<u64>, w: &mut impl Write) -> std::
     Ok(())
 }
 
-/// Write every output of a run into `dir` (created if needed).
-pub fn write_run(dir: &Path, task: &str, seed: u64, r: &RunResult, plots: bool) -> Result<Summary> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+/// Write `iterations.csv`.
+pub fn write_iterations(path: &Path, r: &RunResult) -> Result<()> {
     let mut csv = std::io::BufWriter::new(
-        std::fs::File::create(dir.join("iterations.csv")).context("iterations.csv")?,
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
     );
     writeln!(
         csv,
-        "iter,time,s0,s1,s2,distance,jacobian_error,learn_us,jacobian_us,control_us,total_us,leaves,basis_points"
+        "iter,time,s0,s1,s2,distance,jacobian_error,learn_us,wait_us,jacobian_us,control_us,total_us,late_us,answered,goal_index,leaves,basis_points"
     )?;
     for i in &r.iterations {
         writeln!(
             csv,
-            "{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{},{}",
+            "{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
             i.iter,
             i.time,
             i.state[0],
@@ -148,24 +175,59 @@ pub fn write_run(dir: &Path, task: &str, seed: u64, r: &RunResult, plots: bool) 
             i.distance,
             i.jacobian_error,
             i.learn_us,
+            i.wait_us,
             i.jacobian_us,
             i.control_us,
             i.total_us,
+            i.late_us,
+            u8::from(i.answered),
+            i.goal_index,
             i.leaves,
             i.basis_points
         )?;
     }
     csv.flush()?;
+    Ok(())
+}
+
+/// Write a histogram to `path` in the `.hgrm` text format ([`write_hgrm`]).
+pub fn write_hgrm_file(path: &Path, h: &hdrhistogram::Histogram<u64>) -> Result<()> {
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+    );
+    write_hgrm(h, &mut w)?;
+    w.flush()?;
+    Ok(())
+}
+
+/// Write the files every run has into `dir` (created if needed): `iterations.csv`,
+/// `latency.hgrm` (the whole iteration) and `latency-{learn,wait,jacobian,control}.hgrm`,
+/// and with `plots` the PNGs of [`plot::run_plots`]. `summary.json` is the caller's.
+pub fn write_common(dir: &Path, task: &str, r: &RunResult, plots: bool) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    write_iterations(&dir.join("iterations.csv"), r)?;
+    write_hgrm_file(&dir.join("latency.hgrm"), &r.latency)?;
+    for (name, h) in [
+        ("learn", &r.parts.learn),
+        ("wait", &r.parts.wait),
+        ("jacobian", &r.parts.jacobian),
+        ("control", &r.parts.control),
+    ] {
+        write_hgrm_file(&dir.join(format!("latency-{name}.hgrm")), h)?;
+    }
+    if plots {
+        plot::run_plots(dir, task, r)?;
+    }
+    Ok(())
+}
+
+/// Write every output of an in-process run into `dir` (created if needed).
+pub fn write_run(dir: &Path, task: &str, seed: u64, r: &RunResult, plots: bool) -> Result<Summary> {
+    write_common(dir, task, r, plots)?;
     let summary = Summary::of(task, seed, r);
     std::fs::write(
         dir.join("summary.json"),
         serde_json::to_string_pretty(&summary)? + "\n",
     )?;
-    let mut hgrm = std::io::BufWriter::new(std::fs::File::create(dir.join("latency.hgrm"))?);
-    write_hgrm(&r.latency, &mut hgrm)?;
-    hgrm.flush()?;
-    if plots {
-        plot::run_plots(dir, task, r)?;
-    }
     Ok(summary)
 }

@@ -1,7 +1,8 @@
 //! PNG plots with plotters (pure-Rust rendering, DejaVu Sans embedded, so no system fonts or
 //! libraries are needed): the trajectory (the paper's Fig. 2(b); for the arm the end-effector
 //! path in two projections with the goal sphere), the distance to the goal per iteration
-//! (Fig. 2(c)) and the time per iteration (Fig. 2(d)).
+//! (Fig. 2(c)), the time per iteration (Fig. 2(d)) and the latency percentile curve
+//! (HdrHistogram style: latency against `1/(1 − q)` on log axes, with the paper's 20 ms line).
 
 use std::path::Path;
 use std::sync::Once;
@@ -164,7 +165,110 @@ where
     Ok(())
 }
 
-/// The three plots of a run: `trajectory.png`, `distance.png`, `time.png`.
+/// Latency percentile curves (HdrHistogram's percentile-distribution plot): for each
+/// `(label, histogram of ns)`, latency in µs against the percentile on a `1/(1 − q)` log axis
+/// (ticks 0 %, 90 %, 99 %, 99.9 %, …), log latency axis; `bound_us` draws a horizontal line
+/// (the paper's 20 ms per iteration).
+pub fn percentile_plot(
+    file: &Path,
+    title: &str,
+    curves: &[(&str, &hdrhistogram::Histogram<u64>)],
+    bound_us: Option<f64>,
+) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(file, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let pts: Vec<Vec<(f64, f64)>> = curves
+        .iter()
+        .map(|(_, h)| {
+            h.iter_quantiles(5)
+                .filter(|v| v.quantile_iterated_to() < 1.0)
+                .map(|v| {
+                    (
+                        1.0 / (1.0 - v.quantile_iterated_to()),
+                        (v.value_iterated_to() as f64 / 1e3).max(1e-3),
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    let xmax = pts
+        .iter()
+        .flatten()
+        .map(|p| p.0)
+        .fold(10.0f64, f64::max)
+        .min(1e7);
+    let ys = pts.iter().flatten().map(|p| p.1);
+    let mut ylo = ys.clone().fold(f64::INFINITY, f64::min);
+    let mut yhi = ys.fold(0.0f64, f64::max);
+    for (_, h) in curves {
+        yhi = yhi.max(h.max() as f64 / 1e3);
+    }
+    if let Some(b) = bound_us {
+        yhi = yhi.max(b);
+    }
+    if !ylo.is_finite() {
+        ylo = 1.0;
+    }
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(
+            (1f64..xmax * 1.5).log_scale(),
+            (ylo * 0.7..yhi * 1.6).log_scale(),
+        )
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("percentile")
+        .y_desc("latency [µs]")
+        .x_label_formatter(&|v| {
+            let q = 100.0 * (1.0 - 1.0 / v);
+            if q < 0.5 {
+                "0%".to_string()
+            } else {
+                format!("{}%", (q * 1000.0).round() / 1000.0)
+            }
+        })
+        .draw()
+        .map_err(err)?;
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    for (i, ((label, h), p)) in curves.iter().zip(&pts).enumerate() {
+        let c = colours[i % colours.len()];
+        let mut p = p.clone();
+        // The maximum, at the right edge.
+        p.push((xmax, (h.max() as f64 / 1e3).max(1e-3)));
+        chart
+            .draw_series(LineSeries::new(p, c.stroke_width(2)))
+            .map_err(err)?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+    }
+    if let Some(b) = bound_us {
+        chart
+            .draw_series(LineSeries::new(
+                vec![(1.0, b), (xmax * 1.5, b)],
+                BLACK.stroke_width(1),
+            ))
+            .map_err(err)?
+            .label("paper: 20 ms per iteration")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// The plots of a run: `trajectory.png`, `distance.png`, `time.png` (latency per
+/// iteration) and `percentiles.png`.
 pub fn run_plots(dir: &Path, task: &str, r: &RunResult) -> Result<()> {
     register_font();
     let states: Vec<[f64; 3]> = r.iterations.iter().map(|i| i.state).collect();
@@ -221,10 +325,22 @@ pub fn run_plots(dir: &Path, task: &str, r: &RunResult) -> Result<()> {
     let time: Vec<f64> = r.iterations.iter().map(|i| i.total_us).collect();
     series(
         &dir.join("time.png"),
-        "time per iteration (learn + jacobian + control)",
+        "time per iteration (sample taken to control applied)",
         "µs",
         &time,
         false,
+    )?;
+    percentile_plot(
+        &dir.join("percentiles.png"),
+        &format!("{task}: iteration latency percentiles"),
+        &[
+            ("iteration", &r.latency),
+            ("learn", &r.parts.learn),
+            ("wait for learned", &r.parts.wait),
+            ("jacobian", &r.parts.jacobian),
+            ("control", &r.parts.control),
+        ],
+        Some(20_000.0),
     )?;
     Ok(())
 }

@@ -1,12 +1,16 @@
 //! The closed loop of Section IV, written once against [`lsogp::Learner`] so that it runs the
 //! same with the in-process model and with the IPC client.
 //!
-//! One iteration: apply `x_T` to the plant → observe `y_T = f(x_T) + ε` → `learn(x_T, y_T)`
-//! (returns its sequence number) → `jacobian(x_T)` once that sample is learned → `Δy` from
-//! the task → damped-least-squares step to `x_{T+1}`. The iteration time is learn + jacobian +
-//! control (the plant's own simulation is not part of the controller's budget).
+//! One iteration ([`Controller::step`]): apply `x_T` to the plant → observe
+//! `y_T = f(x_T) + ε` (the sample is *taken*) → `learn(x_T, y_T)` (returns its sequence
+//! number) → `jacobian(x_T)` once that sample is learned → `Δy` from the task →
+//! damped-least-squares step to `x_{T+1}` (the control is *applied*). The iteration time is
+//! from taking the sample to applying the control; the plant's own simulation and the scoring
+//! of the learned Jacobian against the analytic one are outside it. [`run`] repeats the step
+//! in process until the goal is reached; the fixed-rate IPC loop of [`crate::stream`] calls
+//! the same step at each deadline.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use glam::DVec3;
 use lsogp::{Estimate, Learner};
@@ -40,20 +44,65 @@ pub struct Iteration {
     pub state: [f64; 3],
     /// Distance to the goal after applying the input.
     pub distance: f64,
-    /// `‖J_learned − J_true‖_F / ‖J_true‖_F` at this iteration's input.
+    /// `‖J_learned − J_true‖_F / ‖J_true‖_F` at this iteration's input (NaN without an
+    /// answer from the model).
     pub jacobian_error: f64,
-    /// Time of `learn`, µs.
+    /// Time of `learn`, µs (over IPC: publishing the sample).
     pub learn_us: f64,
-    /// Time of `jacobian` (including waiting until the sample is learned), µs.
+    /// Part of the `jacobian` call spent waiting for the sample to be learned, µs (0 in
+    /// process, where `learn` returns after learning).
+    pub wait_us: f64,
+    /// The rest of the `jacobian` call, µs (over IPC: the request's round trip).
     pub jacobian_us: f64,
     /// Time of the controller step, µs.
     pub control_us: f64,
-    /// learn + jacobian + control, µs.
+    /// From taking the sample to applying the control, µs.
     pub total_us: f64,
+    /// How late the iteration started after its scheduled time, µs (0 in process).
+    pub late_us: f64,
+    /// Whether the model answered (`false`: the last command was held).
+    pub answered: bool,
+    /// Index of the goal being worked on, from 0 (`--duration` runs replace reached goals).
+    pub goal_index: usize,
     /// Leaves of the model after this iteration (when the learner reports it).
     pub leaves: usize,
     /// Basis points of the model after this iteration.
     pub basis_points: usize,
+}
+
+/// Per-part latency histograms of a run, ns.
+#[derive(Debug, Clone)]
+pub struct Parts {
+    /// `learn` (publish over IPC).
+    pub learn: hdrhistogram::Histogram<u64>,
+    /// Waiting for the sample to be learned.
+    pub wait: hdrhistogram::Histogram<u64>,
+    /// The rest of the Jacobian query.
+    pub jacobian: hdrhistogram::Histogram<u64>,
+    /// The controller step.
+    pub control: hdrhistogram::Histogram<u64>,
+}
+
+impl Default for Parts {
+    fn default() -> Self {
+        Self {
+            learn: latency_histogram(),
+            wait: latency_histogram(),
+            jacobian: latency_histogram(),
+            control: latency_histogram(),
+        }
+    }
+}
+
+impl Parts {
+    /// Record one answered iteration's parts.
+    pub fn record(&mut self, it: &Iteration) {
+        let ns = |us: f64| Duration::from_nanos((us * 1e3).max(0.0) as u64);
+        record(&mut self.learn, ns(it.learn_us));
+        record(&mut self.wait, ns(it.wait_us));
+        record(&mut self.jacobian, ns(it.jacobian_us));
+        record(&mut self.control, ns(it.control_us));
+    }
 }
 
 /// The outcome of a run.
@@ -61,14 +110,19 @@ pub struct Iteration {
 pub struct RunResult {
     /// Every iteration, in order.
     pub iterations: Vec<Iteration>,
-    /// Whether the goal was reached.
+    /// Whether the (first) goal was reached.
     pub reached: bool,
+    /// Iterations until the first goal was reached (all iterations if it was not).
+    pub first_goal_iterations: usize,
     /// Distance to the goal at the end.
     pub final_error: f64,
-    /// The goal.
+    /// The (first) goal.
     pub goal: DVec3,
-    /// Per-iteration time (learn + jacobian + control) in nanoseconds.
+    /// Per-iteration time (taking the sample to applying the control) in nanoseconds, over
+    /// the iterations the model answered.
     pub latency: hdrhistogram::Histogram<u64>,
+    /// Its parts.
+    pub parts: Parts,
 }
 
 /// Why a run stopped early.
@@ -101,6 +155,166 @@ pub enum RunError {
     },
 }
 
+/// An iteration whose `learn` or `jacobian` failed: the command was held (the input is
+/// unchanged), and `iteration` records what happened.
+#[derive(Debug)]
+pub struct HeldStep {
+    /// The record (`answered == false`).
+    pub iteration: Iteration,
+    /// Why.
+    pub error: RunError,
+}
+
+/// The controller's state between iterations: the current input, the noise source and the
+/// query buffers (allocated once).
+#[derive(Debug)]
+pub struct Controller {
+    cfg: RunConfig,
+    rng: ChaCha8Rng,
+    noise: Normal<f64>,
+    x: Vec<f64>,
+    x_prev: Vec<f64>,
+    est: Estimate,
+    iter: usize,
+}
+
+impl Controller {
+    /// A controller for a plant with `input_dim` inputs, starting at `x = 0`.
+    pub fn new(input_dim: usize, cfg: &RunConfig) -> Result<Self, RunError> {
+        let noise = Normal::new(0.0, cfg.noise_std).map_err(|_| RunError::Config {
+            what: "noise_std",
+            value: cfg.noise_std,
+        })?;
+        Ok(Self {
+            cfg: *cfg,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            noise,
+            x: vec![0.0; input_dim],
+            x_prev: vec![0.0; input_dim],
+            est: Estimate::new(input_dim, 3),
+            iter: 0,
+        })
+    }
+
+    /// The current input (the command applied next).
+    pub fn input(&self) -> &[f64] {
+        &self.x
+    }
+
+    /// Iterations done so far.
+    pub fn iterations(&self) -> usize {
+        self.iter
+    }
+
+    /// The random source of this run (also used to draw new goals, after the run's own draws).
+    pub fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+
+    /// One iteration (module docs). With `query == false` the sample is still learned
+    /// (streamed) but no Jacobian is asked for and the command is held, as after a failed
+    /// query. `wait_of(learner, rtt)` returns the part of the Jacobian call's time `rtt`
+    /// spent waiting for the sample to be learned (zero in process); `model_size` reports
+    /// `(leaves, basis points)` for the record (`(0, 0)` if unknown).
+    #[allow(clippy::too_many_arguments)]
+    pub fn step<L, T>(
+        &mut self,
+        learner: &mut L,
+        task: &mut T,
+        query: bool,
+        wait_of: &mut dyn FnMut(&L, Duration) -> Duration,
+        model_size: &mut dyn FnMut(&L) -> (usize, usize),
+    ) -> Result<Iteration, HeldStep>
+    where
+        L: Learner,
+        L::LearnError: Send + Sync,
+        L::QueryError: Send + Sync,
+        T: Task,
+    {
+        self.iter += 1;
+        let it = self.iter;
+        let y_true = task.apply(&self.x);
+        let n = &self.noise;
+        let r = &mut self.rng;
+        let y_obs = y_true + DVec3::new(n.sample(r), n.sample(r), n.sample(r));
+        self.x_prev.copy_from_slice(&self.x);
+        let us = |d: Duration| d.as_secs_f64() * 1e6;
+        let t0 = Instant::now();
+        let learned = learner.learn(&self.x, &y_obs.to_array());
+        let t1 = Instant::now();
+        let (leaves, basis_points) = model_size(learner);
+        let mut rec = Iteration {
+            iter: it,
+            time: it as f64,
+            state: task.state().to_array(),
+            distance: task.distance(),
+            jacobian_error: f64::NAN,
+            learn_us: us(t1 - t0),
+            wait_us: 0.0,
+            jacobian_us: 0.0,
+            control_us: 0.0,
+            total_us: us(t1 - t0),
+            late_us: 0.0,
+            answered: false,
+            goal_index: 0,
+            leaves,
+            basis_points,
+        };
+        let seq = match learned {
+            Ok(seq) => seq,
+            Err(e) => {
+                return Err(HeldStep {
+                    iteration: rec,
+                    error: RunError::Learn {
+                        iteration: it,
+                        source: Box::new(e),
+                    },
+                })
+            }
+        };
+        if !query {
+            return Err(HeldStep {
+                iteration: rec,
+                error: RunError::Jacobian {
+                    iteration: it,
+                    source: "the learner service is not attached".into(),
+                },
+            });
+        }
+        let answer = learner.jacobian(&self.x, Some(seq), &mut self.est);
+        let t2 = Instant::now();
+        if let Err(e) = answer {
+            rec.jacobian_us = us(t2 - t1);
+            rec.total_us = us(t2 - t0);
+            return Err(HeldStep {
+                iteration: rec,
+                error: RunError::Jacobian {
+                    iteration: it,
+                    source: Box::new(e),
+                },
+            });
+        }
+        let reached = task.reached();
+        let distance = task.distance();
+        if !reached {
+            let dy = task.desired_change(y_obs);
+            self.cfg
+                .dls
+                .step(&mut self.x, &self.est.jacobian, dy, distance, &mut self.rng);
+        }
+        let t3 = Instant::now();
+        let wait = wait_of(learner, t2 - t1);
+        rec.wait_us = us(wait);
+        rec.jacobian_us = us(t2 - t1 - wait);
+        rec.control_us = us(t3 - t2);
+        rec.total_us = us(t3 - t0);
+        rec.answered = true;
+        // Scoring, outside the timed part.
+        rec.jacobian_error = frobenius_error(&self.est.jacobian, &task.true_jacobian(&self.x_prev));
+        Ok(rec)
+    }
+}
+
 /// A histogram for nanosecond latencies up to 100 s, 3 significant digits.
 #[allow(clippy::expect_used)]
 pub fn latency_histogram() -> hdrhistogram::Histogram<u64> {
@@ -119,8 +333,9 @@ fn frobenius_error(est: &[f64], truth: &[f64]) -> f64 {
     (num / den.max(1e-300)).sqrt()
 }
 
-/// Run the closed loop until the goal is reached or `max_iterations` pass. `model_size`
-/// reports `(leaves, basis points)` of the learner for the record (return `(0, 0)` if unknown).
+/// Run the closed loop in process until the goal is reached or `max_iterations` pass.
+/// `model_size` reports `(leaves, basis points)` of the learner for the record (return
+/// `(0, 0)` if unknown). A failed `learn` or `jacobian` ends the run with its error.
 pub fn run<L, T>(
     learner: &mut L,
     task: &mut T,
@@ -133,67 +348,23 @@ where
     L::QueryError: Send + Sync,
     T: Task,
 {
-    let dx = task.input_dim();
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let noise = Normal::new(0.0, cfg.noise_std).map_err(|_| RunError::Config {
-        what: "noise_std",
-        value: cfg.noise_std,
-    })?;
-    let mut x = vec![0.0; dx];
-    let mut est = Estimate::new(dx, 3);
+    let mut ctl = Controller::new(task.input_dim(), cfg)?;
     let mut latency = latency_histogram();
+    let mut parts = Parts::default();
     let mut iterations = Vec::with_capacity(cfg.max_iterations);
     let mut reached = false;
-    for it in 1..=cfg.max_iterations {
-        let y_true = task.apply(&x);
-        let y_obs = y_true
-            + DVec3::new(
-                noise.sample(&mut rng),
-                noise.sample(&mut rng),
-                noise.sample(&mut rng),
-            );
-        let t0 = Instant::now();
-        let seq = learner
-            .learn(&x, &y_obs.to_array())
-            .map_err(|e| RunError::Learn {
-                iteration: it,
-                source: Box::new(e),
-            })?;
-        let t1 = Instant::now();
-        learner
-            .jacobian(&x, Some(seq), &mut est)
-            .map_err(|e| RunError::Jacobian {
-                iteration: it,
-                source: Box::new(e),
-            })?;
-        let t2 = Instant::now();
-        let jacobian_error = frobenius_error(&est.jacobian, &task.true_jacobian(&x));
-        let now_reached = task.reached();
-        let distance = task.distance();
-        let t3 = Instant::now();
-        if !now_reached {
-            let dy = task.desired_change(y_obs);
-            cfg.dls.step(&mut x, &est.jacobian, dy, distance, &mut rng);
-        }
-        let t4 = Instant::now();
-        let total = (t2 - t0) + (t4 - t3);
-        record(&mut latency, total);
-        let (leaves, basis_points) = model_size(learner);
-        let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
-        iterations.push(Iteration {
-            iter: it,
-            time: it as f64,
-            state: task.state().to_array(),
-            distance,
-            jacobian_error,
-            learn_us: us(t1 - t0),
-            jacobian_us: us(t2 - t1),
-            control_us: us(t4 - t3),
-            total_us: us(total),
-            leaves,
-            basis_points,
-        });
-        if now_reached {
+    let mut no_wait = |_: &L, _: Duration| Duration::ZERO;
+    while ctl.iterations() < cfg.max_iterations {
+        let rec = ctl
+            .step(learner, task, true, &mut no_wait, model_size)
+            .map_err(|h| h.error)?;
+        record(
+            &mut latency,
+            Duration::from_nanos((rec.total_us * 1e3) as u64),
+        );
+        parts.record(&rec);
+        iterations.push(rec);
+        if task.reached() {
             reached = true;
             break;
         }
@@ -201,8 +372,10 @@ where
     Ok(RunResult {
         final_error: task.distance(),
         goal: task.goal(),
+        first_goal_iterations: iterations.len(),
         iterations,
         reached,
         latency,
+        parts,
     })
 }
