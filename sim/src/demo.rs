@@ -42,7 +42,10 @@ impl WaitMode {
 /// Run the learner service for `plant` (Table I parameters) in this process until SIGINT or
 /// SIGTERM, or, with `stop_on_eof`, until stdin closes.
 pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Result<()> {
-    let params = plant.learner_params().check().context("learner parameters")?;
+    let params = plant
+        .learner_params()
+        .check()
+        .context("learner parameters")?;
     let stop = Arc::new(AtomicBool::new(false));
     if stop_on_eof {
         let flag = Arc::clone(&stop);

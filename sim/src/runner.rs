@@ -216,7 +216,8 @@ impl Controller {
     /// query. `wait_of(learner, rtt)` returns the part of the Jacobian call's time `rtt`
     /// spent waiting for the sample to be learned (zero in process); `model_size` reports
     /// `(leaves, basis points)` for the record (`(0, 0)` if unknown).
-    #[allow(clippy::too_many_arguments)]
+    // The held iteration's record travels by value in the error: no allocation per step.
+    #[allow(clippy::result_large_err)]
     pub fn step<L, T>(
         &mut self,
         learner: &mut L,

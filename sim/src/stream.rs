@@ -294,7 +294,10 @@ pub fn closed_loop(
         }
         let mut rec = match ctl.step(client, &mut task, attached, &mut wait_of, &mut no_size) {
             Ok(rec) => {
-                record(&mut latency, Duration::from_nanos((rec.total_us * 1e3) as u64));
+                record(
+                    &mut latency,
+                    Duration::from_nanos((rec.total_us * 1e3) as u64),
+                );
                 parts.record(&rec);
                 rec
             }
