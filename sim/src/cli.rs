@@ -386,13 +386,19 @@ pub fn demo(a: DemoArgs) -> Result<()> {
             );
         }
     }
-    println!("| run | reached | iterations (paper: within) | p50 µs | p99 µs | max µs | max / 20 ms | deadline misses | model unavailable |");
+    println!("| run | reached | iterations (paper: within) | p50 µs | p99 µs | max µs | 20 ms ÷ max | deadline misses | model unavailable |");
     println!("| --- | :---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {
         let s = &r.summary;
         let l: &LatencyUs = &s.base.latency_us;
+        let ratio = 20_000.0 / l.max.max(1e-3);
+        let ratio = if ratio < 10.0 {
+            format!("{ratio:.2}×")
+        } else {
+            format!("{ratio:.0}×")
+        };
         println!(
-            "| {} at {} Hz | {} | {} ({}) | {:.1} | {:.1} | {:.1} | 1/{:.0} | {} | {} |",
+            "| {} at {} Hz | {} | {} ({}) | {:.1} | {:.1} | {:.1} | {ratio} | {} | {} |",
             s.base.task,
             s.rate_hz,
             if s.base.reached { "yes" } else { "no" },
@@ -401,7 +407,6 @@ pub fn demo(a: DemoArgs) -> Result<()> {
             l.p50,
             l.p99,
             l.max,
-            20_000.0 / l.max.max(1e-3),
             s.deadline_misses,
             s.model_unavailable_iterations
         );
@@ -472,12 +477,19 @@ pub fn timer(a: TimerArgs) -> Result<()> {
         n += 1;
     }
     let l = LatencyUs::of(&late);
+    let bound = lsogp_sim::stream::PAPER_BOUND.as_nanos() as u64;
+    let over: u64 = late
+        .iter_recorded()
+        .filter(|v| v.value_iterated_to() > bound)
+        .map(|v| v.count_at_value())
+        .sum();
     let j = serde_json::json!({
         "rate_hz": a.rate_hz, "wakeups": n, "deadline_misses": sched.misses(), "start_late_us": l,
+        "late_over_20ms": over,
     });
     println!("{j}");
     eprintln!(
-        "{n} wake-ups at {} Hz: late p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs; {} started more than a period late",
+        "{n} wake-ups at {} Hz: late p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs; {} started more than a period late, {over} more than 20 ms",
         a.rate_hz,
         l.p50,
         l.p99,

@@ -178,6 +178,8 @@ pub fn percentile_plot(
     register_font();
     let root = BitMapBackend::new(file, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
+    // A part that never took time (waiting for the sample in process) has no curve.
+    let curves: Vec<_> = curves.iter().filter(|(_, h)| h.max() > 1).collect();
     let pts: Vec<Vec<(f64, f64)>> = curves
         .iter()
         .map(|(_, h)| {
@@ -186,7 +188,7 @@ pub fn percentile_plot(
                 .map(|v| {
                     (
                         1.0 / (1.0 - v.quantile_iterated_to()),
-                        (v.value_iterated_to() as f64 / 1e3).max(1e-3),
+                        (v.value_iterated_to() as f64 / 1e3).max(0.1),
                     )
                 })
                 .collect()
@@ -201,7 +203,7 @@ pub fn percentile_plot(
     let ys = pts.iter().flatten().map(|p| p.1);
     let mut ylo = ys.clone().fold(f64::INFINITY, f64::min);
     let mut yhi = ys.fold(0.0f64, f64::max);
-    for (_, h) in curves {
+    for (_, h) in &curves {
         yhi = yhi.max(h.max() as f64 / 1e3);
     }
     if let Some(b) = bound_us {
@@ -223,7 +225,14 @@ pub fn percentile_plot(
     chart
         .configure_mesh()
         .x_desc("percentile")
-        .y_desc("latency [µs]")
+        .y_desc("latency [µs] (parts below 0.1 µs drawn at 0.1)")
+        .y_label_formatter(&|v| {
+            if *v >= 1.0 {
+                format!("{v:.0}")
+            } else {
+                format!("{v}")
+            }
+        })
         .x_label_formatter(&|v| {
             let q = 100.0 * (1.0 - 1.0 / v);
             if q < 0.5 {
@@ -239,7 +248,7 @@ pub fn percentile_plot(
         let c = colours[i % colours.len()];
         let mut p = p.clone();
         // The maximum, at the right edge.
-        p.push((xmax, (h.max() as f64 / 1e3).max(1e-3)));
+        p.push((xmax, (h.max() as f64 / 1e3).max(0.1)));
         chart
             .draw_series(LineSeries::new(p, c.stroke_width(2)))
             .map_err(err)?

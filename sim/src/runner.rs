@@ -243,7 +243,6 @@ impl Controller {
         let t0 = Instant::now();
         let learned = learner.learn(&self.x, &y_obs.to_array());
         let t1 = Instant::now();
-        let (leaves, basis_points) = model_size(learner);
         let mut rec = Iteration {
             iter: it,
             time: it as f64,
@@ -258,22 +257,24 @@ impl Controller {
             late_us: 0.0,
             answered: false,
             goal_index: 0,
-            leaves,
-            basis_points,
+            leaves: 0,
+            basis_points: 0,
         };
         let seq = match learned {
             Ok(seq) => seq,
             Err(e) => {
+                (rec.leaves, rec.basis_points) = model_size(learner);
                 return Err(HeldStep {
                     iteration: rec,
                     error: RunError::Learn {
                         iteration: it,
                         source: Box::new(e),
                     },
-                })
+                });
             }
         };
         if !query {
+            (rec.leaves, rec.basis_points) = model_size(learner);
             return Err(HeldStep {
                 iteration: rec,
                 error: RunError::Jacobian {
@@ -287,6 +288,7 @@ impl Controller {
         if let Err(e) = answer {
             rec.jacobian_us = us(t2 - t1);
             rec.total_us = us(t2 - t0);
+            (rec.leaves, rec.basis_points) = model_size(learner);
             return Err(HeldStep {
                 iteration: rec,
                 error: RunError::Jacobian {
@@ -310,7 +312,8 @@ impl Controller {
         rec.control_us = us(t3 - t2);
         rec.total_us = us(t3 - t0);
         rec.answered = true;
-        // Scoring, outside the timed part.
+        // Bookkeeping and scoring, outside the timed part.
+        (rec.leaves, rec.basis_points) = model_size(learner);
         rec.jacobian_error = frobenius_error(&self.est.jacobian, &task.true_jacobian(&self.x_prev));
         Ok(rec)
     }
