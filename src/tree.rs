@@ -28,7 +28,7 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::error::{LearnError, PredictError};
+use crate::error::{LearnError, ParamError, PredictError};
 use crate::linalg::sqdist;
 use crate::params::{PredictionMode, Topology, ValidParams, MAX_ABS_VALUE};
 
@@ -247,6 +247,19 @@ impl Lsogp {
     /// Total basis points over all leaves.
     pub fn basis_points(&self) -> usize {
         self.leaves.iter().map(|l| l.r).sum()
+    }
+
+    /// Switch the prediction rule (nearest leaf or a mixture of `k` leaves) of a learned
+    /// model; what was learned is unchanged, only queries change. `k` is checked as in
+    /// [`crate::Params::check`]. A [`Workspace`] made before for a smaller `k` is refused by
+    /// the queries (`PredictError::Workspace`): make a new one.
+    pub fn set_prediction(&mut self, mode: PredictionMode) -> Result<(), ParamError> {
+        let p = crate::Params {
+            prediction: mode,
+            ..self.params.params().clone()
+        };
+        self.params = p.check()?;
+        Ok(())
     }
 
     /// Forget everything learned; parameters stay.

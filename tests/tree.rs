@@ -84,3 +84,47 @@ fn prediction_on_an_empty_model_is_the_prior() {
     assert_eq!(mean, vec![0.0; 3]);
     assert_eq!(var, vec![1.0; 3]);
 }
+
+#[test]
+fn switching_the_prediction_rule_equals_a_model_built_with_it() {
+    use lsogp::{PredictError, PredictionMode, Workspace};
+    let base = small_tree(4, 3, 20, 4);
+    let mixture = PredictionMode::Mixture { k: 3 };
+    let mut a = Lsogp::new(base.check().unwrap());
+    let mut b = Lsogp::new(
+        Params {
+            prediction: mixture,
+            ..base.clone()
+        }
+        .check()
+        .unwrap(),
+    );
+    let mut r = rng(77);
+    for _ in 0..800 {
+        let x = uniform(&mut r, 4, 3.0);
+        let y = smooth(&x, 3);
+        a.learn(&x, &y).unwrap();
+        b.learn(&x, &y).unwrap();
+    }
+    assert!(a.leaf_count() > 3);
+    let mut old = Workspace::new(&a);
+    a.set_prediction(mixture).unwrap();
+    let mut x = uniform(&mut r, 4, 3.0);
+    let (mut m, mut v) = (vec![0.0; 3], vec![0.0; 3]);
+    assert!(matches!(
+        a.predict(&x, &mut old, &mut m, &mut v),
+        Err(PredictError::Workspace { .. })
+    ));
+    let (mut wa, mut wb) = (Workspace::new(&a), Workspace::new(&b));
+    for _ in 0..200 {
+        let (ma, va) = predict(&a, &mut wa, &x);
+        let (mb, vb) = predict(&b, &mut wb, &x);
+        for j in 0..3 {
+            assert_eq!(ma[j].to_bits(), mb[j].to_bits());
+            assert_eq!(va[j].to_bits(), vb[j].to_bits());
+        }
+        x = uniform(&mut r, 4, 3.0);
+    }
+    assert!(a.set_prediction(PredictionMode::Mixture { k: 0 }).is_err());
+    a.set_prediction(PredictionMode::Nearest).unwrap();
+}

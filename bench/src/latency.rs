@@ -21,26 +21,26 @@ use lsogp_sim::output::LatencyUs;
 use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `latency`.
-#[derive(clap::Args)]
+#[derive(clap::Args, Clone, Debug)]
 pub struct Args {
     /// Calls timed per measurement.
     #[arg(long, default_value_t = 20_000)]
-    calls: usize,
+    pub calls: usize,
     /// Samples learned before measuring.
     #[arg(long, default_value_t = 5_000)]
-    warmup: usize,
+    pub warmup: usize,
     /// Rate of the concurrent learning stream, Hz.
     #[arg(long, default_value_t = 1000.0)]
-    stream_hz: f64,
+    pub stream_hz: f64,
     /// Folder for the .hgrm files.
     #[arg(long, default_value = "bench/results/latency")]
-    out: PathBuf,
+    pub out: PathBuf,
     /// Path of the lsogp-service binary (default: next to this executable).
     #[arg(long)]
-    service: Option<PathBuf>,
+    pub service: Option<PathBuf>,
     /// The service's waiting strategy: `spin` or `event`.
     #[arg(long, default_value = "spin")]
-    wait: String,
+    pub wait: String,
 }
 
 /// CPU time (user + system) of a process so far, from /proc/PID/stat, seconds.
@@ -129,7 +129,8 @@ fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64
 }
 
 /// Run `latency`.
-pub fn run(a: Args) -> Result<()> {
+/// Run the measurements; returns the markdown it also prints.
+pub fn run(a: Args) -> Result<String> {
     let exe = match a.service {
         Some(p) => p,
         None => std::env::current_exe()?
@@ -253,27 +254,29 @@ pub fn run(a: Args) -> Result<()> {
         .join()
         .map_err(|_| anyhow::anyhow!("streamer panicked"))??;
     let st = remote.stats()?;
-    println!("| call | p50 µs | p99 µs | p99.9 µs | max µs |");
-    println!("| --- | ---: | ---: | ---: | ---: |");
+    let mut md = String::from(
+        "| call | p50 µs | p99 µs | p99.9 µs | max µs |\n| --- | ---: | ---: | ---: | ---: |\n",
+    );
     for (label, m) in &rows {
-        println!(
-            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} |",
+        md += &format!(
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
             m.p50, m.p99, m.p999, m.max
         );
     }
     if let Some(c) = idle_cpu {
-        println!(
-            "\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s",
+        md += &format!(
+            "\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s\n",
             a.wait
         );
     }
-    println!(
-        "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}",
+    md += &format!(
+        "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}\n",
         st.learned,
         st.received,
         st.dropped,
         st.rejected,
         a.out.display()
     );
-    Ok(())
+    print!("{md}");
+    Ok(md)
 }

@@ -7,6 +7,12 @@
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
 //!   learner and reports per-sample learn / predict / jacobian latency at checkpoints, to show
 //!   that the cost per sample stays flat as the stream grows.
+//! - `scaling` streams 10³ … 10⁶ samples through LSOGP (nearest and mixture), one SOGP, and,
+//!   built in batch at 10³ … 10⁴, the exact GP refit, the full online GP and `friedrich`:
+//!   update and predict time, nMSE and memory against T, a table and log-log plots.
+//! - `accuracy`: nMSE over the exact GP's for r_max ∈ {100, 200, 400, 800}, exploration and
+//!   trajectory streams, with the update time beside it.
+//! - `report` runs the three at a size that fits 15 minutes and writes bench/RESULTS.md.
 //! - `latency` spawns `lsogp-service` and measures predict and jacobian round trips over
 //!   iceoryx2, idle and while a 1 kHz sample stream is being learned, against the same calls
 //!   in process; writes `.hgrm` files.
@@ -14,10 +20,15 @@
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
 //! micro-benchmarks are criterion benches in `benches/kernels.rs`.
 
+mod accuracy;
+mod baselines;
 mod csvio;
+mod data;
 mod exact;
 mod latency;
 mod replay;
+mod report;
+mod scaling;
 mod stream;
 
 use clap::{Parser, Subcommand};
@@ -38,6 +49,13 @@ enum Cmd {
     Stream(stream::Args),
     /// Spawn lsogp-service and measure predict/jacobian round trips over IPC.
     Latency(latency::Args),
+    /// Update/predict time, nMSE and memory as T grows: LSOGP against SOGP, the exact GP,
+    /// the full online GP and friedrich, in one process.
+    Scaling(scaling::Args),
+    /// nMSE of the bounded learners for several r_max against the exact GP, with update time.
+    Accuracy(accuracy::Args),
+    /// Run scaling, accuracy and latency at report size and write bench/RESULTS.md.
+    Report(report::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -46,6 +64,9 @@ fn main() -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Replay(a) => replay::run(a),
         Cmd::Stream(a) => stream::run(a),
-        Cmd::Latency(a) => latency::run(a),
+        Cmd::Latency(a) => latency::run(a).map(|_| ()),
+        Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),
+        Cmd::Accuracy(a) => accuracy::run(&a).map(|_| ()),
+        Cmd::Report(a) => report::run(&a),
     }
 }

@@ -65,6 +65,9 @@ pub enum ClientError {
     /// An iceoryx2 operation failed.
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// SIGINT or SIGTERM arrived while [`Client::connect`] was waiting for the service.
+    #[error("interrupted while waiting for the service")]
+    Interrupted,
 }
 
 fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
@@ -311,7 +314,15 @@ impl Client {
                         name: name.to_string(),
                     })
                 }
-                _ => std::thread::sleep(Duration::from_millis(5)),
+                // The node installed iceoryx2's SIGINT/SIGTERM handlers: honour them here.
+                _ => {
+                    if matches!(
+                        node.wait(Duration::from_millis(5)),
+                        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+                    ) {
+                        return Err(ClientError::Interrupted);
+                    }
+                }
             }
         };
         let publisher = samples.publisher_builder().create().map_err(ipc)?;
@@ -394,7 +405,10 @@ impl Client {
     /// [`Client::connect`] does) installs iceoryx2's termination handlers, so Ctrl-C no longer
     /// ends the process by itself: a long-running loop polls this and returns.
     pub fn termination_requested(&self) -> bool {
-        self._node.wait(Duration::ZERO).is_err()
+        matches!(
+            self._node.wait(Duration::ZERO),
+            Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+        )
     }
 
     /// The part of a query's round trip `rtt` spent waiting for this client's sample to be
@@ -422,9 +436,31 @@ impl Client {
             .map(|_| ())
     }
 
-    /// Ask the service to forget everything learned.
+    /// Ask the service to forget everything learned, once every sample this client sent has
+    /// been processed (so none of them lands in the fresh model).
     pub fn reset(&mut self) -> Result<(), ClientError> {
-        self.call(Kind::Reset, &[], None).map(|_| ())
+        let seq = self.seq;
+        self.call(Kind::Reset, &[], (seq > 0).then_some(seq))
+            .map(|_| ())
+    }
+
+    /// Re-read the service's dimensions and wait mode (after a restart, the new service may
+    /// wait differently): creates or drops the `N/wake` notifier to match.
+    pub fn resync(&mut self) -> Result<(), ClientError> {
+        let s = self.stats()?;
+        self.dims = (s.input_dim as usize, s.output_dim as usize);
+        if s.wait_mode == 1 && self.wake.is_none() {
+            let wake = open_wake(&self._node, &self.name, Access::Open)?;
+            self.wake = Some(wake.notifier_builder().create().map_err(ipc)?);
+        } else if s.wait_mode != 1 {
+            self.wake = None;
+        }
+        Ok(())
+    }
+
+    /// The per-call timeout.
+    pub fn timeout(&self) -> Duration {
+        self.timeout
     }
 
     fn call(

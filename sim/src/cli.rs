@@ -38,18 +38,22 @@ pub struct StreamArgs {
     #[arg(long)]
     until_goal: bool,
     /// Iteration budget with --until-goal (default: 250 mecanum, 500 arm, as in process).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "duration")]
     max_iterations: Option<usize>,
     /// First goal: `x,y,θ` for the mecanum robot, `x,y,z` for the arm.
-    #[arg(long, value_parser = crate::parse_goal)]
+    #[arg(long, value_parser = crate::parse_goal, conflicts_with = "open_loop")]
     goal: Option<DVec3>,
     /// Stream samples along a random walk of the inputs without control (needs --duration).
-    #[arg(long, requires = "duration")]
+    #[arg(long, requires = "duration", conflicts_with_all = ["reset", "timeout_ms", "until_goal"])]
     open_loop: bool,
     /// Per-call timeout of the Jacobian query, ms (default: one period, at least 1 ms); a
     /// later answer counts as model unavailable.
     #[arg(long)]
     timeout_ms: Option<f64>,
+    /// Stop sleeping this long before each deadline and yield instead, µs (sleep wake-ups
+    /// are late by 60–100 µs on a VM; yielding costs CPU).
+    #[arg(long, default_value_t = 100)]
+    spin_us: u64,
     /// How long to wait for the service at start, s.
     #[arg(long, default_value_t = 10.0)]
     connect_timeout: f64,
@@ -101,7 +105,7 @@ fn write_stream(
 fn describe(s: &StreamSummary) -> String {
     let l = &s.base.latency_us;
     format!(
-        "{} over IPC at {} Hz ({} service): first goal {} in {} iterations ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {}; model unavailable: {}",
+        "{} over IPC at {} Hz ({} service): first goal {} in {} iterations ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
         s.base.task,
         s.rate_hz,
         s.service_wait,
@@ -116,6 +120,7 @@ fn describe(s: &StreamSummary) -> String {
         l.max,
         s.over_20ms,
         s.deadline_misses,
+        s.skipped_slots,
         s.model_unavailable_iterations
     )
 }
@@ -150,7 +155,8 @@ pub fn stream(a: StreamArgs) -> Result<()> {
         let pb = indicatif::ProgressBar::new_spinner();
         pb.set_message(format!("open loop at {} Hz for {:?}", a.rate_hz, d));
         pb.enable_steady_tick(Duration::from_millis(200));
-        let (s, h) = open_loop(&mut client, a.plant, a.rate_hz, d, a.seed)?;
+        let spin = Duration::from_micros(a.spin_us);
+        let (s, h) = open_loop(&mut client, a.plant, a.rate_hz, d, a.seed, spin)?;
         pb.finish_and_clear();
         std::fs::create_dir_all(&out)?;
         write_hgrm_file(&out.join("publish.hgrm"), &h)?;
@@ -198,6 +204,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             seed: a.seed,
             goal: a.goal,
             timeout,
+            spin: Duration::from_micros(a.spin_us),
         };
         let pb = bar(budget, true);
         let r = closed_loop(&mut client, &cfg, &mut |_| pb.inc(1))?;
@@ -212,7 +219,11 @@ pub fn stream(a: StreamArgs) -> Result<()> {
     }
     let mut rows = Vec::new();
     let pb = bar(n, true);
-    for seed in a.seed..a.seed + n {
+    let last = a
+        .seed
+        .checked_add(n)
+        .context("--seed + --seeds overflows")?;
+    for seed in a.seed..last {
         client.reset().context("resetting the model")?;
         let cfg = StreamConfig {
             plant: a.plant,
@@ -221,6 +232,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             seed,
             goal: a.goal,
             timeout,
+            spin: Duration::from_micros(a.spin_us),
         };
         let r = closed_loop(&mut client, &cfg, &mut |_| {})?;
         let s = write_stream(
@@ -350,6 +362,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
                 seed: a.seed,
                 goal: None,
                 timeout: timeout_for(rate, None)?,
+                spin: lsogp_sim::stream::SPIN_MARGIN,
             };
             let pb = bar(max_iterations as u64, true);
             pb.set_message(format!("{} at {rate} Hz", plant.name()));
@@ -461,6 +474,9 @@ pub struct TimerArgs {
     /// How long, s.
     #[arg(long, default_value_t = 10.0)]
     duration: f64,
+    /// Stop sleeping this long before each deadline and yield instead, µs.
+    #[arg(long, default_value_t = 100)]
+    spin_us: u64,
 }
 
 /// `lsogp-sim timer`: the stream's scheduler alone, without IPC or a learner: how late this
@@ -468,7 +484,7 @@ pub struct TimerArgs {
 pub fn timer(a: TimerArgs) -> Result<()> {
     let period = period_of(a.rate_hz)?;
     let d = secs("--duration", a.duration)?;
-    let mut sched = lsogp_sim::stream::Scheduler::new(period, lsogp_sim::stream::SPIN_MARGIN);
+    let mut sched = lsogp_sim::stream::Scheduler::new(period, Duration::from_micros(a.spin_us));
     let mut late = lsogp_sim::runner::latency_histogram();
     let end = std::time::Instant::now() + d;
     let mut n = 0u64;
@@ -484,18 +500,19 @@ pub fn timer(a: TimerArgs) -> Result<()> {
         .map(|v| v.count_at_value())
         .sum();
     let j = serde_json::json!({
-        "rate_hz": a.rate_hz, "wakeups": n, "deadline_misses": sched.misses(), "start_late_us": l,
-        "late_over_20ms": over,
+        "rate_hz": a.rate_hz, "spin_us": a.spin_us, "wakeups": n, "deadline_misses": sched.misses(),
+        "skipped_slots": sched.skipped(), "start_late_us": l, "late_over_20ms": over,
     });
     println!("{j}");
     eprintln!(
-        "{n} wake-ups at {} Hz: late p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs; {} started more than a period late, {over} more than 20 ms",
+        "{n} wake-ups at {} Hz: late p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs; {} started more than a period late ({} slots skipped), {over} more than 20 ms",
         a.rate_hz,
         l.p50,
         l.p99,
         l.p999,
         l.max,
-        sched.misses()
+        sched.misses(),
+        sched.skipped()
     );
     Ok(())
 }

@@ -147,8 +147,14 @@ impl ServiceChild {
         };
         let deadline = Instant::now() + timeout;
         loop {
-            if let Some(status) = child.try_wait().context("waiting for the service")? {
-                return Ok(status);
+            match child.try_wait() {
+                Ok(Some(status)) => return Ok(status),
+                Ok(None) => {}
+                Err(e) => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    return Err(e).context("waiting for the service");
+                }
             }
             if Instant::now() >= deadline {
                 let _ = child.kill();

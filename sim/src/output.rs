@@ -85,7 +85,7 @@ pub struct Summary {
     pub leaves: usize,
     /// Basis points at the end.
     pub basis_points: usize,
-    /// Relative Frobenius error of the learned Jacobian at the last iteration.
+    /// Relative Frobenius error of the learned Jacobian at the last answered iteration.
     pub final_jacobian_error: f64,
 }
 
@@ -104,7 +104,12 @@ impl Summary {
             latency_parts_us: PartsUs::of(&r.parts),
             leaves: last.map_or(0, |i| i.leaves),
             basis_points: last.map_or(0, |i| i.basis_points),
-            final_jacobian_error: last.map_or(f64::NAN, |i| i.jacobian_error),
+            final_jacobian_error: r
+                .iterations
+                .iter()
+                .rev()
+                .find(|i| i.answered)
+                .map_or(f64::NAN, |i| i.jacobian_error),
         }
     }
 }

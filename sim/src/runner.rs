@@ -38,7 +38,7 @@ pub struct RunConfig {
 pub struct Iteration {
     /// Iteration number, from 1.
     pub iter: usize,
-    /// Simulated time, s (iteration × dt for the mecanum robot, iteration count for the arm).
+    /// Time in iterations (the plant advances one step per iteration).
     pub time: f64,
     /// State after applying this iteration's input: pose `(x, y, θ)` or end effector.
     pub state: [f64; 3],
@@ -118,8 +118,8 @@ pub struct RunResult {
     pub final_error: f64,
     /// The (first) goal.
     pub goal: DVec3,
-    /// Per-iteration time (taking the sample to applying the control) in nanoseconds, over
-    /// the iterations the model answered.
+    /// Per-iteration time (taking the sample to applying the control) in nanoseconds; over
+    /// IPC also the iterations the model did not answer (until the query gave up).
     pub latency: hdrhistogram::Histogram<u64>,
     /// Its parts.
     pub parts: Parts,
@@ -204,11 +204,6 @@ impl Controller {
     /// Iterations done so far.
     pub fn iterations(&self) -> usize {
         self.iter
-    }
-
-    /// The random source of this run (also used to draw new goals, after the run's own draws).
-    pub fn rng(&mut self) -> &mut ChaCha8Rng {
-        &mut self.rng
     }
 
     /// One iteration (module docs). With `query == false` the sample is still learned
@@ -308,7 +303,7 @@ impl Controller {
         let t3 = Instant::now();
         let wait = wait_of(learner, t2 - t1);
         rec.wait_us = us(wait);
-        rec.jacobian_us = us(t2 - t1 - wait);
+        rec.jacobian_us = us((t2 - t1).saturating_sub(wait));
         rec.control_us = us(t3 - t2);
         rec.total_us = us(t3 - t0);
         rec.answered = true;

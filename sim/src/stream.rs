@@ -39,18 +39,21 @@ pub struct Scheduler {
     period: Duration,
     next: u64,
     misses: u64,
+    skipped: u64,
     spin: Duration,
 }
 
 impl Scheduler {
-    /// Slots at `now + k·period`, `k = 0, 1, …`. The last `spin` before each deadline is
-    /// spent yielding instead of sleeping (the sleep's wake-up is not precise).
+    /// Slots at `now + k·period`, `k = 0, 1, …` (a period under 1 µs is raised to 1 µs). The
+    /// last `spin` before each deadline is spent yielding instead of sleeping (the sleep's
+    /// wake-up is not precise).
     pub fn new(period: Duration, spin: Duration) -> Self {
         Self {
             start: Instant::now(),
-            period,
+            period: period.max(Duration::from_micros(1)),
             next: 0,
             misses: 0,
+            skipped: 0,
             spin,
         }
     }
@@ -60,9 +63,14 @@ impl Scheduler {
         self.period
     }
 
-    /// Deadline misses so far.
+    /// Deadline misses so far: iterations that started more than a period late.
     pub fn misses(&self) -> u64 {
         self.misses
+    }
+
+    /// Slots skipped so far because an iteration overran them (no iteration ran in them).
+    pub fn skipped(&self) -> u64 {
+        self.skipped
     }
 
     /// The next slot's scheduled time.
@@ -90,7 +98,9 @@ impl Scheduler {
         if late > self.period {
             self.misses += 1;
             let elapsed = (now - self.start).as_nanos() as u64;
-            self.next = elapsed / (self.period.as_nanos() as u64).max(1) + 1;
+            let next = elapsed / (self.period.as_nanos() as u64).max(1) + 1;
+            self.skipped += next.saturating_sub(self.next + 1);
+            self.next = next;
         } else {
             self.next += 1;
         }
@@ -125,6 +135,8 @@ pub struct StreamConfig {
     pub goal: Option<DVec3>,
     /// Per-call timeout of the Jacobian query (a slower answer counts as unavailable).
     pub timeout: Duration,
+    /// How long before each deadline the scheduler stops sleeping and yields.
+    pub spin: Duration,
 }
 
 /// The outcome of a closed-loop stream.
@@ -134,6 +146,8 @@ pub struct StreamResult {
     pub run: RunResult,
     /// Iterations that started more than a period late.
     pub deadline_misses: u64,
+    /// Slots in which no iteration ran because an earlier one overran them.
+    pub skipped_slots: u64,
     /// Iterations without an answer from the model (command held).
     pub model_unavailable_iterations: u64,
     /// Goals reached.
@@ -160,9 +174,11 @@ pub struct StreamSummary {
     pub goals_reached: u64,
     /// Iterations that started more than a period after their scheduled time.
     pub deadline_misses: u64,
+    /// Slots in which no iteration ran because an earlier one overran them.
+    pub skipped_slots: u64,
     /// Iterations without an answer from the model.
     pub model_unavailable_iterations: u64,
-    /// Answered iterations over the paper's 20 ms.
+    /// Iterations (answered or not) over the paper's 20 ms.
     pub over_20ms: u64,
     /// How late the iterations started.
     pub start_late_us: LatencyUs,
@@ -195,6 +211,7 @@ impl StreamSummary {
             total_iterations: r.run.iterations.len(),
             goals_reached: r.goals_reached,
             deadline_misses: r.deadline_misses,
+            skipped_slots: r.skipped_slots,
             model_unavailable_iterations: r.model_unavailable_iterations,
             over_20ms: over,
             start_late_us: LatencyUs::of(&r.start_late),
@@ -216,10 +233,12 @@ pub fn period_of(rate_hz: f64) -> Result<Duration> {
     Ok(Duration::from_secs_f64(1.0 / rate_hz))
 }
 
-/// Yield for the last 300 µs before a deadline: a sleep on this VM wakes 60–100 µs late
-/// (measured with `lsogp-sim timer`: p50 lateness 95 µs with a plain sleep, 0.1 µs with
-/// this margin).
-pub const SPIN_MARGIN: Duration = Duration::from_micros(300);
+/// Default margin: yield for the last 100 µs before a deadline, since a sleep on this VM
+/// wakes 60–100 µs late (`lsogp-sim timer --spin-us 0` against the default shows it). At
+/// 1 kHz that costs about 7 % of a core in `sched_yield` (300 µs: 24 %, measured with `time`);
+/// `--spin-us` trades it against
+/// start-time jitter.
+pub const SPIN_MARGIN: Duration = Duration::from_micros(100);
 
 /// Check that the running model has the plant's dimensions.
 pub fn check_dims(client: &Client, plant: Plant) -> Result<()> {
@@ -251,7 +270,8 @@ pub fn closed_loop(
     let plant = cfg.plant;
     let max_iterations = match cfg.until {
         Until::Goal { max_iterations } => max_iterations,
-        Until::Elapsed(d) => (d.as_secs_f64() * cfg.rate_hz).ceil() as usize + 1,
+        // A float-to-int cast saturates.
+        Until::Elapsed(d) => ((d.as_secs_f64() * cfg.rate_hz).ceil() as usize).saturating_add(1),
     };
     if max_iterations == 0 {
         bail!("the iteration budget must be at least 1");
@@ -261,22 +281,25 @@ pub fn closed_loop(
     let run_cfg = plant.run_config(cfg.seed, max_iterations);
     let mut ctl = Controller::new(task.input_dim(), &run_cfg)?;
     let mut goal_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5bd1_e995_5bd1_e995);
+    let saved_timeout = client.timeout();
     client.set_timeout(cfg.timeout);
     let mut latency = latency_histogram();
     let mut parts = Parts::default();
     let mut late_h = latency_histogram();
-    let mut iterations = Vec::with_capacity(max_iterations.min(10_000_000));
+    let mut iterations = Vec::with_capacity(max_iterations.min(1_000_000));
     let (mut unavailable, mut goals, mut goal_index) = (0u64, 0u64, 0usize);
     let mut first_goal_iterations = None;
     let mut attached = true;
     let mut last_error = None;
     let mut interrupted = false;
-    let mut sched = Scheduler::new(period, SPIN_MARGIN);
+    let mut sched = Scheduler::new(period, cfg.spin);
     let started = Instant::now();
     let end = match cfg.until {
-        Until::Elapsed(d) => Some(started + d),
+        Until::Elapsed(d) => started.checked_add(d),
         Until::Goal { .. } => None,
     };
+    let mut last_answer = Instant::now();
+    let mut last_cleanup: Option<Instant> = None;
     let mut wait_of = |c: &Client, rtt: Duration| c.wait_for_learned(rtt);
     let mut no_size = |_: &Client| (0usize, 0usize);
     while iterations.len() < max_iterations {
@@ -289,29 +312,34 @@ pub fn closed_loop(
         }
         let late = sched.wait();
         record(&mut late_h, late);
-        if !attached {
-            attached = client.service_available();
+        if !attached && client.service_available() {
+            // A service is back (a restart may wait differently): pick up its settings.
+            attached = client.resync().is_ok();
+            client.set_timeout(cfg.timeout);
         }
         let mut rec = match ctl.step(client, &mut task, attached, &mut wait_of, &mut no_size) {
             Ok(rec) => {
-                record(
-                    &mut latency,
-                    Duration::from_nanos((rec.total_us * 1e3) as u64),
-                );
                 parts.record(&rec);
+                last_answer = Instant::now();
                 rec
             }
             Err(held) => {
                 unavailable += 1;
                 if attached {
-                    // A timeout may mean the service died: remove dead nodes so that
-                    // `service_available` sees it, and skip queries until one is back.
+                    // Timeouts for 100 ms may mean the service died: remove dead nodes (at
+                    // most once a second, it scans every node) so that `service_available`
+                    // sees it, and skip queries until one is back.
                     let is_timeout = matches!(
                         held.error,
                         crate::runner::RunError::Jacobian { ref source, .. }
                             if matches!(source.downcast_ref::<ClientError>(), Some(ClientError::Timeout(_)))
                     );
-                    if is_timeout {
+                    let now = Instant::now();
+                    if is_timeout
+                        && now - last_answer >= Duration::from_millis(100)
+                        && last_cleanup.is_none_or(|c| now - c >= Duration::from_secs(1))
+                    {
+                        last_cleanup = Some(now);
                         lsogp_client::cleanup_dead_nodes();
                         attached = client.service_available();
                     }
@@ -320,6 +348,11 @@ pub fn closed_loop(
                 held.iteration
             }
         };
+        // Every iteration, answered or held, counts in the latency.
+        record(
+            &mut latency,
+            Duration::from_nanos((rec.total_us * 1e3) as u64),
+        );
         rec.late_us = late.as_secs_f64() * 1e6;
         rec.goal_index = goal_index;
         iterations.push(rec);
@@ -340,6 +373,12 @@ pub fn closed_loop(
         }
     }
     let elapsed = started.elapsed();
+    client.set_timeout(saved_timeout.max(Duration::from_secs(1)));
+    // The model's size at the end, for the summary (the loop itself does not ask).
+    if let (Ok(s), Some(last)) = (client.stats(), iterations.last_mut()) {
+        last.leaves = s.leaves as usize;
+        last.basis_points = s.basis_points as usize;
+    }
     let run = RunResult {
         reached: first_goal_iterations.is_some(),
         first_goal_iterations: first_goal_iterations.unwrap_or(iterations.len()),
@@ -352,6 +391,7 @@ pub fn closed_loop(
     Ok(StreamResult {
         run,
         deadline_misses: sched.misses(),
+        skipped_slots: sched.skipped(),
         model_unavailable_iterations: unavailable,
         goals_reached: goals,
         start_late: late_h,
@@ -374,6 +414,8 @@ pub struct OpenLoopSummary {
     pub elapsed_s: f64,
     /// Iterations that started more than a period late.
     pub deadline_misses: u64,
+    /// Slots in which no sample was sent because an earlier iteration overran them.
+    pub skipped_slots: u64,
     /// Publishing one sample.
     pub publish_us: LatencyUs,
     /// How late the iterations started.
@@ -395,6 +437,7 @@ pub fn open_loop(
     rate_hz: f64,
     duration: Duration,
     seed: u64,
+    spin: Duration,
 ) -> Result<(OpenLoopSummary, hdrhistogram::Histogram<u64>)> {
     check_dims(client, plant)?;
     let period = period_of(rate_hz)?;
@@ -408,9 +451,11 @@ pub fn open_loop(
     let mut x = vec![0.0; dx];
     let mut publish = latency_histogram();
     let mut late_h = latency_histogram();
-    let mut sched = Scheduler::new(period, SPIN_MARGIN);
+    let mut sched = Scheduler::new(period, spin);
     let started = Instant::now();
-    let end = started + duration;
+    let end = started
+        .checked_add(duration)
+        .context("--duration is too large")?;
     let (mut samples, mut last_seq) = (0u64, 0u64);
     let mut interrupted = false;
     let noise = plant.noise_std();
@@ -455,6 +500,7 @@ pub fn open_loop(
             rate_hz,
             elapsed_s: elapsed.as_secs_f64(),
             deadline_misses: sched.misses(),
+            skipped_slots: sched.skipped(),
             publish_us: LatencyUs::of(&publish),
             start_late_us: LatencyUs::of(&late_h),
             service_learned: learned,

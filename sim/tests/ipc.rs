@@ -257,7 +257,13 @@ fn stream_holds_its_command_while_the_service_is_gone_and_resumes_after_a_restar
         ],
         &out,
     );
-    std::thread::sleep(Duration::from_millis(1500));
+    // Wait until the stream is under way (the model has learned its first samples).
+    let mut probe = lsogp_client::Client::connect(&name, Duration::from_secs(10)).unwrap();
+    let end = Instant::now() + Duration::from_secs(20);
+    while probe.stats().map_or(0, |s| s.learned) < 200 && Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(probe);
     svc.kill().unwrap(); // SIGKILL, reaped: the stream sees a dead node
     std::thread::sleep(Duration::from_millis(1500));
     assert!(
@@ -281,7 +287,7 @@ fn stream_holds_its_command_while_the_service_is_gone_and_resumes_after_a_restar
     let (head, rows) = csv_rows(&out.join("iterations.csv"));
     let answered = col(&head, "answered");
     let n = rows.len();
-    // The first second was answered, then a gap, and the last second is answered again.
+    // The first 200 samples were answered, then a gap, and the last second is answered again.
     assert!(rows[..150].iter().filter(|r| r[answered] == "1").count() > 140);
     assert!(
         rows[n - 150..]
@@ -351,7 +357,7 @@ fn stream_refuses_a_service_of_the_other_plant() {
 
 fn demo(dir: &Path, extra: &[&str]) -> Child {
     Command::new(EXE)
-        .args(["demo", "--rate-hz", "200", "--out"])
+        .args(["demo", "--out"])
         .arg(dir)
         .args(extra)
         .stdout(std::fs::File::create(dir.with_extension("stdout")).unwrap())
@@ -381,7 +387,7 @@ fn demo_runs_both_tasks_through_a_child_service_and_leaves_nothing_behind() {
     let _w = watchdog(120);
     let before = ipc_files();
     let dir = tmp("demo");
-    let mut d = demo(&dir, &["--max-iterations", "30"]);
+    let mut d = demo(&dir, &["--max-iterations", "30", "--rate-hz", "200"]);
     let pid = d.id();
     assert!(wait_for(&mut d, 90, "demo").success());
     let rows = json(&dir.join("demo.json"));
@@ -428,7 +434,8 @@ fn demo_interrupted_or_killed_leaves_no_orphan_and_no_stale_service() {
     let before = ipc_files();
     for signal in ["-INT", "-KILL"] {
         let dir = tmp("demo-signal");
-        let mut d = demo(&dir, &["--no-plots"]);
+        // At 20 Hz the first run takes seconds, so the signal lands in the middle of it.
+        let mut d = demo(&dir, &["--no-plots", "--rate-hz", "20"]);
         let pid = d.id();
         // Wait until the first run is under way (its service is up), then signal the parent.
         let end = Instant::now() + Duration::from_secs(30);
