@@ -23,24 +23,30 @@ use lsogp_sim::runner::{latency_histogram, record};
 /// Arguments of `latency`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct Args {
-    /// Calls timed per measurement.
-    #[arg(long, default_value_t = 20_000)]
+    /// Most calls timed per measurement.
+    #[arg(long, default_value_t = 5_000)]
     pub calls: usize,
+    /// Longest a paced measurement runs, s (at 100 Hz, 2 s are 200 calls).
+    #[arg(long, default_value_t = 2.0)]
+    pub seconds: f64,
     /// Samples learned before measuring.
     #[arg(long, default_value_t = 5_000)]
     pub warmup: usize,
     /// Rate of the concurrent learning stream, Hz.
     #[arg(long, default_value_t = 1000.0)]
     pub stream_hz: f64,
-    /// Folder for the .hgrm files.
+    /// Request rates, Hz; 0 is as fast as possible (back to back).
+    #[arg(long, value_delimiter = ',', default_value = "100,1000,10000,0")]
+    pub rates: Vec<f64>,
+    /// Folder for the .hgrm files, the table and the percentile plots.
     #[arg(long, default_value = "bench/results/latency")]
     pub out: PathBuf,
     /// Path of the lsogp-service binary (default: next to this executable).
     #[arg(long)]
     pub service: Option<PathBuf>,
-    /// The service's waiting strategy: `spin` or `event`.
-    #[arg(long, default_value = "spin")]
-    pub wait: String,
+    /// The service's waiting strategies to measure, one service each.
+    #[arg(long, value_delimiter = ',', default_value = "spin,event")]
+    pub wait: Vec<String>,
 }
 
 /// CPU time (user + system) of a process so far, from /proc/PID/stat, seconds.
@@ -129,154 +135,265 @@ fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64
 }
 
 /// Run `latency`.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Call {
+    Predict,
+    Jacobian,
+    Batch,
+}
+
+impl Call {
+    fn name(self) -> &'static str {
+        match self {
+            Call::Predict => "predict",
+            Call::Jacobian => "jacobian",
+            Call::Batch => "batch-1000",
+        }
+    }
+}
+
+/// Time `n` calls of one kind, paced at `rate_hz` (absolute deadlines, sleeping between calls,
+/// as a control loop does; 0 = back to back), timing only the call itself.
+fn time_remote(
+    c: &mut Client,
+    call: Call,
+    xs: &[[f64; 7]],
+    flat: &[f64],
+    n: usize,
+    rate_hz: f64,
+) -> Result<hdrhistogram::Histogram<u64>> {
+    if call != Call::Batch {
+        let hz = (rate_hz > 0.0).then_some(rate_hz);
+        return time_calls_at(c, xs, n, call == Call::Jacobian, hz);
+    }
+    let (mut bm, mut bv) = (vec![0.0; 1000 * 3], vec![0.0; 1000 * 3]);
+    let mut h = latency_histogram();
+    let start = Instant::now();
+    for i in 0..n {
+        if rate_hz > 0.0 {
+            let due = start + Duration::from_secs_f64(i as f64 / rate_hz);
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            }
+        }
+        let t = Instant::now();
+        c.predict_batch(&flat[..1000 * 7], &mut bm, &mut bv)?;
+        record(&mut h, t.elapsed());
+    }
+    Ok(h)
+}
+
+fn rate_name(r: f64) -> String {
+    if r > 0.0 {
+        format!("{r} Hz")
+    } else {
+        "back to back".into()
+    }
+}
+
 /// Run the measurements; returns the markdown it also prints.
 pub fn run(a: Args) -> Result<String> {
-    let exe = match a.service {
-        Some(p) => p,
+    let exe = match &a.service {
+        Some(p) => p.clone(),
         None => std::env::current_exe()?
             .parent()
             .context("no parent folder")?
             .join("lsogp-service"),
     };
-    let name = format!("lsogp-bench-{}", std::process::id());
-    let _svc = Child9(
-        Command::new(&exe)
-            .args(["--name", &name, "--preset", "arm", "--wait", &a.wait])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .with_context(|| {
-                format!(
-                    "cannot start {} (build it with cargo build --release -p lsogp-service)",
-                    exe.display()
-                )
-            })?,
-    );
-    let mut remote = Client::connect(&name, Duration::from_secs(10))?;
-    let mut local = LocalLearner::new(Params::arm().check()?);
-    let mut traj = Trajectory::new(7, false);
-    let mut last = 0;
-    for _ in 0..a.warmup {
-        let (x, y) = traj.next_sample();
-        last = remote.learn(&x, &y)?;
-        local.learn(&x, &y)?;
-    }
-    let mut est = Estimate::new(7, 3);
-    remote.predict(&[0.0; 7], Some(last), &mut est)?;
-    // Idle CPU of the service over 3 s with no traffic.
-    let pid = _svc.0.id();
-    let c0 = cpu_seconds(pid);
-    std::thread::sleep(Duration::from_secs(3));
-    let idle_cpu = match (c0, cpu_seconds(pid)) {
-        (Some(a0), Some(a1)) => Some((a1 - a0) / 3.0 * 100.0),
-        _ => None,
-    };
+    std::fs::create_dir_all(&a.out)?;
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
-    std::fs::create_dir_all(&a.out)?;
-    let mut rows = Vec::new();
-    let mut measure = |label: &str, h: hdrhistogram::Histogram<u64>| -> Result<()> {
-        write_hgrm(&a.out, label, &h)?;
-        rows.push((label.to_string(), LatencyUs::of(&h)));
-        Ok(())
-    };
-    measure(
-        "inproc-predict",
-        time_calls(&mut local, &xs, a.calls, false)?,
-    )?;
-    measure(
-        "inproc-jacobian",
-        time_calls(&mut local, &xs, a.calls, true)?,
-    )?;
-    measure(
-        "ipc-idle-predict",
-        time_calls(&mut remote, &xs, a.calls, false)?,
-    )?;
-    measure(
-        "ipc-idle-jacobian",
-        time_calls(&mut remote, &xs, a.calls, true)?,
-    )?;
-    // Batches of 1000 points on N/batch.
     let flat: Vec<f64> = xs.iter().flat_map(|x| x.iter().copied()).collect();
-    let batch = &flat[..1000 * 7];
-    let (mut bm, mut bv) = (vec![0.0; 1000 * 3], vec![0.0; 1000 * 3]);
+    let mut md = String::from(
+        "| service | stream | call | rate | calls | p50 µs | p99 µs | p99.9 µs | max µs |\n| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: |\n",
+    );
+    let mut notes = String::new();
+    let row = |md: &mut String,
+               svc: &str,
+               stream: &str,
+               call: &str,
+               rate: &str,
+               h: &hdrhistogram::Histogram<u64>| {
+        let m = LatencyUs::of(h);
+        *md += &format!(
+            "| {svc} | {stream} | {call} | {rate} | {} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+            h.len(),
+            m.p50,
+            m.p99,
+            m.p999,
+            m.max
+        );
+    };
+    // In process: the same model (same samples), the same calls, back to back.
+    let mut local = LocalLearner::new(Params::arm().check()?);
+    let mut traj = Trajectory::new(7, false);
+    for _ in 0..a.warmup {
+        let (x, y) = traj.next_sample();
+        local.learn(&x, &y)?;
+    }
+    let inproc_predict = time_calls(&mut local, &xs, a.calls, false)?;
+    write_hgrm(&a.out, "inproc-predict", &inproc_predict)?;
+    row(
+        &mut md,
+        "in process",
+        "—",
+        "predict",
+        "back to back",
+        &inproc_predict,
+    );
+    let inproc_jac = time_calls(&mut local, &xs, a.calls, true)?;
+    write_hgrm(&a.out, "inproc-jacobian", &inproc_jac)?;
+    row(
+        &mut md,
+        "in process",
+        "—",
+        "jacobian",
+        "back to back",
+        &inproc_jac,
+    );
     let mut hb = latency_histogram();
-    for _ in 0..(a.calls / 100).max(10) {
+    let mut est = Estimate::new(7, 3);
+    for _ in 0..(a.calls / 50).max(10) {
         let t = Instant::now();
-        remote.predict_batch(batch, &mut bm, &mut bv)?;
+        for x in &xs {
+            local.predict(x, None, &mut est)?;
+        }
         record(&mut hb, t.elapsed());
     }
-    measure("ipc-idle-batch-1000", hb)?;
-    // A concurrent stream from a second client (its own thread and iceoryx2 node).
-    let stop = Arc::new(AtomicBool::new(false));
-    let (s2, n2, hz) = (stop.clone(), name.clone(), a.stream_hz);
-    let streamer = std::thread::spawn(move || -> Result<(u64, u64)> {
-        let mut c = Client::connect(&n2, Duration::from_secs(5))?;
-        let mut t = Trajectory::new(9, false);
-        let period = Duration::from_secs_f64(1.0 / hz);
-        let start = Instant::now();
-        let (mut k, mut missed) = (0u64, 0u64);
-        while !s2.load(Ordering::Relaxed) {
-            let due = start + period * k as u32;
-            let now = Instant::now();
-            if now < due {
-                std::thread::sleep(due - now);
-            } else if now > due + period {
-                missed += 1;
-            }
-            let (x, y) = t.next_sample();
-            c.learn(&x, &y)?;
-            k += 1;
+    write_hgrm(&a.out, "inproc-batch-1000", &hb)?;
+    row(
+        &mut md,
+        "in process",
+        "—",
+        "batch-1000 (1000 predicts)",
+        "back to back",
+        &hb,
+    );
+    for wait in &a.wait {
+        let name = format!("lsogp-bench-{}-{wait}", std::process::id());
+        let svc = Child9(
+            Command::new(&exe)
+                .args(["--name", &name, "--preset", "arm", "--wait", wait])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .with_context(|| {
+                    format!(
+                        "cannot start {} (build it with cargo build --release -p lsogp-service)",
+                        exe.display()
+                    )
+                })?,
+        );
+        let mut remote = Client::connect(&name, Duration::from_secs(10))?;
+        let mut traj = Trajectory::new(7, false);
+        let mut last = 0;
+        for _ in 0..a.warmup {
+            let (x, y) = traj.next_sample();
+            last = remote.learn(&x, &y)?;
         }
-        Ok((k, missed))
-    });
-    std::thread::sleep(Duration::from_millis(200));
-    measure(
-        "ipc-stream-predict",
-        time_calls(&mut remote, &xs, a.calls, false)?,
-    )?;
-    measure(
-        "ipc-stream-jacobian",
-        time_calls(&mut remote, &xs, a.calls, true)?,
-    )?;
-    // The same at a control loop's pace: one call per millisecond.
-    let paced = (a.calls / 4).max(100);
-    measure(
-        "ipc-stream-predict-1khz",
-        time_calls_at(&mut remote, &xs, paced, false, Some(1000.0))?,
-    )?;
-    measure(
-        "ipc-stream-jacobian-1khz",
-        time_calls_at(&mut remote, &xs, paced, true, Some(1000.0))?,
-    )?;
-    stop.store(true, Ordering::Relaxed);
-    let (sent, missed) = streamer
-        .join()
-        .map_err(|_| anyhow::anyhow!("streamer panicked"))??;
-    let st = remote.stats()?;
-    let mut md = String::from(
-        "| call | p50 µs | p99 µs | p99.9 µs | max µs |\n| --- | ---: | ---: | ---: | ---: |\n",
-    );
-    for (label, m) in &rows {
-        md += &format!(
-            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
-            m.p50, m.p99, m.p999, m.max
-        );
+        remote.predict(&[0.0; 7], Some(last), &mut est)?;
+        // Idle CPU of the service over 3 s with no traffic.
+        let pid = svc.0.id();
+        let c0 = cpu_seconds(pid);
+        std::thread::sleep(Duration::from_secs(3));
+        if let (Some(a0), Some(a1)) = (c0, cpu_seconds(pid)) {
+            notes += &format!(
+                "- `--wait {wait}`: idle CPU {:.1} % of one core over 3 s.\n",
+                (a1 - a0) / 3.0 * 100.0
+            );
+        }
+        let mut curves: Vec<(String, hdrhistogram::Histogram<u64>)> = Vec::new();
+        for streaming in [false, true] {
+            let stop = Arc::new(AtomicBool::new(false));
+            let streamer = streaming.then(|| {
+                let (s2, n2, hz) = (stop.clone(), name.clone(), a.stream_hz);
+                std::thread::spawn(move || -> Result<(u64, u64)> {
+                    let mut c = Client::connect(&n2, Duration::from_secs(5))?;
+                    let mut t = Trajectory::new(9, false);
+                    let start = Instant::now();
+                    let (mut k, mut missed) = (0u64, 0u64);
+                    while !s2.load(Ordering::Relaxed) {
+                        let due = start + Duration::from_secs_f64(k as f64 / hz);
+                        let now = Instant::now();
+                        if now < due {
+                            std::thread::sleep(due - now);
+                        } else if now > due + Duration::from_secs_f64(1.0 / hz) {
+                            missed += 1;
+                        }
+                        let (x, y) = t.next_sample();
+                        c.learn(&x, &y)?;
+                        k += 1;
+                    }
+                    Ok((k, missed))
+                })
+            });
+            if streaming {
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            let tag = if streaming { "1 kHz stream" } else { "idle" };
+            for call in [Call::Predict, Call::Jacobian, Call::Batch] {
+                for &rate in &a.rates {
+                    let mut n = if rate > 0.0 {
+                        ((rate * a.seconds) as usize).clamp(10, a.calls)
+                    } else {
+                        a.calls
+                    };
+                    if call == Call::Batch {
+                        n = n.min(500);
+                    }
+                    let h = time_remote(&mut remote, call, &xs, &flat, n, rate)?;
+                    let file = format!(
+                        "ipc-{wait}-{}-{}-{}",
+                        if streaming { "stream" } else { "idle" },
+                        call.name(),
+                        if rate > 0.0 {
+                            format!("{rate}hz")
+                        } else {
+                            "max".into()
+                        }
+                    );
+                    write_hgrm(&a.out, &file, &h)?;
+                    row(
+                        &mut md,
+                        &format!("`--wait {wait}`"),
+                        tag,
+                        call.name(),
+                        &rate_name(rate),
+                        &h,
+                    );
+                    if call == Call::Predict && streaming {
+                        curves.push((format!("IPC predict, {}", rate_name(rate)), h));
+                    }
+                }
+            }
+            stop.store(true, Ordering::Relaxed);
+            if let Some(s) = streamer {
+                let (sent, missed) = s
+                    .join()
+                    .map_err(|_| anyhow::anyhow!("streamer panicked"))??;
+                let st = remote.stats()?;
+                notes += &format!(
+                    "- `--wait {wait}` stream: {sent} samples at {} Hz ({missed} late); when it stopped, the service had learned {} of {} received (the rest still queued), dropped {}.\n",
+                    a.stream_hz, st.learned, st.received, st.dropped
+                );
+            }
+        }
+        curves.push(("in process, back to back".into(), inproc_predict.clone()));
+        let refs: Vec<(&str, &hdrhistogram::Histogram<u64>)> =
+            curves.iter().map(|(l, h)| (l.as_str(), h)).collect();
+        lsogp_sim::plot::percentile_plot(
+            &a.out.join(format!("predict-{wait}.png")),
+            &format!("predict latency, lsogp-service --wait {wait}, 1 kHz stream learning"),
+            &refs,
+            None,
+        )?;
+        drop(remote);
+        drop(svc);
     }
-    if let Some(c) = idle_cpu {
-        md += &format!(
-            "\nservice (--wait {}) idle CPU: {c:.1} % of one core over 3 s\n",
-            a.wait
-        );
-    }
-    md += &format!(
-        "\nstream: {sent} samples at {hz} Hz ({missed} late), service learned {} of {} received, dropped {}, rejected {}; hgrm files in {}\n",
-        st.learned,
-        st.received,
-        st.dropped,
-        st.rejected,
-        a.out.display()
-    );
+    md += "\n";
+    md += &notes;
+    std::fs::write(a.out.join("latency.md"), &md)?;
     print!("{md}");
     Ok(md)
 }

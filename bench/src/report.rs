@@ -95,20 +95,21 @@ pub fn run(a: &Args) -> Result<()> {
         out: a.out.join("accuracy"),
     };
     let accuracy_rows = accuracy::run(&ac)?;
-    let mut lat = Vec::new();
-    if !a.no_latency {
-        for wait in ["spin", "event"] {
-            let md = latency::run(latency::Args {
-                calls: 5000,
-                warmup: 5000,
-                stream_hz: 1000.0,
-                out: a.out.join(format!("latency-{wait}")),
-                service: None,
-                wait: wait.to_string(),
-            })?;
-            lat.push((wait, md));
-        }
-    }
+    let lat_out = a.out.join("latency");
+    let lat = if a.no_latency {
+        None
+    } else {
+        Some(latency::run(latency::Args {
+            calls: 5000,
+            seconds: 2.0,
+            warmup: 5000,
+            stream_hz: 1000.0,
+            rates: vec![100.0, 1000.0, 10_000.0, 0.0],
+            out: lat_out.clone(),
+            service: None,
+            wait: vec!["spin".into(), "event".into()],
+        })?)
+    };
     let rel = |p: &std::path::Path| -> String {
         let base = a.file.parent().unwrap_or(std::path::Path::new("."));
         p.strip_prefix(base).unwrap_or(p).display().to_string()
@@ -139,8 +140,15 @@ pub fn run(a: &Args) -> Result<()> {
         a.accuracy_samples
     );
     md += &accuracy::table(&accuracy_rows);
-    for (wait, m) in &lat {
-        md += &format!("\n## IPC round trips, `lsogp-service --wait {wait}`\n\n`lsogp-bench latency --wait {wait} --calls 5000`\n\n{m}");
+    if let Some(m) = &lat {
+        md += "\n## IPC round trips against the same calls in process\n\n`lsogp-bench latency` (arm preset, 5000 samples learned first; a service per wait mode; paced calls sleep between deadlines as a control loop does, and only the call is timed):\n\n";
+        md += m;
+        for wait in ["spin", "event"] {
+            md += &format!(
+                "\n![predict percentiles, --wait {wait}]({})\n",
+                rel(&lat_out.join(format!("predict-{wait}.png")))
+            );
+        }
     }
     if let Some(p) = a.file.parent() {
         std::fs::create_dir_all(p)?;

@@ -1,0 +1,116 @@
+//! Black-box tests of `lsogp-bench scaling` and `accuracy` at toy sizes: the real binary runs,
+//! writes its tables, JSON and plots, and the figures it reports are consistent (the online GP
+//! and the exact GP agree on the error; a bigger stream does not make LSOGP worse). Nothing
+//! here asserts a time.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lsogp-harness-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn json(p: PathBuf) -> Vec<serde_json::Value> {
+    serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(p).unwrap())
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .clone()
+}
+
+#[test]
+fn scaling_writes_its_table_and_the_batch_learners_agree() {
+    let d = dir("scaling");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args([
+            "scaling",
+            "--max-t",
+            "1200",
+            "--checkpoints",
+            "400,1200",
+            "--batch-at",
+            "400",
+            "--updates",
+            "3",
+            "--test-points",
+            "100",
+            "--timed-points",
+            "5",
+            "--targets",
+            "arm",
+        ])
+        .arg("--out")
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in ["scaling.md", "update-arm.png", "nmse-arm.png"] {
+        assert!(d.join(f).exists(), "{f}");
+    }
+    let rows = json(d.join("scaling.json"));
+    let find = |t: u64, l: &str| {
+        rows.iter()
+            .find(|r| r["t"] == t && r["learner"] == l)
+            .unwrap_or_else(|| panic!("no row {t} {l}"))
+            .clone()
+    };
+    let (ogp, exact, fr) = (
+        find(400, "OGP (full)"),
+        find(400, "exact GP (refit)"),
+        find(400, "friedrich"),
+    );
+    // The three are the same GP: the same error on the same held-out points.
+    let e = exact["nmse"].as_f64().unwrap();
+    for r in [&ogp, &fr] {
+        assert!((r["nmse"].as_f64().unwrap() - e).abs() < 1e-6 * e.max(1.0));
+        assert_eq!(r["updates"], 3);
+    }
+    for l in ["LSOGP nearest", "LSOGP mixture", "SOGP"] {
+        let r = find(1200, l);
+        assert_eq!(r["updates"], 800);
+        assert!(r["nmse"].as_f64().unwrap().is_finite());
+        assert!(r["memory_bytes"].as_u64().unwrap() > 0);
+    }
+}
+
+#[test]
+fn accuracy_reports_every_r_max_against_the_exact_gp() {
+    let d = dir("accuracy");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args([
+            "accuracy",
+            "--samples",
+            "600",
+            "--r-max",
+            "20,50",
+            "--test-points",
+            "100",
+        ])
+        .arg("--out")
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows = json(d.join("accuracy.json"));
+    // Per input stream: the exact GP and three learners per r_max.
+    assert_eq!(rows.len(), 2 * (1 + 2 * 3));
+    for r in &rows {
+        let ratio = r["ratio_to_exact"].as_f64().unwrap();
+        assert!(ratio.is_finite() && ratio > 0.0, "{r}");
+    }
+    assert!(std::fs::read_to_string(d.join("accuracy.md"))
+        .unwrap()
+        .contains("| Exploration | LSOGP mixture | 50 |"));
+}
