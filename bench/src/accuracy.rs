@@ -93,7 +93,7 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
         pb.inc(1);
         rows.push(Row {
             inputs,
-            learner: "exact GP".into(),
+            learner: "exact GP (one fit on all samples)".into(),
             r_max: None,
             nmse: exact_nmse,
             ratio_to_exact: 1.0,

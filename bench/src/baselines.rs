@@ -48,6 +48,14 @@ fn mean_at(
     m
 }
 
+/// Metric coordinates `z = W x` of an input (the learner's kernel works on them; converting
+/// each point once keeps allocation out of the kernel loops).
+fn metric(kernel: &Kernel, x: &[f64; 7]) -> [f64; 7] {
+    let mut z = [0.0; 7];
+    kernel.to_metric(x, &mut z);
+    z
+}
+
 fn faer_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("faer: {e:?}")
 }
@@ -56,6 +64,7 @@ fn faer_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
 pub struct ExactRefit {
     kernel: Kernel,
     noise_var: f64,
+    /// The inputs in metric coordinates.
     x: Vec<[f64; 7]>,
     y: Vec<[f64; 3]>,
     llt: Option<faer::linalg::solvers::Llt<f64>>,
@@ -65,10 +74,11 @@ pub struct ExactRefit {
 impl ExactRefit {
     /// Fit on `(x, y)`.
     pub fn fit(kernel: Kernel, noise_var: f64, x: &[[f64; 7]], y: &[[f64; 3]]) -> Result<Self> {
+        let z = x.iter().map(|p| metric(&kernel, p)).collect();
         let mut s = Self {
             kernel,
             noise_var,
-            x: x.to_vec(),
+            x: z,
             y: y.to_vec(),
             llt: None,
             alpha: Mat::zeros(0, 3),
@@ -78,13 +88,15 @@ impl ExactRefit {
     }
 
     fn refit(&mut self) -> Result<()> {
+        // The previous factor goes before the new Gram matrix is built (peak 2 n² doubles).
+        self.llt = None;
         let n = self.x.len();
         let (x, kern, nv) = (&self.x, &self.kernel, self.noise_var);
         let k = Mat::<f64>::from_fn(n, n, |i, j| {
             if j > i {
                 0.0 // only the lower triangle is read
             } else {
-                kern.eval(&x[i], &x[j]) + if i == j { nv } else { 0.0 }
+                kern.eval_metric(&x[i], &x[j]) + if i == j { nv } else { 0.0 }
             }
         });
         let llt = k.llt(Side::Lower).map_err(faer_err)?;
@@ -97,7 +109,7 @@ impl ExactRefit {
 
 impl Baseline for ExactRefit {
     fn update(&mut self, x: &[f64; 7], y: &[f64; 3]) -> Result<()> {
-        self.x.push(*x);
+        self.x.push(metric(&self.kernel, x));
         self.y.push(*y);
         self.refit()
     }
@@ -105,7 +117,8 @@ impl Baseline for ExactRefit {
     fn predict(&mut self, q: &[f64; 7]) -> Result<([f64; 3], f64)> {
         let n = self.x.len();
         let llt = self.llt.as_ref().ok_or_else(|| anyhow!("not fitted"))?;
-        let mut k = Mat::<f64>::from_fn(n, 1, |i, _| self.kernel.eval(&self.x[i], q));
+        let zq = metric(&self.kernel, q);
+        let mut k = Mat::<f64>::from_fn(n, 1, |i, _| self.kernel.eval_metric(&self.x[i], &zq));
         let mut mean = [0.0; 3];
         for (j, m) in mean.iter_mut().enumerate() {
             *m = (0..n).map(|i| k[(i, 0)] * self.alpha[(i, j)]).sum();
@@ -138,6 +151,7 @@ impl Baseline for ExactRefit {
 pub struct FullOgp {
     kernel: Kernel,
     noise_var: f64,
+    /// The inputs in metric coordinates.
     x: Vec<[f64; 7]>,
     /// `C = (K + σ²I)⁻¹`, row-major with row stride `cap`.
     c: Vec<f64>,
@@ -160,11 +174,12 @@ impl FullOgp {
     ) -> Result<Self> {
         let n = x.len();
         let cap = n + extra;
+        let z: Vec<[f64; 7]> = x.iter().map(|p| metric(&kernel, p)).collect();
         let gram = Mat::<f64>::from_fn(n, n, |i, j| {
             if j > i {
                 0.0
             } else {
-                kernel.eval(&x[i], &x[j]) + if i == j { noise_var } else { 0.0 }
+                kernel.eval_metric(&z[i], &z[j]) + if i == j { noise_var } else { 0.0 }
             }
         });
         let llt = gram.llt(Side::Lower).map_err(faer_err)?;
@@ -188,7 +203,7 @@ impl FullOgp {
         Ok(Self {
             kernel,
             noise_var,
-            x: x.to_vec(),
+            x: z,
             c,
             cap,
             alpha,
@@ -212,8 +227,9 @@ impl Baseline for FullOgp {
         if n >= self.cap {
             return Err(anyhow!("FullOgp: capacity {} reached", self.cap));
         }
+        let zx = metric(&self.kernel, x);
         for i in 0..n {
-            self.k[i] = self.kernel.eval(&self.x[i], x);
+            self.k[i] = self.kernel.eval_metric(&self.x[i], &zx);
         }
         self.c_times_k(n);
         let kq: f64 = self.k[..n]
@@ -248,14 +264,15 @@ impl Baseline for FullOgp {
             }
         }
         self.alpha.push([e[0] / gamma, e[1] / gamma, e[2] / gamma]);
-        self.x.push(*x);
+        self.x.push(zx);
         Ok(())
     }
 
     fn predict(&mut self, q: &[f64; 7]) -> Result<([f64; 3], f64)> {
         let n = self.x.len();
+        let zq = metric(&self.kernel, q);
         for i in 0..n {
-            self.k[i] = self.kernel.eval(&self.x[i], q);
+            self.k[i] = self.kernel.eval_metric(&self.x[i], &zq);
         }
         let mut mean = [0.0; 3];
         for (j, m) in mean.iter_mut().enumerate() {
@@ -295,8 +312,9 @@ pub struct Friedrich {
 }
 
 impl Friedrich {
-    /// Train on `(x, y)`: squared-exponential kernel with length scale 1 and amplitude `s²`,
-    /// noise `σ`, zero prior, no fitting.
+    /// Train on `(x, y)`: squared-exponential kernel with length scale 1 and amplitude `s²`
+    /// (the learner's kernel for `P = I`, the presets' precision), noise `σ`, zero prior, no
+    /// fitting.
     pub fn fit(signal_var: f64, noise_std: f64, x: &[[f64; 7]], y: &[[f64; 3]]) -> Self {
         let inputs: Vec<Vec<f64>> = x.iter().map(|q| q.to_vec()).collect();
         let gps = (0..3)
@@ -347,7 +365,7 @@ impl Baseline for Friedrich {
     }
 
     fn bytes(&self) -> usize {
-        // Per output: the Cholesky factor (n × n) and the inputs (n × 7), outputs.
+        // Per output: the Cholesky factor (n × n), the inputs (n × 7) and outputs.
         3 * (self.n * self.n * 8 + self.n * 8 * 8)
     }
 }
@@ -357,7 +375,8 @@ pub fn state_bytes(n: usize) -> [(&'static str, usize); 3] {
     [
         ("exact GP (refit)", 2 * n * n * 8),
         ("OGP (full)", 3 * n * n * 8), // Gram, factor and inverse while building
-        ("friedrich", 3 * 2 * n * n * 8), // a factor and its copy on insert, per output
+        // Three factors, and one copy while a column is inserted (the GPs update in turn).
+        ("friedrich", 4 * n * n * 8),
     ]
 }
 

@@ -331,7 +331,11 @@ pub fn run(a: Args) -> Result<String> {
             if streaming {
                 std::thread::sleep(Duration::from_millis(200));
             }
-            let tag = if streaming { "1 kHz stream" } else { "idle" };
+            let tag = if streaming {
+                format!("{} Hz stream", a.stream_hz)
+            } else {
+                "idle".to_string()
+            };
             for call in [Call::Predict, Call::Jacobian, Call::Batch] {
                 for &rate in &a.rates {
                     let mut n = if rate > 0.0 {
@@ -357,7 +361,7 @@ pub fn run(a: Args) -> Result<String> {
                     row(
                         &mut md,
                         &format!("`--wait {wait}`"),
-                        tag,
+                        &tag,
                         call.name(),
                         &rate_name(rate),
                         &h,
@@ -384,7 +388,10 @@ pub fn run(a: Args) -> Result<String> {
             curves.iter().map(|(l, h)| (l.as_str(), h)).collect();
         lsogp_sim::plot::percentile_plot(
             &a.out.join(format!("predict-{wait}.png")),
-            &format!("predict latency, lsogp-service --wait {wait}, 1 kHz stream learning"),
+            &format!(
+                "predict latency, lsogp-service --wait {wait}, {} Hz stream learning",
+                a.stream_hz
+            ),
             &refs,
             None,
         )?;

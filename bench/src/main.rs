@@ -13,9 +13,10 @@
 //! - `accuracy`: nMSE over the exact GP's for r_max ∈ {100, 200, 400, 800}, exploration and
 //!   trajectory streams, with the update time beside it.
 //! - `report` runs the three at a size that fits 15 minutes and writes bench/RESULTS.md.
-//! - `latency` spawns `lsogp-service` and measures predict and jacobian round trips over
-//!   iceoryx2, idle and while a 1 kHz sample stream is being learned, against the same calls
-//!   in process; writes `.hgrm` files.
+//! - `latency` spawns `lsogp-service` (spin and event) and measures predict, jacobian and
+//!   1000-point batch round trips over iceoryx2 at fixed request rates (100 Hz, 1 kHz, 10 kHz,
+//!   back to back), idle and while a 1 kHz sample stream is learned, against the same calls in
+//!   process; writes `.hgrm` files, a table and percentile plots.
 //!
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
 //! micro-benchmarks are criterion benches in `benches/kernels.rs`.

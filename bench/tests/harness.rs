@@ -1,7 +1,6 @@
 //! Black-box tests of `lsogp-bench scaling` and `accuracy` at toy sizes: the real binary runs,
-//! writes its tables, JSON and plots, and the figures it reports are consistent (the online GP
-//! and the exact GP agree on the error; a bigger stream does not make LSOGP worse). Nothing
-//! here asserts a time.
+//! writes its tables, JSON and plots, and the figures it reports are consistent (the online GP,
+//! friedrich and the exact GP agree on the error). Nothing here asserts a time.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
 
 use std::path::PathBuf;

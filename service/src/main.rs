@@ -89,10 +89,17 @@ enum CtlOp {
         #[arg(allow_hyphen_values = true)]
         x: String,
     },
+    /// Mean, variance and the mean's Jacobian (`d_y × d_x`, row-major) at a point.
+    Jacobian {
+        /// The input, e.g. `0.1,0.2,0.3,0.4`.
+        #[arg(allow_hyphen_values = true)]
+        x: String,
+    },
 }
 
 fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
     let mut c = Client::connect(name, timeout)?;
+    let jac = matches!(op, CtlOp::Jacobian { .. });
     match op {
         CtlOp::Stats => {
             let s = c.stats()?;
@@ -118,8 +125,8 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
             c.snapshot()?;
             println!("{}", serde_json::json!({"snapshot": true}));
         }
-        CtlOp::Predict { x } => {
-            let x: Vec<f64> = x
+        CtlOp::Predict { x: text } | CtlOp::Jacobian { x: text } => {
+            let x: Vec<f64> = text
                 .split(',')
                 .map(|v| v.trim().parse::<f64>())
                 .collect::<Result<_, _>>()
@@ -129,8 +136,16 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
                 bail!("the running model takes {dx} inputs, got {}", x.len());
             }
             let mut est = Estimate::new(dx, dy);
-            c.predict(&x, None, &mut est)?;
-            println!("{}", serde_json::json!({"mean": est.mean, "var": est.var}));
+            if jac {
+                c.jacobian(&x, None, &mut est)?;
+                println!(
+                    "{}",
+                    serde_json::json!({"mean": est.mean, "var": est.var, "jacobian": est.jacobian})
+                );
+            } else {
+                c.predict(&x, None, &mut est)?;
+                println!("{}", serde_json::json!({"mean": est.mean, "var": est.var}));
+            }
         }
     }
     Ok(())

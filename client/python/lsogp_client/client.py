@@ -1,0 +1,261 @@
+"""The Python client of the lsogp learner service (iceoryx2 shared memory)."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import time
+from typing import Optional, Tuple
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import wire
+
+
+class LsogpError(Exception):
+    """Base class of the client's errors."""
+
+
+class LsogpTimeout(LsogpError):
+    """No answer within the call's timeout: the service is gone, restarting or overloaded."""
+
+
+class LsogpServiceNotFound(LsogpError):
+    """No service of that name appeared within the timeout."""
+
+
+class LsogpDimensionError(LsogpError):
+    """An input or output has the wrong length for the running model."""
+
+
+class LsogpRejected(LsogpError):
+    """The service answered with an error status (bad input, bad version, ...)."""
+
+    def __init__(self, status: int):
+        self.status = status
+        super().__init__(f"the service refused the request: {wire.STATUS_NAMES.get(status, status)}")
+
+
+def _service_name(name: str, part: str) -> "iox2.ServiceName":
+    return iox2.ServiceName.new(f"{name}/{part}")
+
+
+class Client:
+    """A connection to one learner service, model name ``name`` (the service's ``--name``).
+
+    ``timeout`` (seconds) bounds the wait for the service at connection and every call after.
+    Each client is one sample stream with its own sequence numbers, so ``jacobian(x,
+    min_learned_seq=seq)`` is answered once the sample ``seq`` returned by :meth:`learn` has
+    been learned.
+    """
+
+    def __init__(self, name: str, timeout: float = 1.0):
+        self.name = name
+        self.timeout = float(timeout)
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                self._samples = (
+                    self._node.service_builder(_service_name(name, "samples"))
+                    .publish_subscribe(wire.Sample)
+                    .max_publishers(wire.SAMPLES_MAX_PUBLISHERS)
+                    .max_subscribers(wire.SAMPLES_MAX_SUBSCRIBERS)
+                    .subscriber_max_buffer_size(wire.SAMPLES_BUFFER)
+                    .history_size(0)
+                    .enable_safe_overflow(True)
+                    .open()
+                )
+                self._query = self._rr(name, "query", wire.Request, wire.Response).open()
+                self._batch = (
+                    self._rr(
+                        name,
+                        "batch",
+                        iox2.Slice[ctypes.c_double],
+                        iox2.Slice[ctypes.c_double],
+                    )
+                    .request_header(wire.BatchHeader)
+                    .response_header(wire.BatchHeader)
+                    .open()
+                )
+                break
+            except Exception as e:  # iceoryx2 raises one exception type per open failure
+                if time.monotonic() >= deadline:
+                    raise LsogpServiceNotFound(
+                        f"no lsogp service named {name!r} (is lsogp-service running with --name {name}?)"
+                    ) from e
+                time.sleep(0.005)
+        self._publisher = self._samples.publisher_builder().create()
+        self._client = self._query.client_builder().create()
+        self._batch_client = (
+            self._batch.client_builder()
+            .initial_max_slice_len(wire.MAX_BATCH * wire.MAX_DX)
+            .create()
+        )
+        # A request sent before the server port exists reaches no one: wait for the service.
+        while (
+            self._query.dynamic_config.number_of_servers == 0
+            or self._samples.dynamic_config.number_of_subscribers == 0
+        ):
+            if time.monotonic() >= deadline:
+                raise LsogpServiceNotFound(f"the service {name!r} has no learner attached")
+            time.sleep(0.001)
+        self.stream_id = (random.getrandbits(63) ^ (os.getpid() << 20)) | 1
+        self._seq = 0
+        self._wake = None
+        self.input_dim = 0
+        self.output_dim = 0
+        # An event-mode service wakes every 10 ms anyway, so this first call is answered.
+        s = self.stats()
+        self.input_dim, self.output_dim = int(s["input_dim"]), int(s["output_dim"])
+        if s["wait_mode"] == 1:
+            wake = (
+                self._node.service_builder(_service_name(name, "wake"))
+                .event()
+                .max_notifiers(wire.WAKE_MAX_NOTIFIERS)
+                .max_listeners(wire.WAKE_MAX_LISTENERS)
+                .open()
+            )
+            self._wake_service = wake
+            self._wake = wake.notifier_builder().create()
+
+    def _rr(self, name, part, req, resp):
+        return (
+            self._node.service_builder(_service_name(name, part))
+            .request_response(req, resp)
+            .max_clients(wire.QUERY_MAX_CLIENTS)
+            .max_servers(wire.QUERY_MAX_SERVERS)
+            .max_active_requests_per_client(wire.QUERY_MAX_ACTIVE_REQUESTS)
+            .max_response_buffer_size(wire.QUERY_RESPONSE_BUFFER)
+        )
+
+    def _notify(self, event: int) -> None:
+        if self._wake is not None:
+            try:
+                self._wake.notify_with_custom_event_id(iox2.EventId.new(event))
+            except Exception:
+                pass  # a missed wake-up only delays the answer to the service's 10 ms tick
+
+    def _await(self, pending):
+        deadline = time.monotonic() + self.timeout
+        spins = 0
+        while True:
+            resp = pending.receive()
+            if resp is not None:
+                return resp
+            if time.monotonic() >= deadline:
+                raise LsogpTimeout(f"no answer from the service within {self.timeout} s")
+            spins += 1
+            if spins > 200:
+                time.sleep(0)
+
+    def _call(self, kind: int, x=None, after: Optional[int] = None) -> wire.Response:
+        r = wire.Request()
+        r.version = wire.PROTOCOL_VERSION
+        r.kind = kind
+        r.wait_ns = int(self.timeout * 1e9)
+        if x is not None:
+            r.dx = len(x)
+            for i, v in enumerate(x):
+                r.x[i] = float(v)
+        if after is not None:
+            r.stream_id = self.stream_id
+            r.min_learned_seq = int(after)
+        pending = self._client.loan_uninit().write_payload(r).send()
+        self._notify(wire.EVENT_REQUEST)
+        resp = self._await(pending)
+        out = wire.Response.from_buffer_copy(resp.payload().contents)
+        if out.status == 0:
+            return out
+        if out.status == 3:
+            raise LsogpDimensionError(f"x has {len(x) if x is not None else 0} components, the running model expects {out.dx}")
+        if out.status == 5:
+            raise LsogpTimeout(f"sample {after} was not learned within {self.timeout} s")
+        raise LsogpRejected(out.status)
+
+    def _check_x(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if x.shape[0] != self.input_dim:
+            raise LsogpDimensionError(f"x has {x.shape[0]} components, the running model expects {self.input_dim}")
+        return x
+
+    def learn(self, x, y) -> int:
+        """Publish the sample ``(x, y)``; returns its sequence number (1, 2, ...)."""
+        x = self._check_x(x)
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        if y.shape[0] != self.output_dim:
+            raise LsogpDimensionError(f"y has {y.shape[0]} components, the running model expects {self.output_dim}")
+        s = wire.Sample()
+        s.version = wire.PROTOCOL_VERSION
+        s.dx, s.dy = self.input_dim, self.output_dim
+        s.stream_id = self.stream_id
+        s.seq = self._seq + 1
+        s.timestamp_ns = time.monotonic_ns()
+        for i, v in enumerate(x):
+            s.x[i] = v
+        for i, v in enumerate(y):
+            s.y[i] = v
+        self._publisher.loan_uninit().write_payload(s).send()
+        self._notify(wire.EVENT_SAMPLE)
+        self._seq += 1
+        return self._seq
+
+    def predict(self, x, min_learned_seq: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and latent variance at ``x``, each of shape ``(d_y,)``."""
+        x = self._check_x(x)
+        r = self._call(wire.KIND_PREDICT, x, min_learned_seq)
+        dy = self.output_dim
+        return np.array(r.mean[:dy]), np.array(r.var[:dy])
+
+    def jacobian(self, x, min_learned_seq: Optional[int] = None) -> np.ndarray:
+        """The Jacobian of the mean at ``x``, shape ``(d_y, d_x)``, answered once sample
+        ``min_learned_seq`` (if given) has been learned."""
+        x = self._check_x(x)
+        r = self._call(wire.KIND_JACOBIAN, x, min_learned_seq)
+        dx, dy = self.input_dim, self.output_dim
+        return np.array(r.jacobian[: dx * dy]).reshape(dy, dx)
+
+    def predict_batch(self, xs) -> Tuple[np.ndarray, np.ndarray]:
+        """Predict up to 1024 points in one request: ``xs`` of shape ``(n, d_x)``; returns
+        ``(means, vars)`` of shape ``(n, d_y)``."""
+        xs = np.ascontiguousarray(xs, dtype=np.float64)
+        if xs.ndim != 2 or xs.shape[1] != self.input_dim or xs.shape[0] > wire.MAX_BATCH:
+            raise LsogpDimensionError(
+                f"xs has shape {xs.shape}, expected (n <= {wire.MAX_BATCH}, {self.input_dim})"
+            )
+        n, dx, dy = xs.shape[0], self.input_dim, self.output_dim
+        req = self._batch_client.loan_slice_uninit(n * dx)
+        h = req.user_header().contents
+        h.version, h.n, h.dx = wire.PROTOCOL_VERSION, n, dx
+        ctypes.memmove(req.payload_ptr, xs.ctypes.data, n * dx * 8)
+        pending = req.assume_init().send()
+        self._notify(wire.EVENT_REQUEST)
+        resp = self._await(pending)
+        rh = resp.user_header().contents
+        if rh.status != 0:
+            raise LsogpRejected(rh.status)
+        buf = (ctypes.c_double * (n * 2 * dy)).from_address(resp.payload_ptr)
+        out = np.ctypeslib.as_array(buf).copy().reshape(n, 2, dy)
+        return out[:, 0, :].copy(), out[:, 1, :].copy()
+
+    def stats(self) -> dict:
+        """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...)."""
+        r = self._call(wire.KIND_STATS)
+        return {name: int(getattr(r.stats, name)) for name, _ in wire.WireStats._fields_}
+
+    def close(self) -> None:
+        """Release the ports (also done when the client is garbage collected)."""
+        for attr in ("_wake", "_batch_client", "_client", "_publisher"):
+            port = getattr(self, attr, None)
+            if port is not None and hasattr(port, "delete"):
+                port.delete()
+            setattr(self, attr, None)
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

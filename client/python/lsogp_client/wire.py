@@ -1,0 +1,161 @@
+"""The wire types of client/PROTOCOL.md (protocol version 2) as ctypes structures.
+
+Layouts equal the Rust ``#[repr(C)]`` types in client/src/wire.rs (checked by the tests), and
+``type_name()`` returns the same names, which iceoryx2 matches when a service is opened.
+"""
+
+import ctypes
+
+PROTOCOL_VERSION = 2
+MAX_DX = 32
+MAX_DY = 8
+MAX_BATCH = 1024
+EVENT_SAMPLE = 1
+EVENT_REQUEST = 2
+
+KIND_PREDICT = 1
+KIND_JACOBIAN = 2
+KIND_STATS = 3
+KIND_SNAPSHOT = 4
+KIND_RESET = 5
+
+STATUS_NAMES = {
+    0: "Ok",
+    1: "BadVersion",
+    2: "UnknownKind",
+    3: "DimensionMismatch",
+    4: "BadInput",
+    5: "Timeout",
+    6: "Failed",
+}
+
+# iceoryx2 service settings, the same in every participant (opening with others fails).
+SAMPLES_MAX_PUBLISHERS = 16
+SAMPLES_MAX_SUBSCRIBERS = 4
+SAMPLES_BUFFER = 4096
+QUERY_MAX_CLIENTS = 16
+QUERY_MAX_SERVERS = 2
+QUERY_MAX_ACTIVE_REQUESTS = 4
+QUERY_RESPONSE_BUFFER = 2
+WAKE_MAX_NOTIFIERS = 32
+WAKE_MAX_LISTENERS = 2
+
+
+class Sample(ctypes.Structure):
+    """One training sample, published on ``N/samples`` (360 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("dx", ctypes.c_uint32),
+        ("dy", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("stream_id", ctypes.c_uint64),
+        ("seq", ctypes.c_uint64),
+        ("timestamp_ns", ctypes.c_uint64),
+        ("x", ctypes.c_double * MAX_DX),
+        ("y", ctypes.c_double * MAX_DY),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::Sample"
+
+
+class Request(ctypes.Structure):
+    """A query on ``N/query`` (296 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("dx", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("stream_id", ctypes.c_uint64),
+        ("min_learned_seq", ctypes.c_uint64),
+        ("wait_ns", ctypes.c_uint64),
+        ("x", ctypes.c_double * MAX_DX),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::Request"
+
+
+class WireStats(ctypes.Structure):
+    """Service counters (128 bytes)."""
+
+    _fields_ = [
+        (name, ctypes.c_uint64)
+        for name in (
+            "received",
+            "learned",
+            "rejected",
+            "dropped",
+            "requests",
+            "bad_requests",
+            "leaves",
+            "basis_points",
+            "depth",
+            "uptime_ns",
+            "input_dim",
+            "output_dim",
+            "request_p50_ns",
+            "request_p99_ns",
+            "request_max_ns",
+            "wait_mode",
+        )
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::WireStats"
+
+
+class Response(ctypes.Structure):
+    """The answer to a :class:`Request` (4416 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("kind", ctypes.c_uint32),
+        ("dx", ctypes.c_uint32),
+        ("dy", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("learned_total", ctypes.c_uint64),
+        ("stream_seq", ctypes.c_uint64),
+        ("server_ns", ctypes.c_uint64),
+        ("mean", ctypes.c_double * MAX_DY),
+        ("var", ctypes.c_double * MAX_DY),
+        ("jacobian", ctypes.c_double * (MAX_DY * MAX_DX)),
+        ("var_grad", ctypes.c_double * (MAX_DY * MAX_DX)),
+        ("stats", WireStats),
+        ("held_ns", ctypes.c_uint64),
+        ("learn_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::Response"
+
+
+class BatchHeader(ctypes.Structure):
+    """User header of ``N/batch`` requests and responses (40 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("n", ctypes.c_uint32),
+        ("dx", ctypes.c_uint32),
+        ("dy", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("learned_total", ctypes.c_uint64),
+        ("server_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::BatchHeader"

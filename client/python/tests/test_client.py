@@ -1,0 +1,165 @@
+"""The Python client against a real lsogp-service process: answers equal the Rust client's
+bit for bit (via `lsogp-service ctl`), the ctypes layouts equal the protocol's, and bad use
+raises the documented exceptions. Each test starts its own service under a unique name and
+stops it; nothing here asserts a time.
+
+The service binary is $LSOGP_SERVICE, or target/debug/lsogp-service of this checkout.
+"""
+
+import ctypes
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+import unittest
+from pathlib import Path
+
+import numpy as np
+
+import lsogp_client
+from lsogp_client import wire
+
+ROOT = Path(__file__).resolve().parents[3]
+SERVICE = os.environ.get("LSOGP_SERVICE", str(ROOT / "target" / "debug" / "lsogp-service"))
+
+
+def unique(tag):
+    return f"pytest-{os.getpid()}-{time.monotonic_ns()}-{tag}"
+
+
+class Service:
+    """An lsogp-service child with a watchdog-style bounded stop."""
+
+    def __init__(self, name, wait="event", preset="arm"):
+        self.name = name
+        self.proc = subprocess.Popen(
+            [SERVICE, "--name", name, "--preset", preset, "--wait", wait],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    def ctl(self, *args):
+        out = subprocess.run(
+            [SERVICE, "ctl", "--name", self.name, "--timeout-ms", "5000", *args],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        if out.returncode != 0:
+            raise RuntimeError(out.stderr)
+        return json.loads(out.stdout)
+
+    def kill(self):
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def arm_like(q):
+    s = sum(q)
+    return [math.cos(q[0]) + 0.3 * math.sin(s), math.sin(q[1]) * math.cos(q[2]),
+            0.2 * math.sin(q[3] - q[4] + q[5] * q[6])]
+
+
+class Layouts(unittest.TestCase):
+    def test_sizes_and_offsets_match_protocol_md(self):
+        self.assertEqual(ctypes.sizeof(wire.Sample), 360)
+        self.assertEqual(wire.Sample.x.offset, 40)
+        self.assertEqual(wire.Sample.y.offset, 296)
+        self.assertEqual(ctypes.sizeof(wire.Request), 296)
+        self.assertEqual(wire.Request.wait_ns.offset, 32)
+        self.assertEqual(wire.Request.x.offset, 40)
+        self.assertEqual(ctypes.sizeof(wire.WireStats), 128)
+        self.assertEqual(wire.Response.mean.offset, 48)
+        self.assertEqual(wire.Response.jacobian.offset, 176)
+        self.assertEqual(wire.Response.var_grad.offset, 2224)
+        self.assertEqual(wire.Response.stats.offset, 4272)
+        self.assertEqual(wire.Response.held_ns.offset, 4400)
+        self.assertEqual(ctypes.sizeof(wire.Response), 4416)
+        self.assertEqual(ctypes.sizeof(wire.BatchHeader), 40)
+        self.assertEqual(wire.BatchHeader.server_ns.offset, 32)
+
+
+class Conformance(unittest.TestCase):
+    def run_mode(self, wait):
+        svc = Service(unique(wait), wait=wait)
+        try:
+            c = lsogp_client.Client(svc.name, timeout=5.0)
+            self.assertEqual((c.input_dim, c.output_dim), (7, 3))
+            rng = np.random.default_rng(3)
+            seq = 0
+            for _ in range(300):
+                q = rng.uniform(-1.5, 1.5, 7)
+                seq = c.learn(q, arm_like(q))
+            self.assertEqual(seq, 300)
+            # Read-your-writes: answered once sample 300 is learned.
+            c.predict(np.zeros(7), min_learned_seq=seq)
+            self.assertEqual(c.stats()["learned"], 300)
+            qs = rng.uniform(-1.5, 1.5, (12, 7))
+            for q in qs:
+                text = ",".join(repr(float(v)) for v in q)
+                rust_p = svc.ctl("predict", text)
+                rust_j = svc.ctl("jacobian", text)
+                m, v = c.predict(q)
+                jac = c.jacobian(q)
+                self.assertEqual(jac.shape, (3, 7))
+                # Bit for bit: f64 on the wire, shortest round-trip JSON on the Rust side.
+                self.assertEqual(m.tolist(), rust_p["mean"])
+                self.assertEqual(v.tolist(), rust_p["var"])
+                self.assertEqual(jac.reshape(-1).tolist(), rust_j["jacobian"])
+            means, variances = c.predict_batch(qs)
+            self.assertEqual(means.shape, (12, 3))
+            for i, q in enumerate(qs):
+                m, v = c.predict(q)
+                self.assertEqual(means[i].tolist(), m.tolist())
+                self.assertEqual(variances[i].tolist(), v.tolist())
+            c.close()
+        finally:
+            svc.stop()
+
+    def test_event_mode_service_answers_as_the_rust_client(self):
+        self.run_mode("event")
+
+    def test_spin_mode_service_answers_as_the_rust_client(self):
+        self.run_mode("spin")
+
+
+class Errors(unittest.TestCase):
+    def test_missing_service(self):
+        with self.assertRaises(lsogp_client.LsogpServiceNotFound):
+            lsogp_client.Client(unique("none"), timeout=0.2)
+
+    def test_bad_use_and_a_killed_service(self):
+        svc = Service(unique("errors"))
+        try:
+            c = lsogp_client.Client(svc.name, timeout=2.0)
+            with self.assertRaises(lsogp_client.LsogpDimensionError):
+                c.predict(np.zeros(4))
+            with self.assertRaises(lsogp_client.LsogpDimensionError):
+                c.learn(np.zeros(7), [1.0, 2.0])
+            with self.assertRaises(lsogp_client.LsogpDimensionError):
+                c.predict_batch(np.zeros((3, 6)))
+            with self.assertRaises(lsogp_client.LsogpRejected) as e:
+                c.predict([float("nan")] * 7)
+            self.assertEqual(e.exception.status, 4)  # BadInput
+            self.assertEqual(c.stats()["bad_requests"], 1)
+            svc.kill()
+            c.timeout = 0.3
+            with self.assertRaises(lsogp_client.LsogpTimeout):
+                c.predict(np.zeros(7))
+            c.close()
+        finally:
+            svc.stop()
+
+
+if __name__ == "__main__":
+    unittest.main()
