@@ -1,6 +1,6 @@
 #!/bin/bash
 # The figures of bench/README.md and bench/RESULTS.md, one run each, in this order.
-cd /work/main
+cd "$(dirname "$0")/.."
 date
 ./target/release/lsogp-bench report > /tmp/report.log 2>&1
 date

@@ -1,7 +1,7 @@
 #!/bin/bash
 # One run each; the service is the real lsogp-service binary.
 set -u
-cd /work/main
+cd "$(dirname "$0")/.."
 R=sim/results
 S=./target/release/lsogp-service
 X=./target/release/lsogp-sim

@@ -37,6 +37,19 @@ extern "C" {
 #define LSOGP_EVENT_SAMPLE 1u
 #define LSOGP_EVENT_REQUEST 2u
 
+/* iceoryx2 service settings (every participant must open the services with these). */
+#define LSOGP_SAMPLES_MAX_PUBLISHERS 16
+#define LSOGP_SAMPLES_MAX_SUBSCRIBERS 4
+#define LSOGP_SAMPLES_BUFFER 4096
+#define LSOGP_QUERY_MAX_CLIENTS 16
+#define LSOGP_QUERY_MAX_SERVERS 2
+#define LSOGP_QUERY_MAX_ACTIVE_REQUESTS 4
+#define LSOGP_QUERY_RESPONSE_BUFFER 2
+#define LSOGP_WAKE_MAX_NOTIFIERS 32
+#define LSOGP_WAKE_MAX_LISTENERS 2
+/* A batch client's initial slice length, in doubles (the largest request). */
+#define LSOGP_BATCH_MAX_SLICE_LEN (LSOGP_MAX_BATCH * LSOGP_MAX_DX)
+
 /* Request kinds. */
 #define LSOGP_KIND_PREDICT 1u
 #define LSOGP_KIND_JACOBIAN 2u

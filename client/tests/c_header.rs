@@ -62,6 +62,46 @@ fn program() -> (BTreeMap<String, usize>, String) {
     rust.insert("max_dx".into(), lsogp_client::wire::MAX_DX);
     rust.insert("max_dy".into(), lsogp_client::wire::MAX_DY);
     rust.insert("max_batch".into(), lsogp_client::wire::MAX_BATCH);
+    // Constants: the C macro and the Rust value of each, printed by the program.
+    use lsogp_client::wire::{settings::*, Kind, Status, EVENT_REQUEST, EVENT_SAMPLE};
+    let consts: Vec<(&str, usize)> = vec![
+        ("LSOGP_EVENT_SAMPLE", EVENT_SAMPLE),
+        ("LSOGP_EVENT_REQUEST", EVENT_REQUEST),
+        ("LSOGP_KIND_PREDICT", Kind::Predict as usize),
+        ("LSOGP_KIND_JACOBIAN", Kind::Jacobian as usize),
+        ("LSOGP_KIND_STATS", Kind::Stats as usize),
+        ("LSOGP_KIND_SNAPSHOT", Kind::Snapshot as usize),
+        ("LSOGP_KIND_RESET", Kind::Reset as usize),
+        ("LSOGP_STATUS_OK", Status::Ok as usize),
+        ("LSOGP_STATUS_BAD_VERSION", Status::BadVersion as usize),
+        ("LSOGP_STATUS_UNKNOWN_KIND", Status::UnknownKind as usize),
+        (
+            "LSOGP_STATUS_DIMENSION_MISMATCH",
+            Status::DimensionMismatch as usize,
+        ),
+        ("LSOGP_STATUS_BAD_INPUT", Status::BadInput as usize),
+        ("LSOGP_STATUS_TIMEOUT", Status::Timeout as usize),
+        ("LSOGP_STATUS_FAILED", Status::Failed as usize),
+        ("LSOGP_SAMPLES_MAX_PUBLISHERS", SAMPLES_MAX_PUBLISHERS),
+        ("LSOGP_SAMPLES_MAX_SUBSCRIBERS", SAMPLES_MAX_SUBSCRIBERS),
+        ("LSOGP_SAMPLES_BUFFER", SAMPLES_BUFFER),
+        ("LSOGP_QUERY_MAX_CLIENTS", QUERY_MAX_CLIENTS),
+        ("LSOGP_QUERY_MAX_SERVERS", QUERY_MAX_SERVERS),
+        ("LSOGP_QUERY_MAX_ACTIVE_REQUESTS", QUERY_MAX_ACTIVE_REQUESTS),
+        ("LSOGP_QUERY_RESPONSE_BUFFER", QUERY_RESPONSE_BUFFER),
+        ("LSOGP_WAKE_MAX_NOTIFIERS", WAKE_MAX_NOTIFIERS),
+        ("LSOGP_WAKE_MAX_LISTENERS", WAKE_MAX_LISTENERS),
+        (
+            "LSOGP_BATCH_MAX_SLICE_LEN",
+            lsogp_client::wire::MAX_BATCH * lsogp_client::wire::MAX_DX,
+        ),
+    ];
+    let mut extra = String::new();
+    for (name, v) in consts {
+        rust.insert(name.to_string(), v);
+        extra += &format!("  printf(\"{name} %lu\\n\", (unsigned long)({name}));\n");
+    }
+    let src = src.replace("  return 0;\n}", &format!("{extra}  return 0;\n}}"));
     (rust, src)
 }
 

@@ -63,11 +63,10 @@ def dls_step(jac: np.ndarray, dy: np.ndarray, w: float) -> np.ndarray:
     return jac.T @ np.linalg.solve(jac @ jac.T + w * w * np.eye(jac.shape[0]), dy)
 
 
-def reach(args: argparse.Namespace) -> list[dict]:
-    """Run the loop over the goals; returns one record per goal."""
-    rng = np.random.default_rng(args.seed)
-    arm = Arm()
-    client = lsogp_client.Client(args.service, timeout=args.timeout)
+def _run(
+    args: argparse.Namespace, rng: np.random.Generator, arm: Arm, client: lsogp_client.Client
+) -> tuple[list[dict], list[float]]:
+    """The reaching loop over the goals: per-goal records and the distance per iteration."""
     if (client.input_dim, client.output_dim) != (arm.model.nu, 3):
         raise lsogp_client.LsogpDimensionError(
             f"the service runs a model with d_x = {client.input_dim}, d_y = {client.output_dim}; "
@@ -98,7 +97,17 @@ def reach(args: argparse.Namespace) -> list[dict]:
               f"(distance {results[-1]['distance']:.4f} m)", flush=True)
     stats = client.stats()
     print(f"the service learned {stats['learned']} samples in {stats['leaves']} local models")
-    client.close()
+    return results, distances
+
+
+def reach(args: argparse.Namespace) -> list[dict]:
+    """Run the loop over the goals; returns one record per goal."""
+    rng = np.random.default_rng(args.seed)
+    arm = Arm()
+    with lsogp_client.Client(
+        args.service, timeout=args.timeout, connect_timeout=args.connect_timeout
+    ) as client:
+        results, distances = _run(args, rng, arm, client)
     if args.plot:
         import matplotlib
 
@@ -130,6 +139,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--rho", type=float, default=0.1, help="step size")
     p.add_argument("--explore", type=float, default=0.1, help="rad per m of distance")
     p.add_argument("--timeout", type=float, default=2.0, help="per call, s")
+    p.add_argument("--connect-timeout", type=float, default=10.0, help="waiting for the service, s")
     p.add_argument("--plot", default="reach.png", help="PNG to write ('' for none)")
     return p.parse_args(argv)
 
@@ -142,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     except lsogp_client.LsogpError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
     return 0 if all(r["reached"] for r in results) else 1
 
 

@@ -11,6 +11,7 @@ from .client import (
     Client,
     LsogpDimensionError,
     LsogpError,
+    LsogpIpcError,
     LsogpRejected,
     LsogpServiceNotFound,
     LsogpTimeout,
@@ -24,5 +25,6 @@ __all__ = [
     "LsogpServiceNotFound",
     "LsogpDimensionError",
     "LsogpRejected",
+    "LsogpIpcError",
     "wire",
 ]

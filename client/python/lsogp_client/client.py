@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import ctypes
-import os
-import random
+import math
+import secrets
+import signal
+import threading
 import time
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import iceoryx2 as iox2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import wire
+
+_IOX2_ERRORS = tuple(
+    getattr(iox2, n) for n in dir(iox2) if n.endswith(("Error", "Failure")) and isinstance(getattr(iox2, n), type)
+)
 
 
 class LsogpError(Exception):
@@ -30,6 +37,10 @@ class LsogpDimensionError(LsogpError):
     """An input or output has the wrong length for the running model."""
 
 
+class LsogpIpcError(LsogpError):
+    """An iceoryx2 operation failed (a port could not be created, a loan or send failed)."""
+
+
 class LsogpRejected(LsogpError):
     """The service answered with an error status (bad input, bad version, ...)."""
 
@@ -39,7 +50,28 @@ class LsogpRejected(LsogpError):
 
 
 def _service_name(name: str, part: str) -> "iox2.ServiceName":
-    return iox2.ServiceName.new(f"{name}/{part}")
+    try:
+        return iox2.ServiceName.new(f"{name}/{part}")
+    except _IOX2_ERRORS as e:
+        raise ValueError(f"{name!r} is not a valid service name") from e
+
+
+class _KeepPythonSignals:
+    """iceoryx2 installs its own SIGINT/SIGTERM handlers when it creates a node or shared
+    memory, which only record the signal: Python would no longer see Ctrl-C. This restores
+    Python's handlers afterwards (main thread only; elsewhere signals go to the main thread)."""
+
+    def __enter__(self):
+        self.main = threading.current_thread() is threading.main_thread()
+        if self.main:
+            self.saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        if self.main:
+            for sig, h in self.saved.items():
+                if h is not None:
+                    signal.signal(sig, h)
 
 
 class Client:
@@ -51,16 +83,34 @@ class Client:
     been learned.
     """
 
-    def __init__(self, name: str, timeout: float = 1.0):
+    def __init__(self, name: str, timeout: float = 1.0, connect_timeout: Optional[float] = None):
+        """Connect, waiting up to ``connect_timeout`` (default: ``timeout``) seconds for the
+        service; ``timeout`` is then the limit of every call."""
         self.name = name
-        self.timeout = float(timeout)
+        self.timeout = _check_timeout(timeout)
+        wait = self.timeout if connect_timeout is None else _check_timeout(connect_timeout)
+        self._closed = False
+        self._wake = None
+        self._publisher = self._client = self._batch_client = None
+        try:
+            with _KeepPythonSignals():
+                self._connect(name, wait)
+        except BaseException:
+            self.close()
+            raise
+
+    def _connect(self, name: str, wait: float) -> None:
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
-        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
-        deadline = time.monotonic() + self.timeout
+        try:
+            self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"cannot create an iceoryx2 node: {e!r}") from e
+        samples_name = _service_name(name, "samples")
+        deadline = time.monotonic() + wait
         while True:
             try:
                 self._samples = (
-                    self._node.service_builder(_service_name(name, "samples"))
+                    self._node.service_builder(samples_name)
                     .publish_subscribe(wire.Sample)
                     .max_publishers(wire.SAMPLES_MAX_PUBLISHERS)
                     .max_subscribers(wire.SAMPLES_MAX_SUBSCRIBERS)
@@ -82,19 +132,22 @@ class Client:
                     .open()
                 )
                 break
-            except Exception as e:  # iceoryx2 raises one exception type per open failure
+            except _IOX2_ERRORS as e:  # iceoryx2 raises one exception type per open failure
                 if time.monotonic() >= deadline:
                     raise LsogpServiceNotFound(
                         f"no lsogp service named {name!r} (is lsogp-service running with --name {name}?)"
                     ) from e
                 time.sleep(0.005)
-        self._publisher = self._samples.publisher_builder().create()
-        self._client = self._query.client_builder().create()
-        self._batch_client = (
-            self._batch.client_builder()
-            .initial_max_slice_len(wire.MAX_BATCH * wire.MAX_DX)
-            .create()
-        )
+        try:
+            self._publisher = self._samples.publisher_builder().create()
+            self._client = self._query.client_builder().create()
+            self._batch_client = (
+                self._batch.client_builder()
+                .initial_max_slice_len(wire.MAX_BATCH * wire.MAX_DX)
+                .create()
+            )
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"cannot create the client's ports: {e!r}") from e
         # A request sent before the server port exists reaches no one: wait for the service.
         while (
             self._query.dynamic_config.number_of_servers == 0
@@ -103,9 +156,9 @@ class Client:
             if time.monotonic() >= deadline:
                 raise LsogpServiceNotFound(f"the service {name!r} has no learner attached")
             time.sleep(0.001)
-        self.stream_id = (random.getrandbits(63) ^ (os.getpid() << 20)) | 1
+        # Unique per client (not from the `random` module, which user code may seed).
+        self.stream_id = secrets.randbits(64) | 1
         self._seq = 0
-        self._wake = None
         self.input_dim = 0
         self.output_dim = 0
         # An event-mode service wakes every 10 ms anyway, so this first call is answered.
@@ -120,7 +173,10 @@ class Client:
                 .open()
             )
             self._wake_service = wake
-            self._wake = wake.notifier_builder().create()
+            try:
+                self._wake = wake.notifier_builder().create()
+            except _IOX2_ERRORS as e:
+                raise LsogpIpcError(f"cannot create the wake-up notifier: {e!r}") from e
 
     def _rr(self, name, part, req, resp):
         return (
@@ -143,7 +199,10 @@ class Client:
         deadline = time.monotonic() + self.timeout
         spins = 0
         while True:
-            resp = pending.receive()
+            try:
+                resp = pending.receive()
+            except _IOX2_ERRORS as e:
+                raise LsogpIpcError(f"receiving the response failed: {e!r}") from e
             if resp is not None:
                 return resp
             if time.monotonic() >= deadline:
@@ -152,11 +211,24 @@ class Client:
             if spins > 200:
                 time.sleep(0)
 
-    def _call(self, kind: int, x=None, after: Optional[int] = None) -> wire.Response:
+    def _open(self) -> None:
+        if self._closed:
+            raise LsogpError("the client is closed")
+
+    def _check_seq(self, after: Optional[int]) -> Optional[int]:
+        if after is None:
+            return None
+        after = int(after)
+        if not 0 <= after <= self._seq:
+            raise ValueError(f"min_learned_seq must be in 0..={self._seq} (this client's samples), got {after}")
+        return after
+
+    def _call(self, kind: int, x: Optional[np.ndarray] = None, after: Optional[int] = None) -> wire.Response:
+        self._open()
         r = wire.Request()
         r.version = wire.PROTOCOL_VERSION
         r.kind = kind
-        r.wait_ns = int(self.timeout * 1e9)
+        r.wait_ns = min(int(self.timeout * 1e9), 2**64 - 1)
         if x is not None:
             r.dx = len(x)
             for i, v in enumerate(x):
@@ -164,7 +236,10 @@ class Client:
         if after is not None:
             r.stream_id = self.stream_id
             r.min_learned_seq = int(after)
-        pending = self._client.loan_uninit().write_payload(r).send()
+        try:
+            pending = self._client.loan_uninit().write_payload(r).send()
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"sending the request failed: {e!r}") from e
         self._notify(wire.EVENT_REQUEST)
         resp = self._await(pending)
         out = wire.Response.from_buffer_copy(resp.payload().contents)
@@ -176,14 +251,15 @@ class Client:
             raise LsogpTimeout(f"sample {after} was not learned within {self.timeout} s")
         raise LsogpRejected(out.status)
 
-    def _check_x(self, x) -> np.ndarray:
+    def _check_x(self, x: ArrayLike) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         if x.shape[0] != self.input_dim:
             raise LsogpDimensionError(f"x has {x.shape[0]} components, the running model expects {self.input_dim}")
         return x
 
-    def learn(self, x, y) -> int:
+    def learn(self, x: ArrayLike, y: ArrayLike) -> int:
         """Publish the sample ``(x, y)``; returns its sequence number (1, 2, ...)."""
+        self._open()
         x = self._check_x(x)
         y = np.asarray(y, dtype=np.float64).reshape(-1)
         if y.shape[0] != self.output_dim:
@@ -198,27 +274,31 @@ class Client:
             s.x[i] = v
         for i, v in enumerate(y):
             s.y[i] = v
-        self._publisher.loan_uninit().write_payload(s).send()
+        try:
+            self._publisher.loan_uninit().write_payload(s).send()
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"publishing the sample failed: {e!r}") from e
         self._notify(wire.EVENT_SAMPLE)
         self._seq += 1
         return self._seq
 
-    def predict(self, x, min_learned_seq: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and latent variance at ``x``, each of shape ``(d_y,)``."""
+    def predict(self, x: ArrayLike, min_learned_seq: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and latent variance at ``x``, each of shape ``(d_y,)``, answered once
+        sample ``min_learned_seq`` (if given) has been learned."""
         x = self._check_x(x)
-        r = self._call(wire.KIND_PREDICT, x, min_learned_seq)
-        dy = self.output_dim
+        r = self._call(wire.KIND_PREDICT, x, self._check_seq(min_learned_seq))
+        dy = r.dy
         return np.array(r.mean[:dy]), np.array(r.var[:dy])
 
-    def jacobian(self, x, min_learned_seq: Optional[int] = None) -> np.ndarray:
+    def jacobian(self, x: ArrayLike, min_learned_seq: Optional[int] = None) -> np.ndarray:
         """The Jacobian of the mean at ``x``, shape ``(d_y, d_x)``, answered once sample
         ``min_learned_seq`` (if given) has been learned."""
         x = self._check_x(x)
-        r = self._call(wire.KIND_JACOBIAN, x, min_learned_seq)
-        dx, dy = self.input_dim, self.output_dim
+        r = self._call(wire.KIND_JACOBIAN, x, self._check_seq(min_learned_seq))
+        dx, dy = r.dx, r.dy
         return np.array(r.jacobian[: dx * dy]).reshape(dy, dx)
 
-    def predict_batch(self, xs) -> Tuple[np.ndarray, np.ndarray]:
+    def predict_batch(self, xs: ArrayLike) -> Tuple[np.ndarray, np.ndarray]:
         """Predict up to 1024 points in one request: ``xs`` of shape ``(n, d_x)``; returns
         ``(means, vars)`` of shape ``(n, d_y)``."""
         xs = np.ascontiguousarray(xs, dtype=np.float64)
@@ -226,32 +306,48 @@ class Client:
             raise LsogpDimensionError(
                 f"xs has shape {xs.shape}, expected (n <= {wire.MAX_BATCH}, {self.input_dim})"
             )
+        self._open()
         n, dx, dy = xs.shape[0], self.input_dim, self.output_dim
-        req = self._batch_client.loan_slice_uninit(n * dx)
-        h = req.user_header().contents
-        h.version, h.n, h.dx = wire.PROTOCOL_VERSION, n, dx
-        ctypes.memmove(req.payload_ptr, xs.ctypes.data, n * dx * 8)
-        pending = req.assume_init().send()
+        try:
+            # A larger slice may map new shared memory, which reinstalls iceoryx2's handlers.
+            with _KeepPythonSignals():
+                req = self._batch_client.loan_slice_uninit(n * dx)
+            h = req.user_header().contents
+            h.version, h.n, h.dx = wire.PROTOCOL_VERSION, n, dx
+            ctypes.memmove(req.payload_ptr, xs.ctypes.data, n * dx * 8)
+            pending = req.assume_init().send()
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"sending the batch failed: {e!r}") from e
         self._notify(wire.EVENT_REQUEST)
         resp = self._await(pending)
         rh = resp.user_header().contents
         if rh.status != 0:
             raise LsogpRejected(rh.status)
+        # The Python binding's slice length is in bytes.
+        size = resp.payload().len()
+        if rh.n != n or rh.dy != dy or size != n * 2 * dy * 8:
+            raise LsogpIpcError(
+                f"batch response for {rh.n} points of {rh.dy} outputs with {size} bytes, expected {n} x {dy}"
+            )
         buf = (ctypes.c_double * (n * 2 * dy)).from_address(resp.payload_ptr)
         out = np.ctypeslib.as_array(buf).copy().reshape(n, 2, dy)
         return out[:, 0, :].copy(), out[:, 1, :].copy()
 
-    def stats(self) -> dict:
+    def stats(self) -> Dict[str, int]:
         """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...)."""
         r = self._call(wire.KIND_STATS)
         return {name: int(getattr(r.stats, name)) for name, _ in wire.WireStats._fields_}
 
     def close(self) -> None:
-        """Release the ports (also done when the client is garbage collected)."""
+        """Release the ports, the services and the node (also done when the client is
+        garbage collected); later calls raise :class:`LsogpError`."""
+        self._closed = True
         for attr in ("_wake", "_batch_client", "_client", "_publisher"):
             port = getattr(self, attr, None)
             if port is not None and hasattr(port, "delete"):
                 port.delete()
+            setattr(self, attr, None)
+        for attr in ("_wake_service", "_batch", "_query", "_samples", "_node"):
             setattr(self, attr, None)
 
     def __enter__(self) -> "Client":
@@ -259,3 +355,10 @@ class Client:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _check_timeout(t: float) -> float:
+    t = float(t)
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"a timeout must be a positive number of seconds, got {t}")
+    return t

@@ -93,7 +93,7 @@ class Conformance(unittest.TestCase):
     def run_mode(self, wait):
         svc = Service(unique(wait), wait=wait)
         try:
-            c = lsogp_client.Client(svc.name, timeout=5.0)
+            c = lsogp_client.Client(svc.name, timeout=5.0, connect_timeout=30.0)
             self.assertEqual((c.input_dim, c.output_dim), (7, 3))
             rng = np.random.default_rng(3)
             seq = 0
@@ -103,7 +103,12 @@ class Conformance(unittest.TestCase):
             self.assertEqual(seq, 300)
             # Read-your-writes: answered once sample 300 is learned.
             c.predict(np.zeros(7), min_learned_seq=seq)
-            self.assertEqual(c.stats()["learned"], 300)
+            mine = c.stats()
+            self.assertEqual(mine["learned"], 300)
+            rust = svc.ctl("stats")
+            for key in ("received", "learned", "rejected", "dropped", "leaves", "basis_points",
+                        "depth", "input_dim", "output_dim"):
+                self.assertEqual(mine[key], rust[key], key)
             qs = rng.uniform(-1.5, 1.5, (12, 7))
             for q in qs:
                 text = ",".join(repr(float(v)) for v in q)
@@ -123,6 +128,8 @@ class Conformance(unittest.TestCase):
                 self.assertEqual(means[i].tolist(), m.tolist())
                 self.assertEqual(variances[i].tolist(), v.tolist())
             c.close()
+            with self.assertRaises(lsogp_client.LsogpError):
+                c.predict(np.zeros(7))
         finally:
             svc.stop()
 
@@ -141,9 +148,13 @@ class Errors(unittest.TestCase):
     def test_bad_use_and_a_killed_service(self):
         svc = Service(unique("errors"))
         try:
-            c = lsogp_client.Client(svc.name, timeout=2.0)
+            c = lsogp_client.Client(svc.name, timeout=2.0, connect_timeout=30.0)
             with self.assertRaises(lsogp_client.LsogpDimensionError):
                 c.predict(np.zeros(4))
+            with self.assertRaises(ValueError):
+                c.predict(np.zeros(7), min_learned_seq=5)  # this client sent no sample yet
+            with self.assertRaises(ValueError):
+                lsogp_client.Client(svc.name, timeout=float("nan"))
             with self.assertRaises(lsogp_client.LsogpDimensionError):
                 c.learn(np.zeros(7), [1.0, 2.0])
             with self.assertRaises(lsogp_client.LsogpDimensionError):
