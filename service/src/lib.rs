@@ -159,6 +159,20 @@ fn ipc<E: std::fmt::Debug>(e: E) -> ServiceError {
 
 pub use lsogp_client::cleanup_dead_nodes;
 
+/// Log the service's `tracing` events to stderr, at `info` unless `RUST_LOG` says otherwise
+/// (what `lsogp-service` and `lsogp-sim serve` do before [`run`]).
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        // Colours only on a terminal, not in a log file (the demo's children log to files).
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
 /// Counters of a running service.
 #[derive(Debug, Clone, Copy, Default)]
 struct Counters {

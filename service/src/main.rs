@@ -153,13 +153,7 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
 
 fn main() -> Result<()> {
     lsogp_client::quiet_iceoryx2_logs();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    lsogp_service::init_logging();
     let cli = Cli::parse();
     if let Some(Cmd::Ctl {
         name,

@@ -455,13 +455,7 @@ pub struct ServeArgs {
 
 /// `lsogp-sim serve`.
 pub fn serve(a: ServeArgs) -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    lsogp_service::init_logging();
     lsogp_sim::demo::serve(&a.name, a.plant, a.wait, a.stop_on_eof)
 }
 
