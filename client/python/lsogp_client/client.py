@@ -159,24 +159,51 @@ class Client:
         # Unique per client (not from the `random` module, which user code may seed).
         self.stream_id = secrets.randbits(64) | 1
         self._seq = 0
+        self._wake_service = None
         self.input_dim = 0
         self.output_dim = 0
         # An event-mode service wakes every 10 ms anyway, so this first call is answered.
         s = self.stats()
         self.input_dim, self.output_dim = int(s["input_dim"]), int(s["output_dim"])
-        if s["wait_mode"] == 1:
-            wake = (
-                self._node.service_builder(_service_name(name, "wake"))
-                .event()
-                .max_notifiers(wire.WAKE_MAX_NOTIFIERS)
-                .max_listeners(wire.WAKE_MAX_LISTENERS)
-                .open()
-            )
-            self._wake_service = wake
-            try:
-                self._wake = wake.notifier_builder().create()
-            except _IOX2_ERRORS as e:
-                raise LsogpIpcError(f"cannot create the wake-up notifier: {e!r}") from e
+        self._sync_wake(int(s["wait_mode"]))
+
+    def _sync_wake(self, wait_mode: int) -> None:
+        """Notify N/wake after every sample and request exactly when the service waits on
+        events (wait_mode 1), as the Rust client does."""
+        if wait_mode == 1 and self._wake is None:
+            with _KeepPythonSignals():
+                try:
+                    wake = (
+                        self._node.service_builder(_service_name(self.name, "wake"))
+                        .event()
+                        .max_notifiers(wire.WAKE_MAX_NOTIFIERS)
+                        .max_listeners(wire.WAKE_MAX_LISTENERS)
+                        .open()
+                    )
+                    self._wake_service = wake
+                    self._wake = wake.notifier_builder().create()
+                except _IOX2_ERRORS as e:
+                    raise LsogpIpcError(f"cannot create the wake-up notifier: {e!r}") from e
+        elif wait_mode != 1 and self._wake is not None:
+            self._wake.delete()
+            self._wake = None
+
+    def service_available(self) -> bool:
+        """Whether a learner is attached (a subscriber on N/samples and a server on N/query).
+        A service killed with -9 stays attached until its dead node's resources are removed;
+        a restarted service attaches to this client's ports without reconnecting."""
+        self._open()
+        return (
+            self._query.dynamic_config.number_of_servers > 0
+            and self._samples.dynamic_config.number_of_subscribers > 0
+        )
+
+    def resync(self) -> None:
+        """Re-read the service's dimensions and wait mode, after a restart (which may wait
+        differently): creates or drops the N/wake notifier to match."""
+        s = self.stats()
+        self.input_dim, self.output_dim = int(s["input_dim"]), int(s["output_dim"])
+        self._sync_wake(int(s["wait_mode"]))
 
     def _rr(self, name, part, req, resp):
         return (

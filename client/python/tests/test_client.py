@@ -141,6 +141,32 @@ class Conformance(unittest.TestCase):
 
 
 class Errors(unittest.TestCase):
+    def test_a_restarted_service_is_picked_up_by_the_same_client(self):
+        name = unique("restart")
+        svc = Service(name, wait="spin")
+        try:
+            c = lsogp_client.Client(name, timeout=2.0, connect_timeout=30.0)
+            self.assertTrue(c.service_available())
+            seq = c.learn(np.zeros(7), [0.1, 0.2, 0.3])
+            c.predict(np.zeros(7), min_learned_seq=seq)
+            svc.kill()
+            svc = Service(name, wait="event")  # same name, another wait mode
+            end = time.monotonic() + 30
+            while time.monotonic() < end:
+                try:
+                    c.resync()
+                    break
+                except lsogp_client.LsogpTimeout:
+                    time.sleep(0.05)
+            self.assertIsNotNone(c._wake)  # event mode: the client now notifies
+            seq = c.learn(np.ones(7), [0.3, 0.2, 0.1])
+            m, _ = c.predict(np.ones(7), min_learned_seq=seq)
+            self.assertEqual(m.shape, (3,))
+            self.assertEqual(c.stats()["learned"], 1)  # the fresh service learned our new sample
+            c.close()
+        finally:
+            svc.stop()
+
     def test_missing_service(self):
         with self.assertRaises(lsogp_client.LsogpServiceNotFound):
             lsogp_client.Client(unique("none"), timeout=0.2)
