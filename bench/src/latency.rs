@@ -91,8 +91,31 @@ where
     time_calls_at(l, xs, calls, jac, None)
 }
 
-/// As [`time_calls`], optionally paced at `rate_hz` (absolute deadlines, sleeping between
-/// calls, as a control loop does), timing only the call itself.
+/// Run `call(i)` for `i = 0..n`, paced at `rate_hz` if given (absolute deadlines, sleeping
+/// between calls, as a control loop does), timing only the call itself.
+fn paced(
+    n: usize,
+    rate_hz: Option<f64>,
+    mut call: impl FnMut(usize) -> Result<()>,
+) -> Result<hdrhistogram::Histogram<u64>> {
+    let mut h = latency_histogram();
+    let start = Instant::now();
+    for i in 0..n {
+        if let Some(hz) = rate_hz {
+            let due = start + Duration::from_secs_f64(i as f64 / hz);
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            }
+        }
+        let t = Instant::now();
+        call(i)?;
+        record(&mut h, t.elapsed());
+    }
+    Ok(h)
+}
+
+/// As [`time_calls`], optionally paced at `rate_hz` ([`paced`]).
 fn time_calls_at<L: Learner>(
     l: &mut L,
     xs: &[[f64; 7]],
@@ -103,28 +126,16 @@ fn time_calls_at<L: Learner>(
 where
     L::QueryError: Send + Sync,
 {
-    let mut h = latency_histogram();
     let mut est = Estimate::new(7, 3);
-    let start = Instant::now();
-    for i in 0..calls {
-        if let Some(hz) = rate_hz {
-            let due = start + Duration::from_secs_f64(i as f64 / hz);
-            let now = Instant::now();
-            if now < due {
-                std::thread::sleep(due - now);
-            }
-        }
+    paced(calls, rate_hz, |i| {
         let x = &xs[i % xs.len()];
-        let t = Instant::now();
         if jac {
             l.jacobian(x, None, &mut est)
         } else {
             l.predict(x, None, &mut est)
         }
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-        record(&mut h, t.elapsed());
-    }
-    Ok(h)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+    })
 }
 
 fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64>) -> Result<()> {
@@ -162,26 +173,15 @@ fn time_remote(
     n: usize,
     rate_hz: f64,
 ) -> Result<hdrhistogram::Histogram<u64>> {
+    let hz = (rate_hz > 0.0).then_some(rate_hz);
     if call != Call::Batch {
-        let hz = (rate_hz > 0.0).then_some(rate_hz);
         return time_calls_at(c, xs, n, call == Call::Jacobian, hz);
     }
     let (mut bm, mut bv) = (vec![0.0; 1000 * 3], vec![0.0; 1000 * 3]);
-    let mut h = latency_histogram();
-    let start = Instant::now();
-    for i in 0..n {
-        if rate_hz > 0.0 {
-            let due = start + Duration::from_secs_f64(i as f64 / rate_hz);
-            let now = Instant::now();
-            if now < due {
-                std::thread::sleep(due - now);
-            }
-        }
-        let t = Instant::now();
+    paced(n, hz, |_| {
         c.predict_batch(&flat[..1000 * 7], &mut bm, &mut bv)?;
-        record(&mut h, t.elapsed());
-    }
-    Ok(h)
+        Ok(())
+    })
 }
 
 fn rate_name(r: f64) -> String {

@@ -103,21 +103,25 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 
 /// The snapshot file's content: the model (binary format) and the per-stream progress, so a
 /// restarted service keeps answering read-your-writes queries of the clients it had.
-fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, u64>) -> Vec<u8> {
+fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, Stream>) -> Vec<u8> {
     let m = model.to_bytes();
     let mut out = Vec::with_capacity(16 + m.len() + streams.len() * 16);
     out.extend_from_slice(b"LSOGPSV1");
     out.extend_from_slice(&(m.len() as u64).to_le_bytes());
     out.extend_from_slice(&m);
     out.extend_from_slice(&(streams.len() as u64).to_le_bytes());
-    for (id, seq) in streams {
+    for (id, st) in streams {
         out.extend_from_slice(&id.to_le_bytes());
-        out.extend_from_slice(&seq.to_le_bytes());
+        out.extend_from_slice(&st.seq.to_le_bytes());
     }
     out
 }
 
-fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<(Lsogp, HashMap<u64, u64>), String> {
+fn decode_snapshot(
+    b: &[u8],
+    dx: usize,
+    dy: usize,
+) -> Result<(Lsogp, HashMap<u64, Stream>), String> {
     let u64_at = |o: usize| -> Result<u64, String> {
         b.get(o..o + 8)
             .and_then(|s| s.try_into().ok())
@@ -134,7 +138,8 @@ fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<(Lsogp, HashMap<u64
     let mut streams = HashMap::with_capacity(k);
     for i in 0..k {
         let o = 24 + n + 16 * i;
-        streams.insert(u64_at(o)?, u64_at(o + 8)?);
+        let seq = u64_at(o + 8)?;
+        streams.insert(u64_at(o)?, Stream { seq, learn_ns: 0 });
     }
     Ok((model, streams))
 }
@@ -184,13 +189,22 @@ struct Counters {
     bad_requests: u64,
 }
 
+/// Progress of one client stream.
+#[derive(Debug, Clone, Copy, Default)]
+struct Stream {
+    /// The highest seq processed (learned, rejected or found missing).
+    seq: u64,
+    /// Service time spent learning its last processed sample, ns (not in snapshots).
+    learn_ns: u64,
+}
+
 type ActiveReq = iceoryx2::active_request::ActiveRequest<ipc::Service, Request, (), Response, ()>;
 
 /// The service state: model, workspace, stream progress, counters.
 struct State {
     model: Lsogp,
     ws: Workspace,
-    streams: HashMap<u64, u64>,
+    streams: HashMap<u64, Stream>,
     counters: Counters,
     started: Instant,
     snapshot: Option<PathBuf>,
@@ -199,8 +213,6 @@ struct State {
     request_ns: hdrhistogram::Histogram<u64>,
     /// 0 spin, 1 event (reported to clients).
     wait_mode: u64,
-    /// Per stream: service time spent learning its last processed sample, ns.
-    learn_ns: HashMap<u64, u64>,
 }
 
 impl State {
@@ -283,9 +295,9 @@ impl State {
             self.counters.rejected += 1;
         }
         if s.stream_id != 0 {
-            let prev = self.streams.entry(s.stream_id).or_insert(0);
-            if s.seq > *prev + 1 {
-                let gap = s.seq - *prev - 1;
+            let st = self.streams.entry(s.stream_id).or_default();
+            if s.seq > st.seq + 1 {
+                let gap = s.seq - st.seq - 1;
                 self.counters.dropped += gap;
                 tracing::warn!(
                     stream = s.stream_id,
@@ -293,8 +305,8 @@ impl State {
                     "samples missing from stream (overflow)"
                 );
             }
-            *prev = (*prev).max(s.seq);
-            *self.learn_ns.entry(s.stream_id).or_insert(0) = ns;
+            st.seq = st.seq.max(s.seq);
+            st.learn_ns = ns;
         }
     }
 
@@ -302,7 +314,7 @@ impl State {
         if r.stream_id == 0 {
             0
         } else {
-            self.streams.get(&r.stream_id).copied().unwrap_or(0)
+            self.streams.get(&r.stream_id).map_or(0, |st| st.seq)
         }
     }
 
@@ -411,11 +423,7 @@ impl State {
         if let Ok(mut slot) = active.loan() {
             let out = slot.payload_mut();
             out.held_ns = held.as_nanos() as u64;
-            out.learn_ns = if r.stream_id == 0 {
-                0
-            } else {
-                self.learn_ns.get(&r.stream_id).copied().unwrap_or(0)
-            };
+            out.learn_ns = self.streams.get(&r.stream_id).map_or(0, |st| st.learn_ns);
             if timed_out {
                 self.timeout_into(r, out);
             } else {
@@ -516,7 +524,6 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
         wait_mode: u64::from(cfg.wait == Wait::Event),
-        learn_ns: HashMap::new(),
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");

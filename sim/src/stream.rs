@@ -373,12 +373,14 @@ pub fn closed_loop(
         }
     }
     let elapsed = started.elapsed();
+    // The model's size at the end, for the summary (the loop itself does not ask); this one
+    // call may take longer than a period. Then the caller's timeout is back.
     client.set_timeout(saved_timeout.max(Duration::from_secs(1)));
-    // The model's size at the end, for the summary (the loop itself does not ask).
     if let (Ok(s), Some(last)) = (client.stats(), iterations.last_mut()) {
         last.leaves = s.leaves as usize;
         last.basis_points = s.basis_points as usize;
     }
+    client.set_timeout(saved_timeout);
     let run = RunResult {
         reached: first_goal_iterations.is_some(),
         first_goal_iterations: first_goal_iterations.unwrap_or(iterations.len()),
