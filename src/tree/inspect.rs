@@ -1,0 +1,228 @@
+//! Inspection: model-wide statistics, drift and rebuild diagnostics, the structural
+//! invariants, and read-only views of the leaves.
+
+use std::sync::atomic::Ordering;
+
+use super::{Lsogp, Node, NodeKind, NO_PARENT};
+use crate::params::Topology;
+use crate::sogp::{LeafCounters, Sogp};
+
+/// Model-wide statistics (see [`Lsogp::stats`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Stats {
+    /// Samples learned.
+    pub learned: u64,
+    /// Leaves (local models).
+    pub leaves: usize,
+    /// Parent nodes.
+    pub parents: usize,
+    /// Depth of the deepest leaf (root = 0).
+    pub depth: usize,
+    /// Basis points over all leaves.
+    pub basis_points: usize,
+    /// Largest leaf.
+    pub max_leaf_points: usize,
+    /// Sums of the leaves' counters.
+    pub leaf_counters: LeafCounters,
+    /// New leaves created.
+    pub spawned: u64,
+    /// Predictive variances clamped into `[0, s²]` while answering queries.
+    pub query_var_clamps: u64,
+    /// Largest residual of the last checked column of `Q`, over leaves (a drift estimate).
+    pub q_residual: f64,
+    /// Amortised rebuilds of a leaf's `Q` installed (also counted in the leaves' `rebuilds`).
+    pub repairs_installed: u64,
+    /// Amortised rebuilds abandoned because the leaf's basis changed meanwhile.
+    pub repairs_abandoned: u64,
+    /// Heap bytes held by the model.
+    pub heap_bytes: usize,
+}
+
+impl Lsogp {
+    /// Model-wide statistics.
+    pub fn stats(&self) -> Stats {
+        let mut c = LeafCounters::default();
+        let mut residual = 0.0f64;
+        let mut heap = 0usize;
+        for l in &self.leaves {
+            c.added += l.counters.added;
+            c.projected += l.counters.projected;
+            c.pruned += l.counters.pruned;
+            c.forced += l.counters.forced;
+            c.health_checks += l.counters.health_checks;
+            c.rebuilds += l.counters.rebuilds;
+            c.var_clamps += l.counters.var_clamps;
+            c.skipped += l.counters.skipped;
+            residual = crate::linalg::nan_max(residual, l.last_residual);
+            heap += l.heap_bytes();
+        }
+        heap += 8 * (self.sum.capacity() + self.centre.capacity() + self.count.capacity());
+        heap += self.nodes.capacity() * std::mem::size_of::<Node>();
+        for n in &self.nodes {
+            if let NodeKind::Parent(ch) = &n.kind {
+                heap += 4 * ch.capacity();
+            }
+        }
+        Stats {
+            learned: self.learned,
+            leaves: self.leaves.len(),
+            parents: self.nodes.len() - self.leaves.len(),
+            depth: self.depth,
+            basis_points: self.basis_points(),
+            max_leaf_points: self.leaves.iter().map(|l| l.r).max().unwrap_or(0),
+            leaf_counters: c,
+            spawned: self.spawned,
+            query_var_clamps: self.query_clamps.load(Ordering::Relaxed),
+            q_residual: residual,
+            repairs_installed: self.repair.installed,
+            repairs_abandoned: self.repair.abandoned,
+            heap_bytes: heap + 8 * (self.repair.l.capacity() + self.repair.x.capacity()),
+        }
+    }
+
+    /// Numerical drift: the largest absolute entry of `Q · K(X_R,X_R) − I` over all leaves,
+    /// with `K` recomputed from the basis points. `O(Σ R³)`: a diagnostic, not for the
+    /// control loop.
+    pub fn drift(&self) -> f64 {
+        self.leaves
+            .iter()
+            .map(|l| l.drift(&self.params.kernel))
+            .fold(0.0, crate::linalg::nan_max)
+    }
+
+    /// Rebuild `Q = K(X_R,X_R)⁻¹` from scratch (Cholesky) in every leaf, `O(Σ R³)`. Returns the
+    /// number of leaves whose Gram matrix was not numerically positive definite (those keep
+    /// their incrementally updated `Q`).
+    pub fn rebuild(&mut self) -> usize {
+        let kern = &self.params.kernel;
+        let mut failed = 0;
+        for l in &mut self.leaves {
+            if !l.rebuild(kern) {
+                failed += 1;
+            }
+        }
+        failed
+    }
+
+    /// Rebuild `Q` of leaf `i` from scratch (Cholesky, `O(R³)`). `None` if there is no leaf
+    /// `i`; `Some(false)` if its Gram matrix is not numerically positive definite (its `Q` is
+    /// kept).
+    pub fn rebuild_leaf(&mut self, i: usize) -> Option<bool> {
+        let kern = &self.params.kernel;
+        self.leaves.get_mut(i).map(|l| l.rebuild(kern))
+    }
+
+    /// Read-only view of leaf `i` (`0..leaf_count()`), for inspection and tests.
+    pub fn leaf(&self, i: usize) -> Option<LeafView<'_>> {
+        self.leaves.get(i).map(|leaf| LeafView { leaf })
+    }
+
+    /// Check the tree's structural invariants: every leaf holds at most `r_max` points, every
+    /// parent at most `max_children` children, every node's count and centre equal the count
+    /// and mean of its subtree's basis points (to `tol`, relative to the point scale).
+    pub fn check_invariants(&self, tol: f64) -> Result<(), String> {
+        let dx = self.input_dim();
+        let p = self.params.params();
+        let limit = match p.topology {
+            Topology::Tree | Topology::Single => p.r_max,
+        };
+        for (i, l) in self.leaves.iter().enumerate() {
+            if l.r > limit {
+                return Err(format!("leaf {i} holds {} > r_max = {limit} points", l.r));
+            }
+        }
+        // Recompute subtree sums bottom-up by visiting each leaf's ancestors.
+        let mut sum = vec![0.0; self.nodes.len() * dx];
+        let mut count = vec![0u64; self.nodes.len()];
+        for (n, node) in self.nodes.iter().enumerate() {
+            match &node.kind {
+                NodeKind::Parent(ch) => {
+                    if ch.len() > self.params.max_children {
+                        return Err(format!("node {n} has {} children", ch.len()));
+                    }
+                    for &c in ch {
+                        if self.nodes[c as usize].parent as usize != n {
+                            return Err(format!("child {c} of {n} has another parent"));
+                        }
+                    }
+                }
+                NodeKind::Leaf(li) => {
+                    let leaf = &self.leaves[*li as usize];
+                    let mut a = n as u32;
+                    while a != NO_PARENT {
+                        let ai = a as usize;
+                        count[ai] += leaf.r as u64;
+                        for i in 0..leaf.r {
+                            for d in 0..dx {
+                                sum[ai * dx + d] += leaf.point(i)[d];
+                            }
+                        }
+                        a = self.nodes[ai].parent;
+                    }
+                }
+            }
+        }
+        for n in 0..self.nodes.len() {
+            if count[n] != self.count[n] {
+                return Err(format!("node {n}: count {} != {}", self.count[n], count[n]));
+            }
+            if count[n] == 0 {
+                continue;
+            }
+            for d in 0..dx {
+                let want = sum[n * dx + d] / count[n] as f64;
+                let got = self.centre[n * dx + d];
+                if (want - got).abs() > tol * (1.0 + want.abs()) {
+                    return Err(format!("node {n}: centre[{d}] = {got}, mean = {want}"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Read-only view of one leaf; matrices are copied out as full `R × R` row-major.
+#[derive(Debug, Clone, Copy)]
+pub struct LeafView<'a> {
+    leaf: &'a Sogp,
+}
+
+impl LeafView<'_> {
+    /// Number of basis points `R`.
+    pub fn len(&self) -> usize {
+        self.leaf.r
+    }
+    /// Whether the leaf holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.leaf.r == 0
+    }
+    /// Basis point `i` (`0..len()`) in metric coordinates `z = W x`.
+    pub fn point_metric(&self, i: usize) -> Option<&[f64]> {
+        (i < self.leaf.r).then(|| self.leaf.point(i))
+    }
+    fn compact(&self, m: &[f64]) -> Vec<f64> {
+        crate::linalg::sym_full(m, self.leaf.cap, self.leaf.r)
+    }
+    /// `Q`, the running inverse of `K(X_R,X_R)`, as a full `R × R` row-major matrix.
+    pub fn q(&self) -> Vec<f64> {
+        self.compact(&self.leaf.q)
+    }
+    /// `Ω` number `o` (0 when outputs share it), full `R × R` row-major; `None` past the last.
+    pub fn omega(&self, o: usize) -> Option<Vec<f64>> {
+        let c2 = self.leaf.cap * self.leaf.cap;
+        (o < self.leaf.n_omega).then(|| self.compact(&self.leaf.omega[o * c2..(o + 1) * c2]))
+    }
+    /// `α`, `R × d_y` row-major.
+    pub fn alpha(&self) -> Vec<f64> {
+        self.leaf.alpha[..self.leaf.r * self.leaf.dy].to_vec()
+    }
+    /// The leaf's counters.
+    pub fn counters(&self) -> LeafCounters {
+        self.leaf.counters
+    }
+    /// Heap bytes held by this leaf.
+    pub fn heap_bytes(&self) -> usize {
+        self.leaf.heap_bytes()
+    }
+}
