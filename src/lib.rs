@@ -63,9 +63,11 @@ pub use error::RestoreError;
 pub use error::{LearnError, ParamError, PredictError};
 pub use kernel::Kernel;
 pub use learner::{Estimate, Learner, LocalLearner};
-pub use params::{Params, Precision, PredictionMode, Topology, ValidParams};
+pub use params::{
+    ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
+};
 pub use sogp::LeafCounters;
-pub use tree::{LeafView, LearnOutcome, Lsogp, Stats, Workspace};
+pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Workspace};
 
 /// The README's examples, compiled and run as doc tests.
 #[cfg(doctest)]

@@ -49,19 +49,36 @@ pub enum PredictionMode {
         /// Number of experts, `1..=16`.
         k: usize,
     },
+    /// [`Topology::Split`] only: every leaf whose gate weight at the query is positive,
+    /// weighted by the product of the smooth gates on its path (see [`crate::tree`]). The mean
+    /// is continuously differentiable across every split boundary.
+    Blend,
 }
 
 impl std::str::FromStr for PredictionMode {
     type Err = String;
 
-    /// `nearest` or `mixture:K` (the command-line spelling).
+    /// `nearest`, `blend` or `mixture:K` (the command-line spelling).
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "nearest" => Ok(Self::Nearest),
+            "blend" => Ok(Self::Blend),
             _ => match s.strip_prefix("mixture:").map(str::parse::<usize>) {
                 Some(Ok(k)) => Ok(Self::Mixture { k }),
-                _ => Err(format!("expected `nearest` or `mixture:K`, got {s:?}")),
+                _ => Err(format!(
+                    "expected `nearest`, `blend` or `mixture:K`, got {s:?}"
+                )),
             },
+        }
+    }
+}
+
+impl PredictionMode {
+    /// Expert slots a query needs in its [`crate::Workspace`]: `k` for a mixture, else 1.
+    pub(crate) fn slots(self) -> usize {
+        match self {
+            Self::Mixture { k } => k,
+            Self::Nearest | Self::Blend => 1,
         }
     }
 }
@@ -76,6 +93,54 @@ pub enum Topology {
     /// SOGP, Algorithm 1 alone: one local model; when it would exceed `r_max` it removes its
     /// least significant point even if that point's score is above `ν`, so `R ≤ r_max` always.
     Single,
+    /// A binary tree of local models that splits a full leaf into two children along a
+    /// direction of its points' spread, at their median. Each child inherits its half of the
+    /// parent's basis points and what the parent learned there; an overlap region around
+    /// each boundary is learned by both children, and predictions blend across it with
+    /// smooth weights (see [`crate::tree`]).
+    Split,
+}
+
+impl std::str::FromStr for Topology {
+    type Err = String;
+
+    /// `tree`, `split` or `single` (the command-line spelling).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "tree" => Ok(Self::Tree),
+            "split" => Ok(Self::Split),
+            "single" => Ok(Self::Single),
+            _ => Err(format!("expected `tree`, `split` or `single`, got {s:?}")),
+        }
+    }
+}
+
+/// [`Topology::Split`]: the direction along which a full leaf is cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum SplitDirection {
+    /// The metric coordinate (`z = W x`) along which the leaf's points vary most: routing is
+    /// one comparison per level.
+    Widest,
+    /// The principal axis of the leaf's points (power iteration on their covariance):
+    /// routing is one `d_x` dot product per level.
+    Principal,
+}
+
+/// [`Topology::Split`]: what a child of a split leaf starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum ChildInit {
+    /// The parent's posterior projected onto the child's basis: a copy of the parent from
+    /// which the other side's points are removed one at a time by Eqs. 13–19, so what the
+    /// removed points and the projected samples taught stays.
+    Project,
+    /// The exact GP on the child's own points, rebuilt by adding them one at a time with the
+    /// targets each leaf stores for its basis points; samples the parent only projected are
+    /// lost.
+    Rebuild,
 }
 
 /// Unchecked learner parameters. Fill in, then call [`Params::check`].
@@ -117,6 +182,20 @@ pub struct Params {
     pub health_every: u32,
     /// A checked column residual above this rebuilds the leaf's `Q` from scratch. Default 1e-6.
     pub rebuild_drift: f64,
+    /// [`Topology::Split`]: the direction a full leaf is cut along. Default
+    /// [`SplitDirection::Widest`].
+    pub split_direction: SplitDirection,
+    /// [`Topology::Split`]: what the children start from. Default [`ChildInit::Project`].
+    pub child_init: ChildInit,
+    /// [`Topology::Split`]: the share of a splitting leaf's points that lie in the overlap
+    /// region around the cut, in `(0, 0.5]`; both children learn there and predictions blend
+    /// across it. Default 0.2.
+    pub overlap: f64,
+    /// [`Topology::Split`]: the `O(R²)` operations (an assessment, an add, a projection, a
+    /// removal, or a copy of an eighth of a leaf's matrices) one `learn` call may spend, the
+    /// learner's own included; a split being built gets what the learner leaves (and one
+    /// operation after four calls without). Default 4.
+    pub split_budget: usize,
 }
 
 impl Default for Params {
@@ -143,6 +222,10 @@ impl Params {
             min_residual: 1e-9,
             health_every: 4,
             rebuild_drift: 1e-6,
+            split_direction: SplitDirection::Widest,
+            child_init: ChildInit::Project,
+            overlap: 0.2,
+            split_budget: 4,
         }
     }
 
@@ -201,6 +284,23 @@ impl Params {
         if let PredictionMode::Mixture { k } = p.prediction {
             range("mixture k", k, 1, MAX_MIXTURE_K)?;
         }
+        if p.prediction == PredictionMode::Blend && p.topology != Topology::Split {
+            return Err(ParamError::Incompatible {
+                what: "prediction `blend` needs topology `split`",
+            });
+        }
+        if p.topology == Topology::Split {
+            // A cut at the median gives each child at least two points.
+            range("r_max (split topology)", p.r_max, 4, MAX_R_MAX)?;
+        }
+        if !(p.overlap.is_finite() && p.overlap > 0.0 && p.overlap <= 0.5) {
+            return Err(ParamError::Interval {
+                name: "overlap",
+                interval: "(0, 0.5]",
+                value: p.overlap,
+            });
+        }
+        range("split_budget", p.split_budget, 1, MAX_R_MAX)?;
         if !(p.min_residual.is_finite() && p.min_residual > 0.0 && p.min_residual < 1.0) {
             return Err(ParamError::Interval {
                 name: "min_residual",
@@ -324,8 +424,31 @@ mod unit {
     use super::*;
 
     #[test]
+    fn topology_parses_its_command_line_spelling() {
+        assert_eq!("tree".parse(), Ok(Topology::Tree));
+        assert_eq!("split".parse(), Ok(Topology::Split));
+        assert_eq!("single".parse(), Ok(Topology::Single));
+        assert!("Split".parse::<Topology>().is_err());
+    }
+
+    #[test]
+    fn blend_needs_the_split_topology() {
+        let p = Params {
+            prediction: PredictionMode::Blend,
+            ..Params::arm()
+        };
+        assert!(matches!(p.check(), Err(ParamError::Incompatible { .. })));
+        let p = Params {
+            topology: Topology::Split,
+            ..p
+        };
+        assert!(p.check().is_ok());
+    }
+
+    #[test]
     fn prediction_mode_parses_its_command_line_spelling() {
         assert_eq!("nearest".parse(), Ok(PredictionMode::Nearest));
+        assert_eq!("blend".parse(), Ok(PredictionMode::Blend));
         assert_eq!("mixture:4".parse(), Ok(PredictionMode::Mixture { k: 4 }));
         for bad in ["", "mixture", "mixture:x", "Nearest"] {
             assert!(bad.parse::<PredictionMode>().is_err(), "{bad}");

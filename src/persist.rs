@@ -18,10 +18,10 @@ use crate::error::RestoreError;
 use crate::params::Params;
 use crate::repair::{Job, Phase, Repair};
 use crate::sogp::{LeafCounters, Sogp};
-use crate::tree::{Lsogp, Node, NodeKind, NO_PARENT};
+use crate::tree::{Gate, Lsogp, Node, NodeKind, SplitJob, NO_PARENT};
 
 /// Snapshot format version written by this build.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const MAGIC: [u8; 5] = *b"LSOGP";
 
 #[derive(Serialize, Deserialize)]
@@ -35,6 +35,30 @@ struct Header {
 enum NodeRepr {
     Leaf { parent: u32, leaf: u32 },
     Parent { parent: u32, children: Vec<u32> },
+    Gate { parent: u32, gate: u32 },
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct GateRepr {
+    left: u32,
+    right: u32,
+    threshold: f64,
+    half_width: f64,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct JobRepr {
+    leaf: u32,
+    node: u32,
+    threshold: f64,
+    half_width: f64,
+    dir: Vec<f64>,
+    children: Vec<LeafRepr>,
+    next: [usize; 2],
+    copying: bool,
+    starved: u32,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -43,6 +67,7 @@ struct LeafRepr {
     r: usize,
     z: Vec<f64>,
     alpha: Vec<f64>,
+    y: Vec<f64>,
     omega: Vec<f64>,
     q: Vec<f64>,
     refine_col: usize,
@@ -80,6 +105,9 @@ struct Body {
     depth: usize,
     query_clamps: u64,
     repair: RepairRepr,
+    gates: Vec<GateRepr>,
+    gate_dir: Vec<f64>,
+    job: Option<JobRepr>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -109,6 +137,69 @@ fn unpacked(p: &[f64], r: usize) -> Vec<f64> {
     out
 }
 
+fn leaf_repr(l: &Sogp) -> LeafRepr {
+    let c2 = l.cap * l.cap;
+    let mut omega = Vec::with_capacity(l.n_omega * l.r * (l.r + 1) / 2);
+    for o in 0..l.n_omega {
+        omega.extend(packed(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
+    }
+    LeafRepr {
+        r: l.r,
+        z: l.z[..l.r * l.dx].to_vec(),
+        alpha: l.alpha[..l.r * l.dy].to_vec(),
+        y: l.y[..l.r * l.dy].to_vec(),
+        omega,
+        q: packed(&l.q, l.cap, l.r),
+        refine_col: l.refine_col,
+        since_refine: l.since_refine,
+        last_residual: l.last_residual.to_bits(),
+        baseline: l.baseline.to_bits(),
+        baseline_generation: l.baseline_generation,
+        counters: l.counters,
+    }
+}
+
+/// A leaf from its representation, every length and value checked.
+fn leaf_from(
+    l: LeafRepr,
+    (dx, dy, no): (usize, usize, usize),
+    cap_limit: usize,
+) -> Result<Sogp, RestoreError> {
+    let r = l.r;
+    let ok = r < cap_limit
+        && l.z.len() == r * dx
+        && l.alpha.len() == r * dy
+        && l.y.len() == r * dy
+        && l.omega.len() == no * r * (r + 1) / 2
+        && l.q.len() == r * (r + 1) / 2
+        && (r == 0 || l.refine_col < r);
+    if !ok {
+        return Err(RestoreError::Corrupt("leaf sizes"));
+    }
+    let all = [&l.z, &l.alpha, &l.y, &l.omega, &l.q];
+    if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
+        return Err(RestoreError::Corrupt("non-finite leaf entry"));
+    }
+    let mut s = Sogp::empty(dx, dy, no, cap_limit);
+    s.r = r;
+    s.cap = r;
+    s.z = l.z;
+    s.alpha = l.alpha;
+    s.y = l.y;
+    let tri = r * (r + 1) / 2;
+    s.omega = (0..no)
+        .flat_map(|o| unpacked(&l.omega[o * tri..(o + 1) * tri], r))
+        .collect();
+    s.q = unpacked(&l.q, r);
+    s.refine_col = l.refine_col;
+    s.since_refine = l.since_refine;
+    s.last_residual = f64::from_bits(l.last_residual);
+    s.baseline = f64::from_bits(l.baseline);
+    s.baseline_generation = l.baseline_generation;
+    s.counters = l.counters;
+    Ok(s)
+}
+
 impl Lsogp {
     fn to_body(&self) -> Body {
         let nodes = self
@@ -123,32 +214,13 @@ impl Lsogp {
                     parent: n.parent,
                     children: ch.clone(),
                 },
+                NodeKind::Gate(g) => NodeRepr::Gate {
+                    parent: n.parent,
+                    gate: *g,
+                },
             })
             .collect();
-        let leaves = self
-            .leaves
-            .iter()
-            .map(|l| {
-                let c2 = l.cap * l.cap;
-                let mut omega = Vec::with_capacity(l.n_omega * l.r * (l.r + 1) / 2);
-                for o in 0..l.n_omega {
-                    omega.extend(packed(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
-                }
-                LeafRepr {
-                    r: l.r,
-                    z: l.z[..l.r * l.dx].to_vec(),
-                    alpha: l.alpha[..l.r * l.dy].to_vec(),
-                    omega,
-                    q: packed(&l.q, l.cap, l.r),
-                    refine_col: l.refine_col,
-                    since_refine: l.since_refine,
-                    last_residual: l.last_residual.to_bits(),
-                    baseline: l.baseline.to_bits(),
-                    baseline_generation: l.baseline_generation,
-                    counters: l.counters,
-                }
-            })
-            .collect();
+        let leaves = self.leaves.iter().map(leaf_repr).collect();
         Body {
             params: self.params.params().clone(),
             nodes,
@@ -175,6 +247,28 @@ impl Lsogp {
                     streak: rp.streak,
                 }
             },
+            gates: self
+                .gates
+                .iter()
+                .map(|g| GateRepr {
+                    left: g.left,
+                    right: g.right,
+                    threshold: g.threshold,
+                    half_width: g.half_width,
+                })
+                .collect(),
+            gate_dir: self.gate_dir.clone(),
+            job: self.job.as_ref().map(|j| JobRepr {
+                leaf: j.leaf,
+                node: j.node,
+                threshold: j.threshold,
+                half_width: j.half_width,
+                dir: self.job_dir.clone(),
+                children: j.children.iter().map(leaf_repr).collect(),
+                next: j.next,
+                copying: j.copying,
+                starved: j.starved,
+            }),
         }
     }
 
@@ -194,6 +288,10 @@ impl Lsogp {
             return Err(Corrupt("node counts"));
         }
         let mut leaf_seen = vec![false; b.leaves.len()];
+        let mut gate_seen = vec![false; b.gates.len()];
+        if b.gate_dir.len() != b.gates.len() * dx || b.gate_dir.iter().any(|v| !v.is_finite()) {
+            return Err(Corrupt("cut directions"));
+        }
         let mut nodes = Vec::with_capacity(n_nodes);
         for (i, n) in b.nodes.into_iter().enumerate() {
             let (parent, kind) = match n {
@@ -213,6 +311,21 @@ impl Lsogp {
                     }
                     (parent, NodeKind::Parent(children))
                 }
+                NodeRepr::Gate { parent, gate } => {
+                    let ok = b.gates.get(gate as usize).is_some_and(|g| {
+                        (g.left as usize) < n_nodes
+                            && (g.right as usize) < n_nodes
+                            && g.left != g.right
+                            && g.threshold.is_finite()
+                            && g.half_width.is_finite()
+                            && g.half_width > 0.0
+                    });
+                    if !ok || gate_seen[gate as usize] {
+                        return Err(Corrupt("cut"));
+                    }
+                    gate_seen[gate as usize] = true;
+                    (parent, NodeKind::Gate(gate))
+                }
             };
             if (i == 0) != (parent == NO_PARENT)
                 || (parent != NO_PARENT && parent as usize >= n_nodes)
@@ -221,50 +334,70 @@ impl Lsogp {
             }
             nodes.push(Node { parent, kind });
         }
-        if leaf_seen.iter().any(|s| !s) {
-            return Err(Corrupt("orphan leaf"));
+        if leaf_seen.iter().chain(&gate_seen).any(|s| !s) {
+            return Err(Corrupt("orphan leaf or cut"));
         }
         for (i, n) in nodes.iter().enumerate() {
-            if let NodeKind::Parent(ch) = &n.kind {
-                if ch.iter().any(|&c| nodes[c as usize].parent as usize != i) {
-                    return Err(Corrupt("child's parent link"));
+            let linked = |c: &u32| nodes[*c as usize].parent as usize == i;
+            let ok = match &n.kind {
+                NodeKind::Parent(ch) => ch.iter().all(linked),
+                NodeKind::Gate(g) => {
+                    let g = &b.gates[*g as usize];
+                    linked(&g.left) && linked(&g.right)
                 }
-            }
-        }
-        let mut leaves = Vec::with_capacity(b.leaves.len());
-        for l in b.leaves {
-            let r = l.r;
-            let ok = r < cap_limit
-                && l.z.len() == r * dx
-                && l.alpha.len() == r * dy
-                && l.omega.len() == no * r * (r + 1) / 2
-                && l.q.len() == r * (r + 1) / 2
-                && (r == 0 || l.refine_col < r);
+                NodeKind::Leaf(_) => true,
+            };
             if !ok {
-                return Err(Corrupt("leaf sizes"));
+                return Err(Corrupt("child's parent link"));
             }
-            let all = [&l.z, &l.alpha, &l.omega, &l.q];
-            if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
-                return Err(Corrupt("non-finite leaf entry"));
-            }
-            let mut s = Sogp::empty(dx, dy, no, cap_limit);
-            s.r = r;
-            s.cap = r;
-            s.z = l.z;
-            s.alpha = l.alpha;
-            let tri = r * (r + 1) / 2;
-            s.omega = (0..no)
-                .flat_map(|o| unpacked(&l.omega[o * tri..(o + 1) * tri], r))
-                .collect();
-            s.q = unpacked(&l.q, r);
-            s.refine_col = l.refine_col;
-            s.since_refine = l.since_refine;
-            s.last_residual = f64::from_bits(l.last_residual);
-            s.baseline = f64::from_bits(l.baseline);
-            s.baseline_generation = l.baseline_generation;
-            s.counters = l.counters;
-            leaves.push(s);
         }
+        let dims = (dx, dy, no);
+        let leaves = b
+            .leaves
+            .into_iter()
+            .map(|l| leaf_from(l, dims, cap_limit))
+            .collect::<Result<Vec<_>, _>>()?;
+        let job = match b.job {
+            None => None,
+            Some(j) => {
+                let ok = j.dir.len() == dx
+                    && j.dir.iter().all(|v| v.is_finite())
+                    && j.threshold.is_finite()
+                    && j.half_width.is_finite()
+                    && j.half_width > 0.0
+                    && j.children.len() == 2
+                    && matches!(nodes.get(j.node as usize).map(|n| &n.kind),
+                        Some(NodeKind::Leaf(l)) if *l == j.leaf);
+                if !ok {
+                    return Err(Corrupt("split job"));
+                }
+                let parent_r = leaves[j.leaf as usize].r;
+                let copied_ok = j.children.iter().all(|c| c.r <= parent_r);
+                if j.next.iter().any(|&n| n > parent_r) || !copied_ok {
+                    return Err(Corrupt("split job progress"));
+                }
+                let mut ch = j
+                    .children
+                    .into_iter()
+                    .map(|l| leaf_from(l, dims, cap_limit));
+                let (Some(left), Some(right)) = (ch.next(), ch.next()) else {
+                    return Err(Corrupt("split job"));
+                };
+                Some((
+                    SplitJob {
+                        leaf: j.leaf,
+                        node: j.node,
+                        threshold: j.threshold,
+                        half_width: j.half_width,
+                        children: [left?, right?],
+                        next: j.next,
+                        copying: j.copying,
+                        starved: j.starved,
+                    },
+                    j.dir,
+                ))
+            }
+        };
         let mut m = Lsogp::new(params);
         m.nodes = nodes;
         m.leaves = leaves;
@@ -275,6 +408,21 @@ impl Lsogp {
         m.spawned = b.spawned;
         m.depth = b.depth;
         m.query_clamps = std::sync::atomic::AtomicU64::new(b.query_clamps);
+        m.gates = b
+            .gates
+            .iter()
+            .map(|g| Gate {
+                left: g.left,
+                right: g.right,
+                threshold: g.threshold,
+                half_width: g.half_width,
+            })
+            .collect();
+        m.gate_dir = b.gate_dir;
+        if let Some((job, dir)) = job {
+            m.job = Some(job);
+            m.job_dir = dir;
+        }
         let rp = b.repair;
         let job = match rp.job {
             Some((leaf, generation, r, phase, next)) => {

@@ -94,6 +94,7 @@ pub(crate) fn generation(s: &Sogp) -> u64 {
         .added
         .wrapping_add(s.counters.pruned)
         .wrapping_add(s.counters.forced)
+        .wrapping_add(s.counters.cut)
 }
 
 impl Repair {

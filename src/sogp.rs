@@ -72,6 +72,10 @@ pub struct LeafCounters {
     /// Data skipped because the leaf's state gave a non-finite assessment even after a
     /// rebuild (never expected; counted so it cannot go unnoticed).
     pub skipped: u64,
+    /// Basis points removed while this leaf was built as a child of a split
+    /// ([`crate::Topology::Split`], [`crate::ChildInit::Project`]): the other side's points,
+    /// projected onto the remaining basis by Eqs. 13–19.
+    pub cut: u64,
 }
 
 /// Result of assessing a datum against a leaf.
@@ -132,6 +136,9 @@ pub(crate) struct Sogp {
     pub z: Vec<f64>,
     /// `α`, `cap × dy`.
     pub alpha: Vec<f64>,
+    /// The observed target of each basis point, `cap × dy` (what [`crate::ChildInit::Rebuild`]
+    /// rebuilds a split child from).
+    pub y: Vec<f64>,
     /// `Ω`, `n_omega` blocks of `cap × cap`.
     pub omega: Vec<f64>,
     /// `Q = K(X_R,X_R)⁻¹`, `cap × cap`.
@@ -175,6 +182,7 @@ impl PartialEq for Sogp {
             && self.baseline_generation == o.baseline_generation
             && bits(&self.z[..self.r * self.dx]) == bits(&o.z[..o.r * o.dx])
             && bits(&self.alpha[..self.r * self.dy]) == bits(&o.alpha[..o.r * o.dy])
+            && bits(&self.y[..self.r * self.dy]) == bits(&o.y[..o.r * o.dy])
             && block(self, &self.q, 0) == block(o, &o.q, 0)
             && (0..self.n_omega).all(|b| block(self, &self.omega, b) == block(o, &o.omega, b))
     }
@@ -192,6 +200,7 @@ impl Sogp {
             cap_limit,
             z: Vec::new(),
             alpha: Vec::new(),
+            y: Vec::new(),
             omega: Vec::new(),
             q: Vec::new(),
             refine_col: 0,
@@ -205,7 +214,11 @@ impl Sogp {
 
     /// Bytes of heap storage currently allocated by this leaf.
     pub fn heap_bytes(&self) -> usize {
-        8 * (self.z.capacity() + self.alpha.capacity() + self.omega.capacity() + self.q.capacity())
+        8 * (self.z.capacity()
+            + self.alpha.capacity()
+            + self.y.capacity()
+            + self.omega.capacity()
+            + self.q.capacity())
     }
 
     /// Basis point `i` in metric coordinates.
@@ -242,6 +255,7 @@ impl Sogp {
         self.q = regrid(&self.q, 1);
         self.z.resize(new_cap * self.dx, 0.0);
         self.alpha.resize(new_cap * self.dy, 0.0);
+        self.y.resize(new_cap * self.dy, 0.0);
         self.cap = new_cap;
     }
 
@@ -311,8 +325,9 @@ impl Sogp {
         }
     }
 
-    /// Add the assessed datum as a basis point (Eqs. 3, 6 and the block-inverse update of Q).
-    pub fn add(&mut self, zq: &[f64], a: &Assessment, sc: &LearnScratch) {
+    /// Add the assessed datum `(zq, y)` as a basis point (Eqs. 3, 6 and the block-inverse
+    /// update of Q).
+    pub fn add(&mut self, zq: &[f64], y: &[f64], a: &Assessment, sc: &LearnScratch) {
         self.reserve_one();
         let (r, dy, cap, scap) = (self.r, self.dy, self.cap, sc.cap);
         // α ← [α; 0] + [s; 1] q
@@ -343,6 +358,7 @@ impl Sogp {
         }
         self.q[r * cap + r] = inv_g;
         self.z[r * self.dx..(r + 1) * self.dx].copy_from_slice(zq);
+        self.y[r * dy..(r + 1) * dy].copy_from_slice(&y[..dy]);
         self.r += 1;
         self.counters.added += 1;
     }
@@ -403,6 +419,7 @@ impl Sogp {
             sym_swap(&mut self.q, cap, self.r, i, l);
             for c in 0..dy {
                 self.alpha.swap(i * dy + c, l * dy + c);
+                self.y.swap(i * dy + c, l * dy + c);
             }
             for c in 0..dx {
                 self.z.swap(i * dx + c, l * dx + c);
@@ -482,7 +499,7 @@ impl Sogp {
         self.counters.health_checks += 1;
         // The baseline describes the basis of the last rebuild; once R structural changes
         // have replaced that basis, fall back to the absolute threshold.
-        let generation = self.counters.added + self.counters.pruned + self.counters.forced;
+        let generation = crate::repair::generation(self);
         if generation.wrapping_sub(self.baseline_generation) > self.r as u64 {
             self.baseline = 0.0;
         }
@@ -540,7 +557,107 @@ impl Sogp {
     ) {
         debug_assert_eq!(self.r, 0);
         let a = self.assess(kern, noise_var, zq, y, sc);
-        self.add(zq, &a, sc);
+        self.add(zq, y, &a, sc);
+    }
+
+    /// Forget every basis point and counter, keeping the allocated buffers (a pooled leaf
+    /// made ready for reuse).
+    pub fn clear(&mut self) {
+        self.r = 0;
+        self.refine_col = 0;
+        self.since_refine = 0;
+        self.last_residual = 0.0;
+        self.baseline = 0.0;
+        self.baseline_generation = 0;
+        self.counters = LeafCounters::default();
+    }
+
+    /// Grow the buffers (keeping the points held) to a capacity of at least `n`, up to the
+    /// limit; nothing happens when they are that large already. Fresh buffers come from the
+    /// allocator zeroed (lazily, page by page), not filled.
+    pub fn ensure_cap(&mut self, n: usize) {
+        let n = n.min(self.cap_limit);
+        if self.cap >= n {
+            return;
+        }
+        let (old, r) = (self.cap, self.r);
+        let regrid = |m: &[f64], blocks: usize| -> Vec<f64> {
+            let mut out = vec![0.0; blocks * n * n];
+            for b in 0..blocks {
+                for i in 0..r {
+                    let src = b * old * old + i * old;
+                    let dst = b * n * n + i * n;
+                    out[dst..dst + i + 1].copy_from_slice(&m[src..src + i + 1]);
+                }
+            }
+            out
+        };
+        self.omega = regrid(&self.omega, self.n_omega);
+        self.q = regrid(&self.q, 1);
+        let grow = |v: &[f64], len: usize| -> Vec<f64> {
+            let mut out = vec![0.0; len];
+            out[..v.len().min(len)].copy_from_slice(&v[..v.len().min(len)]);
+            out
+        };
+        self.z = grow(&self.z, n * self.dx);
+        self.alpha = grow(&self.alpha, n * self.dy);
+        self.y = grow(&self.y, n * self.dy);
+        self.cap = n;
+    }
+
+    /// Copy `src`'s points `self.r..upto` with their rows of `α`, targets, `Q` and `Ω`, so
+    /// that this leaf holds `src`'s leading `upto × upto` block (a copy made a few rows at a
+    /// time). The capacity must already hold `upto` points ([`Sogp::ensure_cap`]).
+    pub fn copy_rows_from(&mut self, src: &Sogp, upto: usize) {
+        let (dx, dy, cap, sc) = (self.dx, self.dy, self.cap, src.cap);
+        let upto = upto.min(src.r).min(cap);
+        for i in self.r..upto {
+            self.z[i * dx..(i + 1) * dx].copy_from_slice(src.point(i));
+            self.alpha[i * dy..(i + 1) * dy].copy_from_slice(&src.alpha[i * dy..(i + 1) * dy]);
+            self.y[i * dy..(i + 1) * dy].copy_from_slice(src.target(i));
+            self.q[i * cap..i * cap + i + 1].copy_from_slice(&src.q[i * sc..i * sc + i + 1]);
+            for o in 0..self.n_omega {
+                let (d, s) = (o * cap * cap + i * cap, o * sc * sc + i * sc);
+                self.omega[d..d + i + 1].copy_from_slice(&src.omega[s..s + i + 1]);
+            }
+        }
+        self.r = self.r.max(upto);
+    }
+
+    /// Apply the projection another leaf just made (its scratch, after [`Sogp::project`]) to
+    /// this leaf's points, which must be that leaf's leading block: entry for entry the same
+    /// arithmetic, so a partial copy stays equal to its source bit for bit.
+    pub fn mirror_projection(&mut self, sc: &LearnScratch) {
+        let (r, dy, cap, scap) = (self.r, self.dy, self.cap, sc.cap);
+        for i in 0..r {
+            for j in 0..dy {
+                let o = if self.n_omega == 1 { 0 } else { j };
+                self.alpha[i * dy + j] += sc.s[o * scap + i] * sc.q[j];
+            }
+        }
+        for o in 0..self.n_omega {
+            let blk = &mut self.omega[o * cap * cap..(o + 1) * cap * cap];
+            syr(blk, cap, r, sc.r[o], &sc.s[o * scap..o * scap + r]);
+        }
+    }
+
+    /// Forget everything (as [`Sogp::clear`]) and lay the buffers out for capacity `cap`
+    /// (allocation-free when they already hold that much).
+    pub fn reset_with_cap(&mut self, cap: usize) {
+        self.clear();
+        self.cap = cap.min(self.cap_limit);
+        let cap = self.cap;
+        self.z.resize(cap * self.dx, 0.0);
+        self.alpha.resize(cap * self.dy, 0.0);
+        self.y.resize(cap * self.dy, 0.0);
+        self.q.resize(cap * cap, 0.0);
+        self.omega.resize(self.n_omega * cap * cap, 0.0);
+    }
+
+    /// The observed target of basis point `i`.
+    #[inline]
+    pub fn target(&self, i: usize) -> &[f64] {
+        &self.y[i * self.dy..(i + 1) * self.dy]
     }
 
     /// Gradients (Eqs. 23–25 in metric coordinates): dot products of the coefficient columns `cₜ` (`d_y + n_Ω` of

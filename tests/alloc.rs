@@ -3,7 +3,7 @@
 //! this binary do not disturb each other).
 
 use crate::common::*;
-use lsogp::{Lsogp, Params, PredictionMode, Topology, Workspace};
+use lsogp::{LearnOutcome, Lsogp, Params, PredictionMode, Topology, Workspace};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -126,4 +126,56 @@ fn heap_of(m: &Lsogp) -> usize {
     (0..m.leaf_count())
         .map(|i| m.leaf(i).map_or(0, |l| l.heap_bytes()))
         .sum()
+}
+
+#[test]
+fn split_learning_across_splits_and_its_queries_never_allocate_once_leaves_are_reserved() {
+    let p = Params {
+        topology: Topology::Split,
+        prediction: PredictionMode::Blend,
+        r_max: 40,
+        prune_after: 20,
+        ..Params::new(7, 3)
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
+    let mut r = rng(6);
+    feed(&mut m, &mut r, 500, 2.0, 0.01);
+    m.reserve_leaves(300);
+    let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..4000)
+        .map(|_| {
+            let x = uniform(&mut r, 7, 2.0);
+            let y = smooth(&x, 3);
+            (x, y)
+        })
+        .collect();
+    let leaves = m.leaf_count();
+    let mut splits = 0;
+    let start = allocs();
+    for (x, y) in &samples {
+        splits += usize::from(m.learn(x, y).unwrap() == LearnOutcome::Split);
+    }
+    let n = allocs() - start;
+    assert_eq!(n, 0, "learn allocated {n} times over {splits} splits");
+    assert!(
+        splits >= 10 && m.leaf_count() >= leaves + 10,
+        "{splits} splits"
+    );
+    let xs: Vec<Vec<f64>> = (0..200).map(|_| uniform(&mut r, 7, 2.0)).collect();
+    for mode in [
+        PredictionMode::Blend,
+        PredictionMode::Nearest,
+        PredictionMode::Mixture { k: 4 },
+    ] {
+        m.set_prediction(mode).unwrap();
+        let mut ws = Workspace::new(&m);
+        let (mut mean, mut var) = (vec![0.0; 3], vec![0.0; 3]);
+        let (mut jac, mut vg) = (vec![0.0; 21], vec![0.0; 21]);
+        let start = allocs();
+        for x in &xs {
+            m.predict(x, &mut ws, &mut mean, &mut var).unwrap();
+            m.jacobian(x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
+                .unwrap();
+        }
+        assert_eq!(allocs() - start, 0, "{mode:?}: queries allocated");
+    }
 }

@@ -1,6 +1,6 @@
 //! Shared helpers: seeded streams, a from-scratch exact GP, tolerance checks.
 
-use lsogp::{Lsogp, Params, Workspace};
+use lsogp::{Lsogp, Params, Topology, Workspace};
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -118,6 +118,7 @@ pub fn small_tree(dx: usize, dy: usize, r_max: usize, max_children: usize) -> Pa
         max_children,
         prune_after: r_max / 2,
         noise_std: vec![0.05],
+        topology: Topology::Tree,
         ..Params::new(dx, dy)
     }
 }

@@ -7,7 +7,7 @@
 use crate::common::*;
 use lsogp::{Lsogp, Params, Precision, PredictionMode, Workspace};
 
-fn check(params: Params, seed: u64, n_train: usize) {
+pub(crate) fn check(params: Params, seed: u64, n_train: usize) {
     let mut r = rng(seed);
     let (dx, dy) = (params.input_dim, params.output_dim);
     let mut m = Lsogp::new(params.check().unwrap());

@@ -76,13 +76,13 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
     ));
     assert!(Lsogp::from_bytes_expecting(&bytes, 5, 3).is_ok());
     // Version: the header is magic (5 raw bytes) then the version as a varint.
-    let mut v2 = bytes.clone();
-    v2[5] = 2;
+    let mut v1 = bytes.clone();
+    v1[5] = 1;
     assert!(matches!(
-        Lsogp::from_bytes(&v2),
+        Lsogp::from_bytes(&v1),
         Err(RestoreError::Version {
-            expected: 1,
-            got: 2
+            expected: 2,
+            got: 1
         })
     ));
     let mut bad_magic = bytes.clone();
@@ -91,11 +91,11 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
         Lsogp::from_bytes(&bad_magic),
         Err(RestoreError::Format(_))
     ));
-    let json = m.to_json().replacen("\"version\":1", "\"version\":9", 1);
+    let json = m.to_json().replacen("\"version\":2", "\"version\":9", 1);
     assert!(matches!(
         Lsogp::from_json(&json),
         Err(RestoreError::Version {
-            expected: 1,
+            expected: 2,
             got: 9
         })
     ));

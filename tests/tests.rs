@@ -11,4 +11,5 @@ mod gradients;
 mod learner;
 mod persist;
 mod pruning;
+mod split;
 mod tree;

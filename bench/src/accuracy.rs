@@ -1,15 +1,16 @@
 //! `lsogp-bench accuracy`: the accuracy price of bounded cost. On the same streams, the nMSE
-//! of LSOGP (nearest and mixture prediction) and of one SOGP for each `r_max`, over the exact
-//! GP's nMSE on the same data, with the time per update beside it.
+//! of the paper's tree (nearest and mixture prediction), of the split tree (blend, nearest and
+//! mixture) and of one SOGP for each `r_max`, over the exact GP's nMSE on the same samples with
+//! the same hyperparameters, with update and predict times, leaves and memory beside it.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use lsogp::{Lsogp, Params, PredictionMode, Topology, Workspace};
+use lsogp::{ChildInit, Lsogp, Params, PredictionMode, SplitDirection, Topology, Workspace};
 
-use crate::baselines::{Baseline, ExactRefit};
-use crate::data::{Inputs, Source, Target, TestSet, NOISE_STD};
+use crate::data::{Inputs, Source, Target, NOISE_STD};
+use crate::exact::ExactGp;
 use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `accuracy`.
@@ -27,9 +28,25 @@ pub struct Args {
     /// Function learned.
     #[arg(long, value_enum, default_value = "arm")]
     pub target: Target,
+    /// Topologies to run: `tree` (the paper's Algorithm 2), `split`, `single` (one SOGP).
+    #[arg(long, value_delimiter = ',', default_value = "tree,split,single",
+          value_parser = str::parse::<Topology>)]
+    pub topology: Vec<Topology>,
     /// Experts of the mixture prediction.
     #[arg(long, default_value_t = 4)]
     pub mixture_k: usize,
+    /// Split topology: cut direction.
+    #[arg(long, value_enum, default_value = "widest")]
+    pub split_direction: DirectionArg,
+    /// Split topology: what the children start from.
+    #[arg(long, value_enum, default_value = "project")]
+    pub child_init: InitArg,
+    /// Split topology: share of a splitting leaf's points in the overlap.
+    #[arg(long, default_value_t = 0.2)]
+    pub overlap: f64,
+    /// Split topology: O(R²) operations per learn call, the learner's included.
+    #[arg(long, default_value_t = 4)]
+    pub split_budget: usize,
     /// Held-out points.
     #[arg(long, default_value_t = 1000)]
     pub test_points: usize,
@@ -41,6 +58,43 @@ pub struct Args {
     pub out: PathBuf,
 }
 
+/// [`SplitDirection`] on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+pub enum DirectionArg {
+    /// The widest metric coordinate.
+    Widest,
+    /// The principal axis.
+    Principal,
+}
+
+/// [`ChildInit`] on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+pub enum InitArg {
+    /// The parent's posterior projected onto the child's basis.
+    Project,
+    /// The exact GP on the child's points, from stored targets.
+    Rebuild,
+}
+
+impl Args {
+    /// The split knobs as learner parameters.
+    pub fn apply_split(&self, p: Params) -> Params {
+        Params {
+            split_direction: match self.split_direction {
+                DirectionArg::Widest => SplitDirection::Widest,
+                DirectionArg::Principal => SplitDirection::Principal,
+            },
+            child_init: match self.child_init {
+                InitArg::Project => ChildInit::Project,
+                InitArg::Rebuild => ChildInit::Rebuild,
+            },
+            overlap: self.overlap,
+            split_budget: self.split_budget,
+            ..p
+        }
+    }
+}
+
 /// One line of the table.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Row {
@@ -50,7 +104,7 @@ pub struct Row {
     pub learner: String,
     /// Its `r_max` (none for the exact GP).
     pub r_max: Option<usize>,
-    /// nMSE on the held-out set.
+    /// nMSE on the held-out set (mean over outputs).
     pub nmse: f64,
     /// nMSE over the exact GP's.
     pub ratio_to_exact: f64,
@@ -58,100 +112,189 @@ pub struct Row {
     pub update_p50_us: f64,
     /// Update time, 99th percentile, µs.
     pub update_p99_us: f64,
+    /// Slowest update, µs.
+    pub update_max_us: f64,
+    /// Predict time, median, µs.
+    pub predict_p50_us: f64,
+    /// Predict time, 99th percentile, µs.
+    pub predict_p99_us: f64,
     /// Local models.
     pub leaves: usize,
+    /// Heap bytes of the model.
+    pub heap_bytes: usize,
 }
 
-fn nmse_of(model: &Lsogp, test: &TestSet) -> Result<f64> {
-    let mut ws = Workspace::new(model);
-    let mut pred = vec![[0.0; 3]; test.x.len()];
-    let mut var = [0.0; 3];
-    for (x, p) in test.x.iter().zip(pred.iter_mut()) {
-        model.predict(x, &mut ws, p, &mut var)?;
+/// Samples and a held-out set of one stream, any dimensions.
+pub struct Stream {
+    /// Training inputs and noisy outputs, in stream order.
+    pub train: Vec<(Vec<f64>, Vec<f64>)>,
+    /// Held-out inputs.
+    pub test_x: Vec<Vec<f64>>,
+    /// Their noise-free outputs.
+    pub test_y: Vec<Vec<f64>>,
+    /// Observation noise of the training outputs.
+    pub noise_std: f64,
+}
+
+impl Stream {
+    /// The arm or smooth stream of `data.rs`.
+    pub fn forward(target: Target, inputs: Inputs, seed: u64, n: usize, test: usize) -> Self {
+        let mut src = Source::new(target, inputs, seed);
+        let train = (0..n)
+            .map(|_| {
+                let (x, y) = src.next_sample();
+                (x.to_vec(), y.to_vec())
+            })
+            .collect();
+        let t = Source::test_set(target, inputs, seed, test);
+        Self {
+            train,
+            test_x: t.x.iter().map(|x| x.to_vec()).collect(),
+            test_y: t.y.iter().map(|y| y.to_vec()).collect(),
+            noise_std: NOISE_STD,
+        }
     }
-    Ok(test.nmse(&pred))
+
+    fn dims(&self) -> (usize, usize) {
+        (self.train[0].0.len(), self.train[0].1.len())
+    }
+}
+
+/// nMSE averaged over the outputs.
+fn mean_nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> f64 {
+    let v = crate::replay::nmse(pred, truth);
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// A model and the prediction rules (with their table names) it is asked with.
+type Learner = (Lsogp, Vec<(String, PredictionMode)>);
+
+/// The learners of one `r_max`: a model per topology and the prediction rules it is asked with.
+fn learners(a: &Args, base: &Params) -> Result<Vec<Learner>> {
+    let mix = PredictionMode::Mixture { k: a.mixture_k };
+    let mut out = Vec::new();
+    for &t in &a.topology {
+        let rules: Vec<(String, PredictionMode)> = match t {
+            Topology::Tree => vec![
+                ("LSOGP nearest".into(), PredictionMode::Nearest),
+                ("LSOGP mixture".into(), mix),
+            ],
+            Topology::Split => vec![
+                ("Split blend".into(), PredictionMode::Blend),
+                ("Split nearest".into(), PredictionMode::Nearest),
+                ("Split mixture".into(), mix),
+            ],
+            _ => vec![("SOGP".into(), PredictionMode::Nearest)],
+        };
+        let p = Params {
+            topology: t,
+            prediction: rules[0].1,
+            ..base.clone()
+        };
+        out.push((Lsogp::new(p.check()?), rules));
+    }
+    Ok(out)
+}
+
+/// Run the learners of `a` on one stream; the rows (the exact GP first).
+pub fn run_stream(
+    a: &Args,
+    inputs: Inputs,
+    s: &Stream,
+    pb: &indicatif::ProgressBar,
+) -> Result<Vec<Row>> {
+    let (dx, dy) = s.dims();
+    let nv = s.noise_std * s.noise_std;
+    let base = a.apply_split(Params {
+        noise_std: vec![s.noise_std],
+        ..Params::new(dx, dy)
+    });
+    let kernel = base.check()?.kernel().clone();
+    let x: Vec<Vec<f64>> = s.train.iter().map(|d| d.0.clone()).collect();
+    let y: Vec<Vec<f64>> = s.train.iter().map(|d| d.1.clone()).collect();
+    let t0 = Instant::now();
+    let exact = ExactGp::fit(kernel, &x, &y, &vec![nv; dy]).context("exact GP")?;
+    let fit_us = t0.elapsed().as_secs_f64() * 1e6;
+    let exact_nmse = mean_nmse(&exact.means(&s.test_x), &s.test_y);
+    drop(exact);
+    pb.inc(1);
+    let mut rows = vec![Row {
+        inputs,
+        learner: "exact GP (one fit on all samples)".into(),
+        r_max: None,
+        nmse: exact_nmse,
+        ratio_to_exact: 1.0,
+        update_p50_us: fit_us,
+        update_p99_us: fit_us,
+        update_max_us: fit_us,
+        predict_p50_us: f64::NAN,
+        predict_p99_us: f64::NAN,
+        leaves: 1,
+        heap_bytes: 8 * x.len() * x.len(),
+    }];
+    let q = |h: &hdrhistogram::Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
+    for &r in &a.r_max {
+        let mut models = learners(
+            a,
+            &Params {
+                r_max: r,
+                ..base.clone()
+            },
+        )?;
+        let mut hists: Vec<_> = models.iter().map(|_| latency_histogram()).collect();
+        let n = models.len();
+        for (i, (x, y)) in s.train.iter().enumerate() {
+            // Interleaved, the order rotating, so every learner sees the same machine.
+            for k in 0..n {
+                let m = (i + k) % n;
+                let t = Instant::now();
+                models[m].0.learn(x, y)?;
+                record(&mut hists[m], t.elapsed());
+            }
+        }
+        for ((model, rules), h) in models.iter_mut().zip(&hists) {
+            for (name, rule) in rules.iter() {
+                model.set_prediction(*rule)?;
+                let mut ws = Workspace::new(model);
+                let mut hp = latency_histogram();
+                let mut var = vec![0.0; dy];
+                let mut pred = vec![vec![0.0; dy]; s.test_x.len()];
+                for (xq, p) in s.test_x.iter().zip(pred.iter_mut()) {
+                    let t = Instant::now();
+                    model.predict(xq, &mut ws, p, &mut var)?;
+                    record(&mut hp, t.elapsed());
+                }
+                let nmse = mean_nmse(&pred, &s.test_y);
+                let st = model.stats();
+                rows.push(Row {
+                    inputs,
+                    learner: name.clone(),
+                    r_max: Some(r),
+                    nmse,
+                    ratio_to_exact: nmse / exact_nmse,
+                    update_p50_us: q(h, 0.5),
+                    update_p99_us: q(h, 0.99),
+                    update_max_us: h.max() as f64 / 1e3,
+                    predict_p50_us: q(&hp, 0.5),
+                    predict_p99_us: q(&hp, 0.99),
+                    leaves: st.leaves,
+                    heap_bytes: st.heap_bytes,
+                });
+            }
+        }
+        pb.inc(1);
+    }
+    Ok(rows)
 }
 
 /// Run the accuracy benchmark; returns the rows (also written to `--out`).
 pub fn run(a: &Args) -> Result<Vec<Row>> {
     std::fs::create_dir_all(&a.out)?;
     let mut rows = Vec::new();
-    let noise_var = NOISE_STD * NOISE_STD;
     let pb = indicatif::ProgressBar::new((a.inputs.len() * (1 + a.r_max.len())) as u64);
     for &inputs in &a.inputs {
-        let mut src = Source::new(a.target, inputs, a.seed);
-        let data: Vec<([f64; 7], [f64; 3])> = (0..a.samples).map(|_| src.next_sample()).collect();
-        let test = Source::test_set(a.target, inputs, a.seed, a.test_points);
-        let x: Vec<[f64; 7]> = data.iter().map(|d| d.0).collect();
-        let y: Vec<[f64; 3]> = data.iter().map(|d| d.1).collect();
-        let kernel = Params::arm().check()?.kernel().clone();
-        let t0 = Instant::now();
-        let mut exact = ExactRefit::fit(kernel, noise_var, &x, &y).context("exact GP")?;
-        let fit_us = t0.elapsed().as_secs_f64() * 1e6;
-        let exact_nmse = test.nmse(&exact.means(&test.x)?);
-        drop(exact);
-        pb.inc(1);
-        rows.push(Row {
-            inputs,
-            learner: "exact GP (one fit on all samples)".into(),
-            r_max: None,
-            nmse: exact_nmse,
-            ratio_to_exact: 1.0,
-            update_p50_us: fit_us,
-            update_p99_us: fit_us,
-            leaves: 1,
-        });
-        for &r in &a.r_max {
-            let p = Params {
-                r_max: r,
-                ..Params::arm()
-            };
-            let mut tree = Lsogp::new(p.clone().check()?);
-            let mut single = Lsogp::new(
-                Params {
-                    topology: Topology::Single,
-                    ..p
-                }
-                .check()?,
-            );
-            let (mut ht, mut hs) = (latency_histogram(), latency_histogram());
-            for (i, (x, y)) in data.iter().enumerate() {
-                // Interleaved, the order alternating, so both see the same machine.
-                for k in 0..2 {
-                    if (i + k) % 2 == 0 {
-                        let t = Instant::now();
-                        tree.learn(x, y)?;
-                        record(&mut ht, t.elapsed());
-                    } else {
-                        let t = Instant::now();
-                        single.learn(x, y)?;
-                        record(&mut hs, t.elapsed());
-                    }
-                }
-            }
-            let near = nmse_of(&tree, &test)?;
-            tree.set_prediction(PredictionMode::Mixture { k: a.mixture_k })?;
-            let mix = nmse_of(&tree, &test)?;
-            let sog = nmse_of(&single, &test)?;
-            let q = |h: &hdrhistogram::Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
-            for (learner, nmse, h, leaves) in [
-                ("LSOGP nearest", near, &ht, tree.leaf_count()),
-                ("LSOGP mixture", mix, &ht, tree.leaf_count()),
-                ("SOGP", sog, &hs, 1),
-            ] {
-                rows.push(Row {
-                    inputs,
-                    learner: learner.into(),
-                    r_max: Some(r),
-                    nmse,
-                    ratio_to_exact: nmse / exact_nmse,
-                    update_p50_us: q(h, 0.5),
-                    update_p99_us: q(h, 0.99),
-                    leaves,
-                });
-            }
-            pb.inc(1);
-        }
+        let s = Stream::forward(a.target, inputs, a.seed, a.samples, a.test_points);
+        rows.extend(run_stream(a, inputs, &s, &pb)?);
     }
     pb.finish_and_clear();
     std::fs::write(a.out.join("accuracy.md"), table(&rows))?;
@@ -165,11 +308,11 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
 /// The markdown table of rows.
 pub fn table(rows: &[Row]) -> String {
     let mut s = String::from(
-        "| inputs | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | leaves |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| inputs | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | update max µs | predict p50 µs | predict p99 µs | leaves | memory MB |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for r in rows {
         s += &format!(
-            "| {:?} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {} |\n",
+            "| {:?} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} |\n",
             r.inputs,
             r.learner,
             r.r_max.map_or("—".into(), |v| v.to_string()),
@@ -177,7 +320,11 @@ pub fn table(rows: &[Row]) -> String {
             r.ratio_to_exact,
             r.update_p50_us,
             r.update_p99_us,
-            r.leaves
+            r.update_max_us,
+            r.predict_p50_us,
+            r.predict_p99_us,
+            r.leaves,
+            r.heap_bytes as f64 / 1e6,
         );
     }
     s

@@ -44,10 +44,13 @@ pub struct Args {
     /// Prune only while a local model holds more than this many points.
     #[arg(long, default_value_t = 100)]
     prune_after: usize,
-    /// Prediction rule: `nearest` or `mixture:K`.
+    /// Prediction rule: `nearest`, `blend` (split topology) or `mixture:K`.
     #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
     predict: PredictionMode,
-    /// One SOGP capped at r_max (Algorithm 1), no tree.
+    /// Model topology: `tree` (the paper's Algorithm 2), `split` or `single`.
+    #[arg(long, default_value = "tree", value_parser = str::parse::<Topology>)]
+    topology: Topology,
+    /// One SOGP capped at r_max (Algorithm 1), no tree: an alias of `--topology single`.
     #[arg(long, conflicts_with = "exact")]
     single: bool,
     /// The exact batch GP (Cholesky on all training data) with the same hyperparameters.
@@ -123,7 +126,7 @@ pub fn run(a: Args) -> Result<()> {
         topology: if a.single {
             Topology::Single
         } else {
-            Topology::Tree
+            a.topology
         },
         ..Params::new(train.dx, train.dy)
     }

@@ -61,6 +61,9 @@ pub struct Args {
     /// r_max of LSOGP and SOGP.
     #[arg(long, default_value_t = 200)]
     pub r_max: usize,
+    /// Topology of the bounded learner: `tree` (the paper's Algorithm 2) or `split`.
+    #[arg(long, default_value = "tree", value_parser = str::parse::<Topology>)]
+    pub topology: Topology,
     /// Experts of the mixture prediction.
     #[arg(long, default_value_t = 4)]
     pub mixture_k: usize,
@@ -173,7 +176,12 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
     let base = Params {
         r_max: a.r_max,
+        topology: a.topology,
         ..Params::arm()
+    };
+    let (nearest_label, mixture_label) = match a.topology {
+        Topology::Split => ("Split nearest", "Split mixture"),
+        _ => ("LSOGP nearest", "LSOGP mixture"),
     };
     let kernel = base.check()?.kernel().clone();
     let noise_var = NOISE_STD * NOISE_STD;
@@ -190,7 +198,7 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
     for &target in &a.targets {
         let test = Source::test_set(target, a.inputs, a.seed, a.test_points);
         let mut src = Source::new(target, a.inputs, a.seed);
-        let mut tree = Online::new("LSOGP nearest", base.clone())?;
+        let mut tree = Online::new(nearest_label, base.clone())?;
         let mut single = Online::new(
             "SOGP",
             Params {
@@ -222,10 +230,14 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
             }
             // Online learners at T.
             let tree_mem = tree.model.stats().heap_bytes;
-            for (mode, label) in [
-                (PredictionMode::Nearest, "LSOGP nearest"),
-                (mixture, "LSOGP mixture"),
-            ] {
+            let mut rules = vec![
+                (PredictionMode::Nearest, nearest_label),
+                (mixture, mixture_label),
+            ];
+            if a.topology == Topology::Split {
+                rules.insert(0, (PredictionMode::Blend, "Split blend"));
+            }
+            for (mode, label) in rules {
                 tree.model.set_prediction(mode)?;
                 let mut ws = Workspace::new(&tree.model);
                 let (p50, nmse) = eval_lsogp(&tree.model, &mut ws, &test, a.timed_points)?;

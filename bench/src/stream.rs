@@ -41,7 +41,13 @@ pub struct Args {
     /// Numerical floor on the projection residual (see `Params::min_residual`).
     #[arg(long)]
     min_residual: Option<f64>,
-    /// One SOGP capped at r_max (Algorithm 1) instead of the tree.
+    /// Model topology: `tree` (the paper's Algorithm 2), `split` or `single`.
+    #[arg(long, default_value = "tree", value_parser = str::parse::<lsogp::Topology>)]
+    topology: lsogp::Topology,
+    /// Allocate ahead the buffers of this many splits (`Lsogp::reserve_leaves`).
+    #[arg(long, default_value_t = 0)]
+    reserve_leaves: usize,
+    /// One SOGP capped at r_max (Algorithm 1): an alias of `--topology single`.
     #[arg(long)]
     single: bool,
     /// Input stream: `trajectory` (control-like paths) or `uniform` (joint vectors drawn
@@ -152,12 +158,13 @@ pub fn run(a: Args) -> Result<()> {
         topology: if a.single {
             lsogp::Topology::Single
         } else {
-            lsogp::Topology::Tree
+            a.topology
         },
         ..Params::arm()
     }
     .check()?;
     let mut m = Lsogp::new(params);
+    m.reserve_leaves(a.reserve_leaves);
     let mut ws = Workspace::new(&m);
     let uniform = match a.input.as_str() {
         "trajectory" => false,

@@ -103,8 +103,9 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
         String::from_utf8_lossy(&out.stderr)
     );
     let rows = json(d.join("accuracy.json"));
-    // Per input stream: the exact GP and three learners per r_max.
-    assert_eq!(rows.len(), 2 * (1 + 2 * 3));
+    // Per input stream: the exact GP, and per r_max the tree (nearest, mixture), the split
+    // tree (blend, nearest, mixture) and one SOGP.
+    assert_eq!(rows.len(), 2 * (1 + 2 * 6));
     for r in &rows {
         let ratio = r["ratio_to_exact"].as_f64().unwrap();
         assert!(ratio.is_finite() && ratio > 0.0, "{r}");
@@ -112,4 +113,5 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
     assert!(std::fs::read_to_string(d.join("accuracy.md"))
         .unwrap()
         .contains("| Exploration | LSOGP mixture | 50 |"));
+    assert!(rows.iter().any(|r| r["learner"] == "Split blend"));
 }

@@ -113,6 +113,43 @@ impl Lsogp {
         self.leaves.get_mut(i).map(|l| l.rebuild(kern))
     }
 
+    /// Every basis point of `leaf` (at `node`) lies on its side of every cut above it.
+    fn check_sides(&self, node: usize, leaf: &Sogp) -> Result<(), String> {
+        let mut child = node;
+        let mut a = self.nodes[node].parent;
+        while a != NO_PARENT {
+            if let NodeKind::Gate(g) = self.nodes[a as usize].kind {
+                let gate = self.gates[g as usize];
+                let side = usize::from(gate.right as usize == child);
+                for i in 0..leaf.r {
+                    let s = self.gate_offset(g as usize, leaf.point(i));
+                    if !super::gate::on_side(side, s, gate.half_width) {
+                        return Err(format!(
+                            "node {node}: point {i} at offset {s} is off side {side} of cut {a}"
+                        ));
+                    }
+                }
+            }
+            child = a as usize;
+            a = self.nodes[a as usize].parent;
+        }
+        Ok(())
+    }
+
+    /// The cuts of the split topology (empty for the other topologies), in the order they were
+    /// made: each is the hyperplane `vᵀz = c` in metric coordinates with its overlap `|vᵀz − c| < o`.
+    pub fn cuts(&self) -> Vec<Cut> {
+        self.gates
+            .iter()
+            .enumerate()
+            .map(|(g, gate)| Cut {
+                direction: self.gate_dir(g).to_vec(),
+                threshold: gate.threshold,
+                half_width: gate.half_width,
+            })
+            .collect()
+    }
+
     /// Read-only view of leaf `i` (`0..leaf_count()`), for inspection and tests.
     pub fn leaf(&self, i: usize) -> Option<LeafView<'_>> {
         self.leaves.get(i).map(|leaf| LeafView { leaf })
@@ -120,13 +157,27 @@ impl Lsogp {
 
     /// Check the tree's structural invariants: every leaf holds at most `r_max` points, every
     /// parent at most `max_children` children, every node's count and centre equal the count
-    /// and mean of its subtree's basis points (to `tol`, relative to the point scale).
+    /// and mean of its subtree's basis points (to `tol`, relative to the point scale). In the
+    /// split topology also: every cut has two children that name it as parent, and every
+    /// basis point lies on its leaf's side of every cut above it, overlap included (where
+    /// routing sends it); the children of a split being built hold at most `r_max` points.
     pub fn check_invariants(&self, tol: f64) -> Result<(), String> {
         let dx = self.input_dim();
         let p = self.params.params();
-        let limit = match p.topology {
-            Topology::Tree | Topology::Single => p.r_max,
-        };
+        let limit = p.r_max;
+        if let Some(job) = &self.job {
+            if let Some(c) = job.children.iter().find(|c| c.r > limit) {
+                return Err(format!("a building child holds {} > r_max = {limit}", c.r));
+            }
+            if !matches!(self.nodes.get(job.node as usize).map(|n| &n.kind),
+                Some(NodeKind::Leaf(l)) if *l == job.leaf)
+            {
+                return Err(format!(
+                    "split job names node {} / leaf {}",
+                    job.node, job.leaf
+                ));
+            }
+        }
         for (i, l) in self.leaves.iter().enumerate() {
             if l.r > limit {
                 return Err(format!("leaf {i} holds {} > r_max = {limit} points", l.r));
@@ -147,8 +198,19 @@ impl Lsogp {
                         }
                     }
                 }
+                NodeKind::Gate(g) => {
+                    let gate = self.gates[*g as usize];
+                    for c in [gate.left, gate.right] {
+                        if self.nodes[c as usize].parent as usize != n {
+                            return Err(format!("child {c} of cut {n} has another parent"));
+                        }
+                    }
+                }
                 NodeKind::Leaf(li) => {
                     let leaf = &self.leaves[*li as usize];
+                    if p.topology == Topology::Split {
+                        self.check_sides(n, leaf)?;
+                    }
                     let mut a = n as u32;
                     while a != NO_PARENT {
                         let ai = a as usize;
@@ -180,6 +242,17 @@ impl Lsogp {
         }
         Ok(())
     }
+}
+
+/// One cut of the split topology (see [`Lsogp::cuts`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cut {
+    /// Unit direction `v` in metric coordinates `z = W x`.
+    pub direction: Vec<f64>,
+    /// Threshold `c`: the left child holds `vᵀz < c`.
+    pub threshold: f64,
+    /// Half-width `o` of the overlap, where both children have a positive weight.
+    pub half_width: f64,
 }
 
 /// Read-only view of one leaf; matrices are copied out as full `R × R` row-major.
@@ -216,6 +289,10 @@ impl LeafView<'_> {
     /// `α`, `R × d_y` row-major.
     pub fn alpha(&self) -> Vec<f64> {
         self.leaf.alpha[..self.leaf.r * self.leaf.dy].to_vec()
+    }
+    /// The observed target of each basis point, `R × d_y` row-major.
+    pub fn targets(&self) -> Vec<f64> {
+        self.leaf.y[..self.leaf.r * self.leaf.dy].to_vec()
     }
     /// The leaf's counters.
     pub fn counters(&self) -> LeafCounters {

@@ -5,17 +5,13 @@
 use super::predict::Workspace;
 use super::{Lsogp, NodeKind, NO_PARENT};
 use crate::linalg::sqdist;
-use crate::params::PredictionMode;
 
 impl Lsogp {
     /// Candidate experts for a query routed to `node`: the routed leaf, plus, in Mixture mode,
     /// the nearest sibling leaves, into `ws.experts[..ws.n_experts]` sorted by distance.
     pub(super) fn select_experts(&self, node: usize, parent: u32, ws: &mut Workspace) {
         let dx = self.input_dim();
-        let k = match self.params.params().prediction {
-            PredictionMode::Nearest => 1,
-            PredictionMode::Mixture { k } => k,
-        };
+        let k = self.params.params().prediction.slots();
         ws.n_experts = 0;
         if k == 1 || parent == NO_PARENT {
             ws.experts[0] = (0.0, node as u32);

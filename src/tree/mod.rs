@@ -38,12 +38,17 @@ pub(crate) const MAX_ABS_METRIC: f64 = 1e150;
 use crate::repair::Repair;
 use crate::sogp::{LearnScratch, Sogp};
 
+mod blend;
+mod gate;
 mod inspect;
 mod mixture;
 mod predict;
+mod split;
 
-pub use inspect::{LeafView, Stats};
+pub(crate) use gate::Gate;
+pub use inspect::{Cut, LeafView, Stats};
 pub use predict::Workspace;
+pub(crate) use split::SplitJob;
 
 pub(crate) const NO_PARENT: u32 = u32::MAX;
 
@@ -59,6 +64,8 @@ pub(crate) struct Node {
 pub(crate) enum NodeKind {
     Leaf(u32),
     Parent(Vec<u32>),
+    /// [`Topology::Split`]: a cut, index into `Lsogp::gates`.
+    Gate(u32),
 }
 
 /// What `learn` did with a sample.
@@ -71,6 +78,9 @@ pub enum LearnOutcome {
     Projected,
     /// The datum was significant at a full leaf and started a new leaf.
     Spawned,
+    /// [`Topology::Split`]: the datum was significant at a full leaf and started splitting
+    /// it; the leaf projected the datum and its children-to-be learned it.
+    Split,
     /// The leaf's state gave a non-finite assessment even after rebuilding `Q`; the datum was
     /// not used (counted in [`LeafCounters::skipped`]; never expected).
     Skipped,
@@ -97,6 +107,15 @@ pub struct Lsogp {
     pub(crate) depth: usize,
     pub(crate) query_clamps: AtomicU64,
     pub(crate) repair: Repair,
+    /// [`Topology::Split`]: the cuts, their directions (`d_x` each), the split being built
+    /// and its direction.
+    pub(crate) gates: Vec<gate::Gate>,
+    pub(crate) gate_dir: Vec<f64>,
+    pub(crate) job: Option<split::SplitJob>,
+    pub(crate) job_dir: Vec<f64>,
+    /// Spare leaf buffers (not model state).
+    pool: Vec<Sogp>,
+    split_scratch: split::SplitScratch,
     scratch: LearnScratch,
     zq: Vec<f64>,
     removed: Vec<f64>,
@@ -116,6 +135,12 @@ impl Clone for Lsogp {
             depth: self.depth,
             query_clamps: AtomicU64::new(self.query_clamps.load(Ordering::Relaxed)),
             repair: self.repair.clone(),
+            gates: self.gates.clone(),
+            gate_dir: self.gate_dir.clone(),
+            job: self.job.clone(),
+            job_dir: self.job_dir.clone(),
+            pool: Vec::new(),
+            split_scratch: self.split_scratch.clone(),
             scratch: self.scratch.clone(),
             zq: self.zq.clone(),
             removed: self.removed.clone(),
@@ -136,6 +161,10 @@ impl PartialEq for Lsogp {
             && self.spawned == o.spawned
             && self.depth == o.depth
             && self.repair == o.repair
+            && self.gates == o.gates
+            && self.gate_dir == o.gate_dir
+            && self.job == o.job
+            && (self.job.is_none() || self.job_dir == o.job_dir)
     }
 }
 
@@ -162,6 +191,12 @@ impl Lsogp {
             depth: 0,
             query_clamps: AtomicU64::new(0),
             repair: Repair::default(),
+            gates: Vec::new(),
+            gate_dir: Vec::new(),
+            job: None,
+            job_dir: vec![0.0; dx],
+            pool: Vec::with_capacity(4),
+            split_scratch: split::SplitScratch::new(cap, dx),
             params,
         }
     }
@@ -260,6 +295,9 @@ impl Lsogp {
     }
 
     fn learn_metric(&mut self, zq: &[f64], y: &[f64]) -> LearnOutcome {
+        if self.params.params().topology == Topology::Split {
+            return self.learn_split(zq, y);
+        }
         let p = self.params.params();
         let (nu, r_max, prune_after, health_every, min_res, topo) = (
             p.nu,
@@ -295,7 +333,7 @@ impl Lsogp {
             self.repair.step(&mut self.leaves, &self.params.kernel);
             return LearnOutcome::Spawned;
         } else if significant {
-            leaf.add(zq, &a, &self.scratch);
+            leaf.add(zq, y, &a, &self.scratch);
             self.add_to_path(node, zq, 1.0);
             LearnOutcome::Added
         } else {
@@ -354,6 +392,14 @@ impl Lsogp {
             let children = match &self.nodes[node].kind {
                 NodeKind::Leaf(li) => return (node, *li as usize, parent),
                 NodeKind::Parent(children) => children,
+                NodeKind::Gate(_) => {
+                    let leaf = self.route_hard(zq, node);
+                    let li = match self.nodes[leaf].kind {
+                        NodeKind::Leaf(li) => li as usize,
+                        _ => 0,
+                    };
+                    return (leaf, li, self.nodes[leaf].parent);
+                }
             };
             let mut best = (f64::INFINITY, children.first().copied().unwrap_or(0));
             for &c in children {
@@ -370,27 +416,18 @@ impl Lsogp {
 
     /// Add `sign · z` to the sums of `node` and all its ancestors and refresh their centres.
     fn add_to_path(&mut self, node: usize, z: &[f64], sign: f64) {
-        let dx = self.input_dim();
-        let mut n = node as u32;
-        while n != NO_PARENT {
-            let i = n as usize;
-            if sign > 0.0 {
-                self.count[i] += 1;
-            } else {
-                self.count[i] -= 1;
-            }
-            let cnt = self.count[i].max(1) as f64;
-            let s = &mut self.sum[i * dx..(i + 1) * dx];
-            let c = &mut self.centre[i * dx..(i + 1) * dx];
-            for d in 0..dx {
-                s[d] += sign * z[d];
-                c[d] = s[d] / cnt;
-            }
-            n = self.nodes[i].parent;
-        }
+        path_add(
+            &self.nodes,
+            &mut self.count,
+            &mut self.sum,
+            &mut self.centre,
+            node,
+            z,
+            sign,
+        );
     }
 
-    fn push_node(&mut self, parent: u32, kind: NodeKind) -> usize {
+    pub(crate) fn push_node(&mut self, parent: u32, kind: NodeKind) -> usize {
         let dx = self.input_dim();
         self.nodes.push(Node { parent, kind });
         self.sum.extend(std::iter::repeat_n(0.0, dx));
@@ -399,7 +436,7 @@ impl Lsogp {
         self.nodes.len() - 1
     }
 
-    fn node_depth(&self, mut n: usize) -> usize {
+    pub(crate) fn node_depth(&self, mut n: usize) -> usize {
         let mut d = 0;
         while self.nodes[n].parent != NO_PARENT {
             n = self.nodes[n].parent as usize;
@@ -451,5 +488,36 @@ impl Lsogp {
         self.add_to_path(new_node, zq, 1.0);
         self.depth = self.depth.max(self.node_depth(new_node));
         self.spawned = self.spawned.wrapping_add(1);
+    }
+}
+
+/// Add `sign · z` to the sums of `node` and all its ancestors and refresh their centres
+/// (`O(depth · d_x)`).
+pub(crate) fn path_add(
+    nodes: &[Node],
+    count: &mut [u64],
+    sum: &mut [f64],
+    centre: &mut [f64],
+    node: usize,
+    z: &[f64],
+    sign: f64,
+) {
+    let dx = z.len();
+    let mut n = node as u32;
+    while n != NO_PARENT {
+        let i = n as usize;
+        if sign > 0.0 {
+            count[i] += 1;
+        } else {
+            count[i] -= 1;
+        }
+        let cnt = count[i].max(1) as f64;
+        let s = &mut sum[i * dx..(i + 1) * dx];
+        let c = &mut centre[i * dx..(i + 1) * dx];
+        for d in 0..dx {
+            s[d] += sign * z[d];
+            c[d] = s[d] / cnt;
+        }
+        n = nodes[i].parent;
     }
 }

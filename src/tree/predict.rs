@@ -5,7 +5,7 @@ use std::sync::atomic::Ordering;
 
 use super::{Lsogp, NodeKind, MAX_ABS_METRIC};
 use crate::error::PredictError;
-use crate::params::{PredictionMode, MAX_ABS_VALUE};
+use crate::params::{PredictionMode, Topology, MAX_ABS_VALUE};
 
 fn check_input(x: &[f64], dx: usize) -> Result<(), PredictError> {
     if x.len() != dx {
@@ -96,15 +96,59 @@ impl Lsogp {
         check_input(x, self.input_dim())?;
         let mut ws = Workspace::new(self);
         self.params.kernel.to_metric(x, &mut ws.zq);
-        let (node, _, parent) = self.route(&ws.zq);
-        self.select_experts(node, parent, &mut ws);
+        let p = self.params.params();
+        if p.topology == Topology::Split && p.prediction == PredictionMode::Blend {
+            let mut out = Vec::new();
+            self.visit_leaves(&ws.zq, |n| {
+                if let NodeKind::Leaf(li) = self.nodes[n].kind {
+                    out.push((self.path_weight(n, &ws.zq, None), li as usize));
+                }
+            });
+            // Heaviest first; leaves at a weight of exactly 0 (the overlap's edge) answer nothing.
+            out.sort_by(|a, b| b.0.total_cmp(&a.0));
+            return Ok(out.into_iter().filter(|e| e.0 > 0.0).map(|e| e.1).collect());
+        }
+        if p.topology == Topology::Split {
+            self.select_split_experts(&mut ws);
+        } else {
+            let (node, _, parent) = self.route(&ws.zq);
+            self.select_experts(node, parent, &mut ws);
+        }
         Ok(ws.experts[..ws.n_experts]
             .iter()
             .filter_map(|&(_, n)| match self.nodes[n as usize].kind {
                 NodeKind::Leaf(li) => Some(li as usize),
-                NodeKind::Parent(_) => None,
+                NodeKind::Parent(_) | NodeKind::Gate(_) => None,
             })
             .collect())
+    }
+
+    /// Leaf `li` answers at `ws.zq` into expert slot `e` (mean, variance and, with `grads`,
+    /// their metric-space gradients); returns the variance clamps.
+    pub(super) fn expert_predict(
+        &self,
+        zq: &[f64],
+        e: usize,
+        li: usize,
+        ws: &mut Workspace,
+        grads: bool,
+    ) -> u64 {
+        let (dx, dy, no) = (self.input_dim(), self.output_dim(), self.params.n_omega);
+        let leaf = &self.leaves[li];
+        let (em, ev) = (
+            &mut ws.emean[e * dy..(e + 1) * dy],
+            &mut ws.evar[e * no..(e + 1) * no],
+        );
+        let g = if grads {
+            Some((
+                &mut ws.egm[e * dy * dx..(e + 1) * dy * dx],
+                &mut ws.egv[e * no * dx..(e + 1) * no * dx],
+                &mut ws.gacc[..],
+            ))
+        } else {
+            None
+        };
+        leaf.predict(&self.params.kernel, zq, &mut ws.k, &mut ws.s, em, ev, g)
     }
 
     fn query(
@@ -137,30 +181,29 @@ impl Lsogp {
             ws.gv.fill(0.0);
             return Ok(());
         }
-        let (node, _, parent) = self.route(&ws.zq);
-        self.select_experts(node, parent, ws);
+        let split = self.params.params().topology == Topology::Split;
+        if split && self.params.params().prediction == PredictionMode::Blend {
+            let clamps = self.blend(ws, mean, var, grads);
+            if clamps > 0 {
+                self.query_clamps.fetch_add(clamps, Ordering::Relaxed);
+            }
+            return Ok(());
+        }
+        if split {
+            self.select_split_experts(ws);
+        } else {
+            let (node, _, parent) = self.route(&ws.zq);
+            self.select_experts(node, parent, ws);
+        }
         let mut clamps = 0;
         let ne = ws.n_experts;
+        let zq = std::mem::take(&mut ws.zq);
         for e in 0..ne {
-            let NodeKind::Leaf(li) = self.nodes[ws.experts[e].1 as usize].kind else {
-                continue;
-            };
-            let leaf = &self.leaves[li as usize];
-            let (em, ev) = (
-                &mut ws.emean[e * dy..(e + 1) * dy],
-                &mut ws.evar[e * no..(e + 1) * no],
-            );
-            let g = if grads {
-                Some((
-                    &mut ws.egm[e * dy * dx..(e + 1) * dy * dx],
-                    &mut ws.egv[e * no * dx..(e + 1) * no * dx],
-                    &mut ws.gacc[..],
-                ))
-            } else {
-                None
-            };
-            clamps += leaf.predict(&self.params.kernel, &ws.zq, &mut ws.k, &mut ws.s, em, ev, g);
+            if let NodeKind::Leaf(li) = self.nodes[ws.experts[e].1 as usize].kind {
+                clamps += self.expert_predict(&zq, e, li as usize, ws, grads);
+            }
         }
+        ws.zq = zq;
         if clamps > 0 {
             self.query_clamps.fetch_add(clamps, Ordering::Relaxed);
         }
@@ -210,6 +253,8 @@ pub struct Workspace {
     pub(super) d_num: Vec<f64>,
     /// Gradient scratch: coefficient and offset columns, `(d_y + n_omega + d_x) × cap`.
     pub(super) gacc: Vec<f64>,
+    /// Gradient of a leaf's gate weight, `d_x` ([`PredictionMode::Blend`]).
+    pub(super) gw: Vec<f64>,
 }
 
 impl Workspace {
@@ -218,10 +263,7 @@ impl Workspace {
         let p = model.params.params();
         let (dx, dy, no) = (model.input_dim(), model.output_dim(), model.params.n_omega);
         let cap = p.r_max + 1;
-        let max_k = match p.prediction {
-            PredictionMode::Nearest => 1,
-            PredictionMode::Mixture { k } => k,
-        };
+        let max_k = p.prediction.slots();
         Self {
             cap,
             dx,
@@ -243,15 +285,13 @@ impl Workspace {
             d_tau: vec![0.0; dx],
             d_num: vec![0.0; dx],
             gacc: vec![0.0; (dx + dy + no) * cap],
+            gw: vec![0.0; dx],
         }
     }
 
     pub(super) fn check(&self, m: &Lsogp) -> Result<(), PredictError> {
         let p = m.params.params();
-        let k = match p.prediction {
-            PredictionMode::Nearest => 1,
-            PredictionMode::Mixture { k } => k,
-        };
+        let k = p.prediction.slots();
         let fits = self.cap > p.r_max
             && self.dx == m.input_dim()
             && self.dy == m.output_dim()

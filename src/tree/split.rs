@@ -1,0 +1,748 @@
+//! Learning in [`Topology::Split`](crate::Topology::Split): a full leaf splits into two
+//! children that inherit what it learned, built a few `O(R²)` operations per `learn` call.
+//!
+//! **Learners.** A sample is learned by the leaves whose overlap-widened region contains it
+//! (see `gate.rs`), at most [`MAX_LEARNERS`] of them, those with the largest gate weights.
+//! Each learns by Algorithm 1 (add if significant, else project; then prune, as in the tree).
+//!
+//! **A split starts** when a significant datum reaches a full leaf `P` and no other split is
+//! being built (one at a time for the whole model, like the amortised rebuild of `Q`):
+//! 1. the cut: a direction `v` ([`SplitDirection`]), the threshold `c` halfway between the two
+//!    middle offsets `vᵀzᵢ` of `P`'s points (the median), and the half-width `o` such that a
+//!    share [`Params::overlap`](crate::Params::overlap) of them lies within `|s| < o`;
+//! 2. the children, from two pooled buffers: with [`ChildInit::Project`] both start as copies
+//!    of `P` (one `O(R²)` copy, no arithmetic); with [`ChildInit::Rebuild`] both start empty.
+//!
+//! **While it is built** `P` keeps answering and learning (it only projects, so its basis and
+//! `Q` stay fixed), and every sample that reaches `P` is also learned by the children on its
+//! side. Each `learn` call then advances each child by
+//! [`Params::split_steps`](crate::Params::split_steps) operations: with `Project`, removing
+//! one of the other side's points by Eqs. 13–19 (the parent's posterior projected onto the
+//! child's basis); with `Rebuild`, adding the next of its own points with its stored target
+//! (the exact GP on those points). A child that is full when a significant datum arrives
+//! first removes one of the other side's points, or else drops its least significant point.
+//!
+//! **Installed**, once both children hold only their own side's points: `P`'s node becomes
+//! the cut, the children its leaves, `P`'s buffers go back to the pool. No call pays the
+//! `O(R³)` of the children at once; [`Lsogp::reserve_leaves`] fills the pool ahead so that
+//! splits allocate nothing.
+
+use super::gate::{offset, on_side, Gate};
+use super::{path_add, LearnOutcome, Lsogp, NodeKind};
+use crate::kernel::Kernel;
+use crate::params::{ChildInit, Params, SplitDirection};
+use crate::sogp::{LearnScratch, Sogp};
+
+/// A number in `[0, 1)` from `n` and a salt (splitmix64): the model's deterministic draw,
+/// reproducible in every process and after a restore.
+fn unit_hash(n: u64, salt: u64) -> f64 {
+    let mut z = n.wrapping_add(salt).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// A split being built.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct SplitJob {
+    /// The splitting leaf `P` (leaf index) and its node.
+    pub leaf: u32,
+    /// See `leaf`.
+    pub node: u32,
+    /// The cut's `c`.
+    pub threshold: f64,
+    /// The cut's `o`.
+    pub half_width: f64,
+    /// Left and right child.
+    pub children: [Sogp; 2],
+    /// [`ChildInit::Rebuild`]: the next point of `P` each child considers.
+    pub next: [usize; 2],
+    /// [`ChildInit::Project`]: the children are still being copied from `P` (each holds `P`'s
+    /// leading block and mirrors its projections).
+    pub copying: bool,
+    /// Calls in a row in which the build got no operation.
+    pub starved: u32,
+}
+
+/// A build that got no operation this many calls in a row gets one.
+const STARVED: u32 = 4;
+
+/// Matrix entries (lower triangles, per child and matrix) one copy operation moves.
+fn copy_rows(r: usize, from: usize) -> usize {
+    // About a quarter of the lower triangle per operation.
+    let budget = (r * r / 8).max(1);
+    let (mut upto, mut spent) = (from, 0);
+    while upto < r && spent < budget {
+        spent += upto + 1;
+        upto += 1;
+    }
+    upto
+}
+
+/// Scratch of the cut computation, sized for `r_max + 1` points.
+#[derive(Debug, Clone)]
+pub(crate) struct SplitScratch {
+    proj: Vec<f64>,
+    tmp: Vec<f64>,
+    mean: Vec<f64>,
+    cov: Vec<f64>,
+    v: Vec<f64>,
+    delta: Vec<f64>,
+}
+
+impl SplitScratch {
+    pub fn new(cap: usize, dx: usize) -> Self {
+        Self {
+            proj: vec![0.0; cap],
+            tmp: vec![0.0; cap],
+            mean: vec![0.0; dx],
+            cov: vec![0.0; dx * dx],
+            v: vec![0.0; dx],
+            delta: vec![0.0; dx],
+        }
+    }
+}
+
+/// What a leaf does with a significant datum when it is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WhenFull {
+    /// Leave the leaf untouched and report [`Step::Full`] (the caller starts a split).
+    Report,
+    /// Add, then remove the least significant point (counted in `forced`).
+    Force,
+    /// Project it.
+    Project,
+}
+
+/// What [`learn_into`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Step {
+    Added,
+    Projected,
+    /// Significant at a full leaf under [`WhenFull::Report`]; the assessment is in the scratch.
+    Full,
+    Skipped,
+}
+
+/// The model's fixed parts that learning reads.
+struct Ctx<'a> {
+    kern: &'a Kernel,
+    nv: &'a [f64],
+    p: &'a Params,
+}
+
+/// Learn `(zq, y)` into `leaf` by Algorithm 1 (module docs). `readd` adds whenever the
+/// residual allows (rebuilding a child's exact GP) and never prunes. `changed(z, ±1)` is
+/// told of every basis point added or removed.
+#[allow(clippy::too_many_arguments)]
+fn learn_into(
+    leaf: &mut Sogp,
+    cx: &Ctx<'_>,
+    sc: &mut LearnScratch,
+    removed: &mut [f64],
+    zq: &[f64],
+    y: &[f64],
+    when_full: WhenFull,
+    readd: bool,
+    prune: bool,
+    ops: &mut usize,
+    mut changed: impl FnMut(&[f64], f64),
+) -> Step {
+    let p = cx.p;
+    *ops += 1;
+    if leaf.r == 0 {
+        leaf.init_with(cx.kern, cx.nv, zq, y, sc);
+        changed(zq, 1.0);
+        return Step::Added;
+    }
+    let mut a = leaf.assess(cx.kern, cx.nv, zq, y, sc);
+    if !(a.gamma.is_finite() && a.e.is_finite()) {
+        leaf.rebuild(cx.kern);
+        a = leaf.assess(cx.kern, cx.nv, zq, y, sc);
+        if !(a.gamma.is_finite() && a.e.is_finite()) {
+            leaf.counters.skipped += 1;
+            return Step::Skipped;
+        }
+    }
+    let room = a.gamma >= p.min_residual * a.kxx;
+    let significant = room && (readd || a.e > p.nu);
+    *ops += 1;
+    let step = if significant && leaf.r >= p.r_max {
+        match when_full {
+            WhenFull::Report => return Step::Full,
+            WhenFull::Project => {
+                leaf.project(sc);
+                Step::Projected
+            }
+            WhenFull::Force => {
+                leaf.add(zq, y, &a, sc);
+                changed(zq, 1.0);
+                if let Some((i, _)) = leaf.least_significant() {
+                    leaf.remove(i, sc, removed);
+                    leaf.counters.forced += 1;
+                    *ops += 1;
+                    changed(removed, -1.0);
+                }
+                Step::Added
+            }
+        }
+    } else if significant {
+        leaf.add(zq, y, &a, sc);
+        changed(zq, 1.0);
+        Step::Added
+    } else {
+        leaf.project(sc);
+        Step::Projected
+    };
+    if prune && !readd {
+        // Pruning (Eq. 13), as in the tree: at most twice, only above prune_after points.
+        for _ in 0..2 {
+            if leaf.r <= p.prune_after.max(1) {
+                break;
+            }
+            match leaf.least_significant() {
+                Some((i, score)) if score < p.nu => {
+                    leaf.remove(i, sc, removed);
+                    leaf.counters.pruned += 1;
+                    *ops += 1;
+                    changed(removed, -1.0);
+                }
+                _ => break,
+            }
+        }
+    }
+    step
+}
+
+/// The last point of `child` outside its side `side` of the cut, if any (`O(R · d_x)`).
+fn misplaced(child: &Sogp, side: usize, dir: &[f64], threshold: f64, o: f64) -> Option<usize> {
+    (0..child.r)
+        .rev()
+        .find(|&i| !on_side(side, offset(dir, threshold, child.point(i)), o))
+}
+
+impl Lsogp {
+    /// Learn one sample in the split topology (module docs).
+    pub(super) fn learn_split(&mut self, zq: &[f64], y: &[f64]) -> LearnOutcome {
+        // One learner: a leaf drawn with probability equal to its gate weight (outside every
+        // overlap the only leaf with a positive weight), from a hash of the sample count.
+        let u = unit_hash(self.learned, 0x5EED_1EAF);
+        let (mut cum, mut chosen) = (0.0, usize::MAX);
+        self.visit_leaves(zq, |node| {
+            if chosen == usize::MAX || cum <= u {
+                cum += self.path_weight(node, zq, None);
+                chosen = node;
+            }
+        });
+        let (outcome, spent) = self.learn_split_leaf(chosen, zq, y);
+        // The build takes what the call's budget leaves, and at least one operation once it
+        // has gone without for STARVED calls in a row.
+        let mut ops = self.params.params().split_budget.saturating_sub(spent);
+        if let Some(job) = self.job.as_mut() {
+            if ops == 0 {
+                job.starved += 1;
+                if job.starved >= STARVED {
+                    ops = 1;
+                }
+            }
+            if ops > 0 {
+                job.starved = 0;
+            }
+        }
+        self.advance_split(ops);
+        self.repair.step(&mut self.leaves, &self.params.kernel);
+        outcome
+    }
+
+    /// The learner leaf (at `node`) learns the sample; returns the outcome and the `O(R²)`
+    /// operations spent (the leaf's, and feeding the children of a split being built).
+    fn learn_split_leaf(&mut self, node: usize, zq: &[f64], y: &[f64]) -> (LearnOutcome, usize) {
+        let Some(NodeKind::Leaf(li)) = self.nodes.get(node).map(|n| &n.kind) else {
+            return (LearnOutcome::Skipped, 0);
+        };
+        let li = *li as usize;
+        let is_parent = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
+        let when_full = if is_parent {
+            WhenFull::Project
+        } else if self.job.is_none() {
+            WhenFull::Report
+        } else {
+            // Another split is being built: project until this leaf's turn.
+            WhenFull::Project
+        };
+        let cx = Ctx {
+            kern: &self.params.kernel,
+            nv: &self.params.noise_var,
+            p: self.params.params(),
+        };
+        let (nodes, count, sum, centre) = (
+            &self.nodes,
+            &mut self.count,
+            &mut self.sum,
+            &mut self.centre,
+        );
+        let mut spent = 0;
+        let mut step = learn_into(
+            &mut self.leaves[li],
+            &cx,
+            &mut self.scratch,
+            &mut self.removed,
+            zq,
+            y,
+            when_full,
+            false,
+            !is_parent,
+            &mut spent,
+            |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
+        );
+        let mut started = false;
+        if step == Step::Full {
+            if self.start_split(node, li) {
+                // The assessment is still in the scratch: the parent projects the datum, and
+                // the children (copied before it) learn it below.
+                self.leaves[li].project(&mut self.scratch);
+                started = true;
+            } else {
+                // No usable cut (the points do not spread): keep the leaf bounded instead.
+                let cx = Ctx {
+                    kern: &self.params.kernel,
+                    nv: &self.params.noise_var,
+                    p: self.params.params(),
+                };
+                let (nodes, count, sum, centre) = (
+                    &self.nodes,
+                    &mut self.count,
+                    &mut self.sum,
+                    &mut self.centre,
+                );
+                step = learn_into(
+                    &mut self.leaves[li],
+                    &cx,
+                    &mut self.scratch,
+                    &mut self.removed,
+                    zq,
+                    y,
+                    WhenFull::Force,
+                    false,
+                    true,
+                    &mut spent,
+                    |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
+                );
+            }
+        }
+        let copying = self.job.as_ref().is_some_and(|j| j.copying);
+        let fed = spent
+            + if (is_parent || started) && copying {
+                // The children are P's leading block: they take P's projection as P did.
+                if let Some(job) = self.job.as_mut() {
+                    for child in &mut job.children {
+                        child.mirror_projection(&self.scratch);
+                    }
+                }
+                0
+            } else if is_parent || started {
+                self.feed_children(zq, y)
+            } else {
+                0
+            };
+        let p = self.params.params();
+        let (every, drift) = (p.health_every, p.rebuild_drift);
+        self.repair.reserve(self.leaves[li].cap);
+        // A splitting leaf's Q stays as its children copied it.
+        let splitting = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
+        if !splitting
+            && self.leaves[li].health_check(every, drift, &self.params.kernel, &mut self.scratch)
+        {
+            self.repair.start(li, &self.leaves[li]);
+        }
+        let outcome = match step {
+            _ if started => LearnOutcome::Split,
+            Step::Added => LearnOutcome::Added,
+            Step::Projected | Step::Full => LearnOutcome::Projected,
+            Step::Skipped => LearnOutcome::Skipped,
+        };
+        (outcome, fed)
+    }
+
+    /// A child of the running split learns a sample that reached its parent: the child on
+    /// its side of the cut, or in the overlap one drawn with probability equal to its gate
+    /// weight, as after the split. Returns the build operations spent (one, or two when the
+    /// child first had to make room).
+    fn feed_children(&mut self, zq: &[f64], y: &[f64]) -> usize {
+        let Some(job) = self.job.as_mut() else {
+            return 0;
+        };
+        let cx = Ctx {
+            kern: &self.params.kernel,
+            nv: &self.params.noise_var,
+            p: self.params.params(),
+        };
+        let dir = &self.job_dir;
+        let (c, o) = (job.threshold, job.half_width);
+        let s = offset(dir, c, zq);
+        let (g, _) = super::gate::smoothstep(s, o);
+        let side = usize::from(unit_hash(self.learned, 0xC41D) < g);
+        let child = &mut job.children[side];
+        let mut ops = 0;
+        if child.r >= cx.p.r_max && cx.p.child_init == ChildInit::Project {
+            // Make room by doing the build's next removal now.
+            if let Some(i) = misplaced(child, side, dir, c, o) {
+                child.remove(i, &mut self.scratch, &mut self.removed);
+                child.counters.cut += 1;
+                ops += 1;
+            }
+        }
+        learn_into(
+            child,
+            &cx,
+            &mut self.scratch,
+            &mut self.removed,
+            zq,
+            y,
+            WhenFull::Project,
+            false,
+            true,
+            &mut ops,
+            |_, _| {},
+        );
+        ops
+    }
+
+    /// Choose the cut of leaf `li` and start building its children; `false` (nothing
+    /// started) if its points do not spread along the chosen direction.
+    fn start_split(&mut self, node: usize, li: usize) -> bool {
+        let Some((threshold, half_width)) = self.choose_cut(li) else {
+            return false;
+        };
+        let parent = &self.leaves[li];
+        let (dx, dy, no) = (parent.dx, parent.dy, parent.n_omega);
+        let cap_limit = parent.cap_limit;
+        let mut take = || {
+            self.pool
+                .pop()
+                .unwrap_or_else(|| Sogp::empty(dx, dy, no, cap_limit))
+        };
+        let mut children = [take(), take()];
+        for child in &mut children {
+            child.clear();
+            child.ensure_cap(parent.cap);
+        }
+        self.job = Some(SplitJob {
+            leaf: li as u32,
+            node: node as u32,
+            threshold,
+            half_width,
+            children,
+            next: [0, 0],
+            copying: self.params.params().child_init == ChildInit::Project,
+            starved: 0,
+        });
+        // A rebuild of P's Q must not land in the middle of the copy.
+        if self.repair.job.as_ref().is_some_and(|j| j.leaf == li) {
+            self.repair.job = None;
+            self.repair.abandoned += 1;
+        }
+        true
+    }
+
+    /// The cut of leaf `li` (module docs) into `job_dir`: `(c, o)`, or `None` if the points do
+    /// not spread or a side would keep fewer than two or all of them.
+    fn choose_cut(&mut self, li: usize) -> Option<(f64, f64)> {
+        let leaf = &self.leaves[li];
+        let (r, dx) = (leaf.r, leaf.dx);
+        if r < 4 {
+            return None;
+        }
+        let ss = &mut self.split_scratch;
+        ss.mean.fill(0.0);
+        for i in 0..r {
+            for (m, &z) in ss.mean.iter_mut().zip(leaf.point(i)) {
+                *m += z;
+            }
+        }
+        for m in &mut ss.mean {
+            *m /= r as f64;
+        }
+        // Variance per coordinate; the widest coordinate.
+        ss.v.fill(0.0);
+        for i in 0..r {
+            for ((v, &z), &m) in ss.v.iter_mut().zip(leaf.point(i)).zip(&ss.mean) {
+                *v += (z - m) * (z - m);
+            }
+        }
+        let widest = (0..dx).fold(0, |b, d| if ss.v[d] > ss.v[b] { d } else { b });
+        let dir = &mut self.job_dir;
+        dir.fill(0.0);
+        dir[widest] = 1.0;
+        if self.params.params().split_direction == SplitDirection::Principal {
+            ss.cov.fill(0.0);
+            for i in 0..r {
+                let z = leaf.point(i);
+                for a in 0..dx {
+                    let da = z[a] - ss.mean[a];
+                    for b in 0..=a {
+                        ss.cov[a * dx + b] += da * (z[b] - ss.mean[b]);
+                    }
+                }
+            }
+            for a in 0..dx {
+                for b in 0..a {
+                    ss.cov[b * dx + a] = ss.cov[a * dx + b];
+                }
+            }
+            // Power iteration from the widest axis (which it can only improve on).
+            for _ in 0..64 {
+                for a in 0..dx {
+                    ss.delta[a] = crate::linalg::dot(&ss.cov[a * dx..(a + 1) * dx], dir);
+                }
+                let norm = ss.delta.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if !(norm.is_finite() && norm > 0.0) {
+                    break;
+                }
+                for (d, &v) in dir.iter_mut().zip(&ss.delta) {
+                    *d = v / norm;
+                }
+            }
+            // A fixed sign: the largest component positive.
+            let big = (0..dx).fold(0, |b, d| if dir[d].abs() > dir[b].abs() { d } else { b });
+            if dir[big] < 0.0 {
+                for d in dir.iter_mut() {
+                    *d = -*d;
+                }
+            }
+        }
+        for i in 0..r {
+            ss.proj[i] = offset(dir, 0.0, leaf.point(i));
+        }
+        let (lo, hi) = ss.proj[..r]
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        // The median: halfway between the two middle offsets.
+        ss.tmp[..r].copy_from_slice(&ss.proj[..r]);
+        let h = r / 2;
+        let (below, upper, _) = ss.tmp[..r].select_nth_unstable_by(h, f64::total_cmp);
+        let upper = *upper;
+        let lower = below.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let c = 0.5 * (lower + upper);
+        let spread = hi - lo;
+        if !(spread.is_finite() && spread > 1e-12 * (1.0 + c.abs())) {
+            return None;
+        }
+        // The half-width: the `overlap` quantile of |s|.
+        for i in 0..r {
+            ss.tmp[i] = (ss.proj[i] - c).abs();
+        }
+        let k = ((self.params.params().overlap * r as f64) as usize).min(r - 1);
+        let (_, kth, _) = ss.tmp[..r].select_nth_unstable_by(k, f64::total_cmp);
+        let o = kth.max(1e-3 * spread);
+        // Offsets from the same formula the gate will use.
+        let (mut left, mut right) = (0, 0);
+        for i in 0..r {
+            let s = offset(dir, c, leaf.point(i));
+            left += usize::from(on_side(0, s, o));
+            right += usize::from(on_side(1, s, o));
+        }
+        (left >= 2 && right >= 2 && left < r && right < r).then_some((c, o))
+    }
+
+    /// Advance the running split by `steps` operations in all (one removal or one add each,
+    /// taken from the child with more left to do); install it when both children hold only
+    /// their own side's points.
+    pub(super) fn advance_split(&mut self, steps: usize) {
+        let Some(job) = self.job.as_mut() else {
+            return;
+        };
+        let cx = Ctx {
+            kern: &self.params.kernel,
+            nv: &self.params.noise_var,
+            p: self.params.params(),
+        };
+        let dir = &self.job_dir;
+        let (c, o) = (job.threshold, job.half_width);
+        let parent = &self.leaves[job.leaf as usize];
+        let init = cx.p.child_init;
+        // What each child has left: misplaced points (Project) or points to add (Rebuild).
+        let left_to_do = |job: &SplitJob, side: usize| -> usize {
+            match init {
+                ChildInit::Project => {
+                    let ch = &job.children[side];
+                    (0..ch.r)
+                        .filter(|&i| !on_side(side, offset(dir, c, ch.point(i)), o))
+                        .count()
+                }
+                ChildInit::Rebuild => (job.next[side]..parent.r)
+                    .filter(|&i| on_side(side, offset(dir, c, parent.point(i)), o))
+                    .count(),
+            }
+        };
+        let mut steps = steps;
+        while job.copying && steps > 0 {
+            let upto = copy_rows(parent.r, job.children[0].r);
+            for child in &mut job.children {
+                child.ensure_cap(parent.cap);
+                child.copy_rows_from(parent, upto);
+            }
+            job.copying = upto < parent.r;
+            steps -= 1;
+        }
+        if job.copying {
+            return;
+        }
+        let mut todo = [left_to_do(job, 0), left_to_do(job, 1)];
+        for _ in 0..steps {
+            let side = usize::from(todo[1] > todo[0]);
+            if todo[side] == 0 {
+                break;
+            }
+            let child = &mut job.children[side];
+            match init {
+                ChildInit::Project => {
+                    if let Some(i) = misplaced(child, side, dir, c, o) {
+                        child.remove(i, &mut self.scratch, &mut self.removed);
+                        child.counters.cut += 1;
+                    }
+                }
+                ChildInit::Rebuild => {
+                    let next = &mut job.next[side];
+                    while *next < parent.r && !on_side(side, offset(dir, c, parent.point(*next)), o)
+                    {
+                        *next += 1;
+                    }
+                    if *next < parent.r {
+                        let i = *next;
+                        *next += 1;
+                        learn_into(
+                            child,
+                            &cx,
+                            &mut self.scratch,
+                            &mut self.removed,
+                            parent.point(i),
+                            parent.target(i),
+                            WhenFull::Force,
+                            true,
+                            false,
+                            &mut 0,
+                            |_, _| {},
+                        );
+                    }
+                }
+            }
+            todo[side] -= 1;
+        }
+        if todo == [0, 0] {
+            self.install_split();
+        }
+    }
+
+    /// Replace the split leaf by its cut and the two children (module docs).
+    fn install_split(&mut self) {
+        let Some(job) = self.job.take() else {
+            return;
+        };
+        let dx = self.input_dim();
+        let (li, node) = (job.leaf as usize, job.node as usize);
+        let [left, right] = job.children;
+        let right_li = self.leaves.len() as u32;
+        let ln = self.push_node(node as u32, NodeKind::Leaf(li as u32));
+        let rn = self.push_node(node as u32, NodeKind::Leaf(right_li));
+        let mut old = std::mem::replace(&mut self.leaves[li], left);
+        old.clear();
+        self.pool.push(old);
+        self.leaves.push(right);
+        let g = self.gates.len() as u32;
+        self.gates.push(Gate {
+            left: ln as u32,
+            right: rn as u32,
+            threshold: job.threshold,
+            half_width: job.half_width,
+        });
+        self.gate_dir.extend_from_slice(&self.job_dir);
+        self.nodes[node].kind = NodeKind::Gate(g);
+        // Counts and centres: the new leaves from their points, the cut node and its
+        // ancestors by the difference (points in the overlap are now held twice).
+        let delta = &mut self.split_scratch.delta;
+        delta.copy_from_slice(&self.sum[node * dx..(node + 1) * dx]);
+        for d in delta.iter_mut() {
+            *d = -*d;
+        }
+        let mut total = 0u64;
+        for (n, leaf) in [(ln, li), (rn, right_li as usize)] {
+            let l = &self.leaves[leaf];
+            let s = &mut self.sum[n * dx..(n + 1) * dx];
+            s.fill(0.0);
+            for i in 0..l.r {
+                for (a, &z) in s.iter_mut().zip(l.point(i)) {
+                    *a += z;
+                }
+            }
+            self.count[n] = l.r as u64;
+            total += l.r as u64;
+            let cnt = (l.r as f64).max(1.0);
+            for d in 0..dx {
+                self.centre[n * dx + d] = self.sum[n * dx + d] / cnt;
+                delta[d] += self.sum[n * dx + d];
+            }
+        }
+        let old_count = self.count[node];
+        let mut a = node as u32;
+        while a != super::NO_PARENT {
+            let i = a as usize;
+            self.count[i] = self.count[i] + total - old_count;
+            let cnt = self.count[i].max(1) as f64;
+            for d in 0..dx {
+                self.sum[i * dx + d] += delta[d];
+                self.centre[i * dx + d] = self.sum[i * dx + d] / cnt;
+            }
+            a = self.nodes[i].parent;
+        }
+        self.depth = self.depth.max(self.node_depth(ln));
+        self.spawned = self.spawned.wrapping_add(1);
+        if self.repair.job.as_ref().is_some_and(|j| j.leaf == li) {
+            self.repair.job = None;
+            self.repair.abandoned += 1;
+        }
+        let cap = self.leaves[li].cap.max(self.leaves[right_li as usize].cap);
+        self.repair.reserve(cap);
+    }
+
+    /// Whether a split is being built (its children are not yet in the tree).
+    pub fn split_in_progress(&self) -> bool {
+        self.job.is_some()
+    }
+
+    /// Finish a split being built now, in one call (`O(r_max³)`: for tests and for settling
+    /// a model outside the control loop). Returns whether there was one.
+    pub fn finish_split(&mut self) -> bool {
+        let had = self.job.is_some();
+        while self.job.is_some() {
+            self.advance_split(self.params.params().r_max + 1);
+        }
+        had
+    }
+
+    /// Allocate ahead what `n` more splits need (the children's matrices at `r_max`, the
+    /// tree's arenas), so that learning allocates nothing until they are used. Each split
+    /// takes two pooled leaves and gives one back.
+    pub fn reserve_leaves(&mut self, n: usize) {
+        let dx = self.input_dim();
+        let (dy, no) = (self.output_dim(), self.params.n_omega);
+        let cap = self.params.params().r_max + 1;
+        self.pool.reserve(n + 2);
+        while self.pool.len() < n + 1 {
+            let mut s = Sogp::empty(dx, dy, no, cap);
+            s.reset_with_cap(cap);
+            self.pool.push(s);
+        }
+        self.leaves.reserve(n);
+        self.nodes.reserve(2 * n);
+        self.count.reserve(2 * n);
+        self.sum.reserve(2 * n * dx);
+        self.centre.reserve(2 * n * dx);
+        self.gates.reserve(n);
+        self.gate_dir.reserve(n * dx);
+        self.repair.reserve(cap);
+    }
+}
