@@ -87,12 +87,6 @@ pub enum ParamError {
         /// The limit, [`crate::params::MAX_LEAF_BYTES`].
         limit: u64,
     },
-    /// Two parameters that cannot be used together.
-    #[error("incompatible parameters: {what}")]
-    Incompatible {
-        /// Which combination, e.g. "prediction `blend` needs topology `split`".
-        what: &'static str,
-    },
     /// An integer structural parameter is out of its allowed range.
     #[error("parameter `{name}` must be in {min}..={max}, got {got}")]
     OutOfRange {

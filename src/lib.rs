@@ -11,9 +11,12 @@
 //!   `r_max` points with coefficients `α`, covariance correction `Ω` and `Q = K⁻¹`, all updated
 //!   in `O(R²)` per sample (add, project, prune). Multi-output: the basis set is shared by all
 //!   outputs, `α` has a column per output, and one `Ω` serves all outputs with equal noise.
-//! - [`tree`] — the LSOGP tree of Algorithm 2: data route to the nearest local model in the
-//!   kernel metric; a significant datum at a full leaf spawns a sibling or splits the leaf.
-//!   Prediction by the nearest leaf (the paper) or by a product of the nearest experts.
+//! - [`tree`] — the tree of local models. [`Topology::Tree`] is the paper's Algorithm 2
+//!   (data route to the nearest local model in the kernel metric; a significant datum at a
+//!   full leaf spawns a sibling or splits the leaf). [`Topology::Split`] splits a full leaf at
+//!   the median of its points' spread into two children that inherit what it learned, built
+//!   a few `O(R²)` operations per sample, with smooth gates across each cut. Prediction by the
+//!   nearest leaf (the paper), a product of nearby experts, or the gate blend.
 //! - [`kernel`] — the RBF kernel (Eq. 8) with a diagonal or full precision `P`; the model works
 //!   in metric coordinates `z = W x` so every kernel entry is `O(d_x)`.
 //! - [`params`] — unchecked [`Params`] → [`Params::check`] → [`ValidParams`]; only valid

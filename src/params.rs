@@ -49,9 +49,10 @@ pub enum PredictionMode {
         /// Number of experts, `1..=16`.
         k: usize,
     },
-    /// [`Topology::Split`] only: every leaf whose gate weight at the query is positive,
-    /// weighted by the product of the smooth gates on its path (see [`crate::tree`]). The mean
-    /// is continuously differentiable across every split boundary.
+    /// [`Topology::Split`]: every leaf whose gate weight at the query is positive, weighted by
+    /// the product of the smooth gates on its path (see [`crate::tree`]); the mean is
+    /// continuously differentiable across every cut. The other topologies have no gates: there
+    /// it answers as [`PredictionMode::Nearest`].
     Blend,
 }
 
@@ -145,8 +146,11 @@ pub enum ChildInit {
 
 /// Unchecked learner parameters. Fill in, then call [`Params::check`].
 ///
-/// Defaults (via [`Params::new`]) follow the paper: `P = I`, `s² = 1`, `ν = 0.01`,
-/// `r_max = 200`, `max_children = r_max`, pruning only above 100 points, nearest prediction.
+/// Defaults (via [`Params::new`]) follow the paper's Table I: `P = I`, `s² = 1`, `ν = 0.01`,
+/// `r_max = 200`, `max_children = r_max`, pruning only above 100 points; the topology is the
+/// split tree ([`Topology::Split`], with [`PredictionMode::Blend`]), measured more accurate
+/// than the paper's tree at the same `r_max` (bench/README.md). `topology: Topology::Tree`
+/// with `prediction: PredictionMode::Nearest` is the paper's Algorithm 2 exactly.
 #[derive(Debug, Clone, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(default, rename_all = "kebab-case"))]
@@ -169,9 +173,10 @@ pub struct Params {
     pub max_children: usize,
     /// Pruning runs only while a local model holds more than this many points (paper: 100).
     pub prune_after: usize,
-    /// Prediction rule.
+    /// Prediction rule. Default [`PredictionMode::Blend`].
     pub prediction: PredictionMode,
-    /// Tree (LSOGP) or single local model (SOGP).
+    /// The split tree (the default), the paper's tree (LSOGP, Algorithm 2) or a single local
+    /// model (SOGP).
     pub topology: Topology,
     /// Numerical floor on the projection residual `γ = K(x,x) − kᵀQk`, relative to `K(x,x)`:
     /// a datum with `γ < min_residual · K(x,x)` is always projected, whatever `ν`, because adding
@@ -188,13 +193,14 @@ pub struct Params {
     /// [`Topology::Split`]: what the children start from. Default [`ChildInit::Project`].
     pub child_init: ChildInit,
     /// [`Topology::Split`]: the share of a splitting leaf's points that lie in the overlap
-    /// region around the cut, in `(0, 0.5]`; both children learn there and predictions blend
-    /// across it. Default 0.2.
+    /// region around the cut, in `(0, 0.5]`. Both children start with the parent's points
+    /// there, a later sample there is learned by one of them drawn with probability equal to
+    /// its gate weight, and predictions blend across it. Default 0.2.
     pub overlap: f64,
-    /// [`Topology::Split`]: the `O(R²)` operations (an assessment, an add, a projection, a
-    /// removal, or a copy of an eighth of a leaf's matrices) one `learn` call may spend, the
-    /// learner's own included; a split being built gets what the learner leaves (and one
-    /// operation after four calls without). Default 4.
+    /// [`Topology::Split`]: the work one `learn` call may spend, in `O(r_max²)` operations
+    /// (an assessment, an add, a projection or a removal on a leaf of `r` points counts
+    /// `(r / r_max)²` of one), the learner's own included. A split being built gets what the
+    /// learner leaves, and at least one operation per call. Default 3.
     pub split_budget: usize,
 }
 
@@ -205,7 +211,7 @@ impl Default for Params {
 }
 
 impl Params {
-    /// Paper defaults for the given dimensions, `σ_ε = 0.05`.
+    /// Table I defaults for the given dimensions, `σ_ε = 0.05`, the split tree.
     pub fn new(input_dim: usize, output_dim: usize) -> Self {
         Self {
             input_dim,
@@ -217,15 +223,15 @@ impl Params {
             r_max: 200,
             max_children: 0,
             prune_after: 100,
-            prediction: PredictionMode::Nearest,
-            topology: Topology::Tree,
+            prediction: PredictionMode::Blend,
+            topology: Topology::Split,
             min_residual: 1e-9,
             health_every: 4,
             rebuild_drift: 1e-6,
             split_direction: SplitDirection::Widest,
             child_init: ChildInit::Project,
             overlap: 0.2,
-            split_budget: 4,
+            split_budget: 3,
         }
     }
 
@@ -283,11 +289,6 @@ impl Params {
         range("prune_after", p.prune_after, 0, usize::MAX)?;
         if let PredictionMode::Mixture { k } = p.prediction {
             range("mixture k", k, 1, MAX_MIXTURE_K)?;
-        }
-        if p.prediction == PredictionMode::Blend && p.topology != Topology::Split {
-            return Err(ParamError::Incompatible {
-                what: "prediction `blend` needs topology `split`",
-            });
         }
         if p.topology == Topology::Split {
             // A cut at the median gives each child at least two points.
@@ -429,20 +430,6 @@ mod unit {
         assert_eq!("split".parse(), Ok(Topology::Split));
         assert_eq!("single".parse(), Ok(Topology::Single));
         assert!("Split".parse::<Topology>().is_err());
-    }
-
-    #[test]
-    fn blend_needs_the_split_topology() {
-        let p = Params {
-            prediction: PredictionMode::Blend,
-            ..Params::arm()
-        };
-        assert!(matches!(p.check(), Err(ParamError::Incompatible { .. })));
-        let p = Params {
-            topology: Topology::Split,
-            ..p
-        };
-        assert!(p.check().is_ok());
     }
 
     #[test]

@@ -58,7 +58,6 @@ struct JobRepr {
     children: Vec<LeafRepr>,
     next: [usize; 2],
     copying: bool,
-    starved: u32,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -108,6 +107,7 @@ struct Body {
     gates: Vec<GateRepr>,
     gate_dir: Vec<f64>,
     job: Option<JobRepr>,
+    retired: LeafCounters,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -258,6 +258,7 @@ impl Lsogp {
                 })
                 .collect(),
             gate_dir: self.gate_dir.clone(),
+            retired: self.retired,
             job: self.job.as_ref().map(|j| JobRepr {
                 leaf: j.leaf,
                 node: j.node,
@@ -267,7 +268,6 @@ impl Lsogp {
                 children: j.children.iter().map(leaf_repr).collect(),
                 next: j.next,
                 copying: j.copying,
-                starved: j.starved,
             }),
         }
     }
@@ -392,7 +392,6 @@ impl Lsogp {
                         children: [left?, right?],
                         next: j.next,
                         copying: j.copying,
-                        starved: j.starved,
                     },
                     j.dir,
                 ))
@@ -419,6 +418,7 @@ impl Lsogp {
             })
             .collect();
         m.gate_dir = b.gate_dir;
+        m.retired = b.retired;
         if let Some((job, dir)) = job {
             m.job = Some(job);
             m.job_dir = dir;

@@ -78,6 +78,21 @@ pub struct LeafCounters {
     pub cut: u64,
 }
 
+impl LeafCounters {
+    /// Add `o`'s counts to these.
+    pub fn absorb(&mut self, o: &LeafCounters) {
+        self.added += o.added;
+        self.projected += o.projected;
+        self.pruned += o.pruned;
+        self.forced += o.forced;
+        self.health_checks += o.health_checks;
+        self.rebuilds += o.rebuilds;
+        self.var_clamps += o.var_clamps;
+        self.skipped += o.skipped;
+        self.cut += o.cut;
+    }
+}
+
 /// Result of assessing a datum against a leaf.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Assessment {

@@ -64,7 +64,13 @@ fn health_policy_keeps_drift_near_what_a_rebuild_reaches_on_ill_conditioned_leav
     // the drift (the worst column of the worst leaf) within 1e-6, or 10⁴× of what a rebuild
     // reaches: the policy rebuilds when a checked column is 100× past its post-rebuild value,
     // and columns are checked one at a time, so the worst column can run ahead of the checks.
-    let mut m = Lsogp::new(Params::arm().check().unwrap());
+    // The paper's tree, as this test was written for (its leaves keep their history).
+    let p = Params {
+        topology: lsogp::Topology::Tree,
+        prediction: lsogp::PredictionMode::Nearest,
+        ..Params::arm()
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
     let mut r = rng(8);
     let (mut q, mut target) = ([0.0f64; 7], [0.0f64; 7]);
     for t in 0..30_000 {

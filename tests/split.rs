@@ -467,3 +467,24 @@ fn invariants_hold_over_a_sweep() {
         }
     }
 }
+
+#[test]
+fn blend_on_the_papers_tree_answers_as_nearest() {
+    let p = Params {
+        topology: Topology::Tree,
+        ..small_tree(3, 2, 15, 4)
+    };
+    let mut near = Lsogp::new(p.check().unwrap());
+    feed(&mut near, &mut rng(71), 600, 2.0, 0.02);
+    assert!(near.leaf_count() > 3);
+    let mut blend = near.clone();
+    blend.set_prediction(PredictionMode::Blend).unwrap();
+    let (mut wn, mut wb) = (Workspace::new(&near), Workspace::new(&blend));
+    let mut r = rng(72);
+    for _ in 0..100 {
+        let x = uniform(&mut r, 3, 2.0);
+        let (a, b) = (predict(&near, &mut wn, &x), predict(&blend, &mut wb, &x));
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.1, b.1);
+    }
+}

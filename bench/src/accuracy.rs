@@ -22,12 +22,14 @@ pub struct Args {
     /// `r_max` values of the bounded learners.
     #[arg(long, value_delimiter = ',', default_value = "100,200,400,800")]
     pub r_max: Vec<usize>,
-    /// Input streams.
+    /// Input streams of the `arm` and `smooth` targets.
     #[arg(long, value_delimiter = ',', default_value = "exploration,trajectory")]
     pub inputs: Vec<Inputs>,
-    /// Function learned.
-    #[arg(long, value_enum, default_value = "arm")]
-    pub target: Target,
+    /// Functions learned: `arm` and `smooth` (7 → 3, along each of `--inputs`) and
+    /// `inverse-dynamics` (21 → 7, smooth trajectories, tested interleaved and on a fresh
+    /// trajectory).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "arm")]
+    pub target: Vec<AccuracyTarget>,
     /// Topologies to run: `tree` (the paper's Algorithm 2), `split`, `single` (one SOGP).
     #[arg(long, value_delimiter = ',', default_value = "tree,split,single",
           value_parser = str::parse::<Topology>)]
@@ -45,7 +47,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0.2)]
     pub overlap: f64,
     /// Split topology: O(R²) operations per learn call, the learner's included.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 3)]
     pub split_budget: usize,
     /// Held-out points.
     #[arg(long, default_value_t = 1000)]
@@ -56,6 +58,17 @@ pub struct Args {
     /// Output folder (accuracy.md, accuracy.json).
     #[arg(long, default_value = "bench/results/accuracy")]
     pub out: PathBuf,
+}
+
+/// What `accuracy` learns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+pub enum AccuracyTarget {
+    /// The spiral arm's end-effector position.
+    Arm,
+    /// The smooth synthetic function of `data.rs`.
+    Smooth,
+    /// The spiral arm's inverse dynamics (`invdyn.rs`).
+    InverseDynamics,
 }
 
 /// [`SplitDirection`] on the command line.
@@ -98,8 +111,8 @@ impl Args {
 /// One line of the table.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Row {
-    /// Input stream.
-    pub inputs: Inputs,
+    /// Stream and test set.
+    pub stream: String,
     /// Learner.
     pub learner: String,
     /// Its `r_max` (none for the exact GP).
@@ -124,16 +137,21 @@ pub struct Row {
     pub heap_bytes: usize,
 }
 
-/// Samples and a held-out set of one stream, any dimensions.
+/// Test set: its name, inputs and noise-free outputs.
+pub type TestSet = (String, Vec<Vec<f64>>, Vec<Vec<f64>>);
+
+/// Samples and held-out sets of one stream, any dimensions.
 pub struct Stream {
     /// Training inputs and noisy outputs, in stream order.
     pub train: Vec<(Vec<f64>, Vec<f64>)>,
-    /// Held-out inputs.
-    pub test_x: Vec<Vec<f64>>,
-    /// Their noise-free outputs.
-    pub test_y: Vec<Vec<f64>>,
-    /// Observation noise of the training outputs.
+    /// Held-out sets, each scored on its own.
+    pub tests: Vec<TestSet>,
+    /// Observation noise of the training outputs (the learners' and the exact GP's `σ_ε`).
     pub noise_std: f64,
+    /// Isotropic kernel precision of the learners and the exact GP (`None`: `P = I`).
+    pub precision: Option<f64>,
+    /// The learners' `min_residual` (`None`: the default).
+    pub min_residual: Option<f64>,
 }
 
 impl Stream {
@@ -149,9 +167,14 @@ impl Stream {
         let t = Source::test_set(target, inputs, seed, test);
         Self {
             train,
-            test_x: t.x.iter().map(|x| x.to_vec()).collect(),
-            test_y: t.y.iter().map(|y| y.to_vec()).collect(),
+            tests: vec![(
+                format!("{inputs:?}"),
+                t.x.iter().map(|x| x.to_vec()).collect(),
+                t.y.iter().map(|y| y.to_vec()).collect(),
+            )],
             noise_std: NOISE_STD,
+            precision: None,
+            min_residual: None,
         }
     }
 
@@ -196,17 +219,16 @@ fn learners(a: &Args, base: &Params) -> Result<Vec<Learner>> {
     Ok(out)
 }
 
-/// Run the learners of `a` on one stream; the rows (the exact GP first).
-pub fn run_stream(
-    a: &Args,
-    inputs: Inputs,
-    s: &Stream,
-    pb: &indicatif::ProgressBar,
-) -> Result<Vec<Row>> {
+/// Run the learners of `a` on one stream; the rows, per test set the exact GP first.
+pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<Vec<Row>> {
     let (dx, dy) = s.dims();
     let nv = s.noise_std * s.noise_std;
     let base = a.apply_split(Params {
         noise_std: vec![s.noise_std],
+        precision: s
+            .precision
+            .map_or(lsogp::Precision::Identity, lsogp::Precision::Isotropic),
+        min_residual: s.min_residual.unwrap_or(Params::new(dx, dy).min_residual),
         ..Params::new(dx, dy)
     });
     let kernel = base.check()?.kernel().clone();
@@ -215,23 +237,34 @@ pub fn run_stream(
     let t0 = Instant::now();
     let exact = ExactGp::fit(kernel, &x, &y, &vec![nv; dy]).context("exact GP")?;
     let fit_us = t0.elapsed().as_secs_f64() * 1e6;
-    let exact_nmse = mean_nmse(&exact.means(&s.test_x), &s.test_y);
+    let exact_nmse: Vec<f64> = s
+        .tests
+        .iter()
+        .map(|(_, tx, ty)| mean_nmse(&exact.means(tx), ty))
+        .collect();
     drop(exact);
     pb.inc(1);
-    let mut rows = vec![Row {
-        inputs,
-        learner: "exact GP (one fit on all samples)".into(),
-        r_max: None,
-        nmse: exact_nmse,
-        ratio_to_exact: 1.0,
-        update_p50_us: fit_us,
-        update_p99_us: fit_us,
-        update_max_us: fit_us,
-        predict_p50_us: f64::NAN,
-        predict_p99_us: f64::NAN,
-        leaves: 1,
-        heap_bytes: 8 * x.len() * x.len(),
-    }];
+    let mut rows: Vec<Vec<Row>> = s
+        .tests
+        .iter()
+        .zip(&exact_nmse)
+        .map(|((name, _, _), &nmse)| {
+            vec![Row {
+                stream: name.clone(),
+                learner: "exact GP (one fit on all samples)".into(),
+                r_max: None,
+                nmse,
+                ratio_to_exact: 1.0,
+                update_p50_us: fit_us,
+                update_p99_us: fit_us,
+                update_max_us: fit_us,
+                predict_p50_us: f64::NAN,
+                predict_p99_us: f64::NAN,
+                leaves: 1,
+                heap_bytes: 8 * x.len() * x.len(),
+            }]
+        })
+        .collect();
     let q = |h: &hdrhistogram::Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1e3;
     for &r in &a.r_max {
         let mut models = learners(
@@ -256,45 +289,66 @@ pub fn run_stream(
             for (name, rule) in rules.iter() {
                 model.set_prediction(*rule)?;
                 let mut ws = Workspace::new(model);
-                let mut hp = latency_histogram();
                 let mut var = vec![0.0; dy];
-                let mut pred = vec![vec![0.0; dy]; s.test_x.len()];
-                for (xq, p) in s.test_x.iter().zip(pred.iter_mut()) {
-                    let t = Instant::now();
-                    model.predict(xq, &mut ws, p, &mut var)?;
-                    record(&mut hp, t.elapsed());
+                for (t, (set, tx, ty)) in s.tests.iter().enumerate() {
+                    let mut hp = latency_histogram();
+                    let mut pred = vec![vec![0.0; dy]; tx.len()];
+                    for (xq, p) in tx.iter().zip(pred.iter_mut()) {
+                        let t0 = Instant::now();
+                        model.predict(xq, &mut ws, p, &mut var)?;
+                        record(&mut hp, t0.elapsed());
+                    }
+                    let nmse = mean_nmse(&pred, ty);
+                    let st = model.stats();
+                    rows[t].push(Row {
+                        stream: set.clone(),
+                        learner: name.clone(),
+                        r_max: Some(r),
+                        nmse,
+                        ratio_to_exact: nmse / exact_nmse[t],
+                        update_p50_us: q(h, 0.5),
+                        update_p99_us: q(h, 0.99),
+                        update_max_us: h.max() as f64 / 1e3,
+                        predict_p50_us: q(&hp, 0.5),
+                        predict_p99_us: q(&hp, 0.99),
+                        leaves: st.leaves,
+                        heap_bytes: st.heap_bytes,
+                    });
                 }
-                let nmse = mean_nmse(&pred, &s.test_y);
-                let st = model.stats();
-                rows.push(Row {
-                    inputs,
-                    learner: name.clone(),
-                    r_max: Some(r),
-                    nmse,
-                    ratio_to_exact: nmse / exact_nmse,
-                    update_p50_us: q(h, 0.5),
-                    update_p99_us: q(h, 0.99),
-                    update_max_us: h.max() as f64 / 1e3,
-                    predict_p50_us: q(&hp, 0.5),
-                    predict_p99_us: q(&hp, 0.99),
-                    leaves: st.leaves,
-                    heap_bytes: st.heap_bytes,
-                });
             }
         }
         pb.inc(1);
     }
-    Ok(rows)
+    Ok(rows.concat())
 }
 
 /// Run the accuracy benchmark; returns the rows (also written to `--out`).
 pub fn run(a: &Args) -> Result<Vec<Row>> {
     std::fs::create_dir_all(&a.out)?;
     let mut rows = Vec::new();
-    let pb = indicatif::ProgressBar::new((a.inputs.len() * (1 + a.r_max.len())) as u64);
-    for &inputs in &a.inputs {
-        let s = Stream::forward(a.target, inputs, a.seed, a.samples, a.test_points);
-        rows.extend(run_stream(a, inputs, &s, &pb)?);
+    let mut streams = 0;
+    for t in &a.target {
+        streams += if *t == AccuracyTarget::InverseDynamics {
+            1
+        } else {
+            a.inputs.len()
+        };
+    }
+    let pb = indicatif::ProgressBar::new((streams * (1 + a.r_max.len())) as u64);
+    for &target in &a.target {
+        let fwd = match target {
+            AccuracyTarget::Arm => Target::Arm,
+            AccuracyTarget::Smooth => Target::Smooth,
+            AccuracyTarget::InverseDynamics => {
+                let s = crate::invdyn::stream(a.seed, a.samples, a.test_points);
+                rows.extend(run_stream(a, &s, &pb)?);
+                continue;
+            }
+        };
+        for &inputs in &a.inputs {
+            let s = Stream::forward(fwd, inputs, a.seed, a.samples, a.test_points);
+            rows.extend(run_stream(a, &s, &pb)?);
+        }
     }
     pb.finish_and_clear();
     std::fs::write(a.out.join("accuracy.md"), table(&rows))?;
@@ -308,12 +362,12 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
 /// The markdown table of rows.
 pub fn table(rows: &[Row]) -> String {
     let mut s = String::from(
-        "| inputs | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | update max µs | predict p50 µs | predict p99 µs | leaves | memory MB |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| stream | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | update max µs | predict p50 µs | predict p99 µs | leaves | memory MB |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for r in rows {
         s += &format!(
-            "| {:?} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} |\n",
-            r.inputs,
+            "| {} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} |\n",
+            r.stream,
             r.learner,
             r.r_max.map_or("—".into(), |v| v.to_string()),
             r.nmse,

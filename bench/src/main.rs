@@ -26,6 +26,7 @@ mod baselines;
 mod csvio;
 mod data;
 mod exact;
+mod invdyn;
 mod latency;
 mod replay;
 mod report;

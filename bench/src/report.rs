@@ -84,12 +84,15 @@ pub fn run(a: &Args) -> Result<()> {
     let scaling_rows = scaling::run(&sc)?;
     let ac = accuracy::Args {
         samples: a.accuracy_samples,
-        r_max: vec![100, 200, 400, 800],
+        r_max: vec![100, 200, 400],
         inputs: vec![
             crate::data::Inputs::Exploration,
             crate::data::Inputs::Trajectory,
         ],
-        target: crate::data::Target::Arm,
+        target: vec![
+            accuracy::AccuracyTarget::Arm,
+            accuracy::AccuracyTarget::InverseDynamics,
+        ],
         topology: vec![
             lsogp::Topology::Tree,
             lsogp::Topology::Split,
@@ -98,7 +101,7 @@ pub fn run(a: &Args) -> Result<()> {
         split_direction: accuracy::DirectionArg::Widest,
         child_init: accuracy::InitArg::Project,
         overlap: 0.2,
-        split_budget: 4,
+        split_budget: 3,
         mixture_k: 4,
         test_points: 1000,
         seed: 1,

@@ -177,6 +177,7 @@ pub fn run(a: Args) -> Result<()> {
     let queries: Vec<[f64; 7]> = held_out.iter().map(|s| s.0).collect();
     let truth: Vec<Vec<f64>> = held_out.iter().map(|s| chain_fk(&s.0).to_vec()).collect();
     let mut window = latency_histogram();
+    let mut every = latency_histogram();
     let mut out = Vec::new();
     let (mut mean, mut var, mut jac, mut vg) = ([0.0; 3], [0.0; 3], [0.0; 21], [0.0; 21]);
     eprintln!(
@@ -199,6 +200,7 @@ pub fn run(a: Args) -> Result<()> {
         let t0 = Instant::now();
         m.learn(&x, &y)?;
         let d = t0.elapsed();
+        record(&mut every, d);
         if checkpoints.iter().any(|&c| t + 1000 > c && t <= c) {
             record(&mut window, d);
         }
@@ -246,6 +248,14 @@ pub fn run(a: Args) -> Result<()> {
             window.reset();
         }
     }
-    println!("{}", serde_json::to_string(&out)?);
+    let all = LatencyUs::of(&every);
+    eprintln!(
+        "every learn call ({} samples): p50 {:.1} p99 {:.1} p99.9 {:.1} max {:.1} µs",
+        a.samples, all.p50, all.p99, all.p999, all.max
+    );
+    println!(
+        "{}",
+        serde_json::to_string(&serde_json::json!({ "checkpoints": out, "learn_us_all": all }))?
+    );
     Ok(())
 }

@@ -6,6 +6,8 @@
 //! - [`plants`]: the mecanum-wheeled robot (Eq. 20) and the 7-DOF spiral arm, with their
 //!   analytic kinematics (used only to simulate and to score the learned Jacobian; the learner
 //!   sees only `(x, y_noisy)` samples).
+//! - [`dynamics`]: the spiral arm's rigid-body parameters and its inverse dynamics by the
+//!   recursive Newton–Euler algorithm (the inverse-dynamics benchmark of `lsogp-bench`).
 //! - [`control`]: the damped-least-squares step of Eqs. 21–22 with exploration noise
 //!   proportional to the distance to the goal, and the two tasks.
 //! - [`runner`]: the loop, written against [`lsogp::Learner`], so the same code runs with the
@@ -20,6 +22,7 @@
 
 pub mod control;
 pub mod demo;
+pub mod dynamics;
 pub mod output;
 pub mod plants;
 pub mod plot;

@@ -2,7 +2,8 @@
 //! to the learner service over IPC.
 //!
 //! - `lsogp-sim run mecanum|arm [--seed N] [--seeds N] [--goal a,b,c] [--max-iterations N]
-//!   [--out DIR] [--predict nearest|mixture:K]`: in process.
+//!   [--out DIR] [--predict nearest|mixture:K|blend] [--topology tree|split|single]`: in
+//!   process.
 //! - `lsogp-sim stream mecanum|arm --service NAME --rate-hz HZ [--seed N] [--seeds N]
 //!   [--duration S | --until-goal] [--open-loop] [--out DIR]`: over IPC at a fixed rate.
 //! - `lsogp-sim demo`: start the service as a child, run both tasks through it, print a table.
@@ -16,7 +17,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use glam::DVec3;
-use lsogp::{LocalLearner, PredictionMode};
+use lsogp::{LocalLearner, PredictionMode, Topology};
 use lsogp_sim::output::{write_run, LatencyUs, Summary};
 use lsogp_sim::runner::{latency_histogram, run};
 use lsogp_sim::Plant;
@@ -66,9 +67,15 @@ struct RunArgs {
     /// Output folder (default: out/<plant>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Prediction rule of the learner: `nearest` (the paper) or `mixture:K`.
-    #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
-    predict: PredictionMode,
+    /// Prediction rule of the learner: `nearest` (the paper), `mixture:K` or `blend` (split
+    /// topology). Default: the preset's.
+    #[arg(long, value_parser = str::parse::<PredictionMode>)]
+    predict: Option<PredictionMode>,
+    /// Topology of the learner: `tree` (the paper's Algorithm 2), `split` or `single`.
+    /// Default: the preset's; a topology given without `--predict` takes its own default rule
+    /// (`nearest` for the tree, `blend` for the split tree).
+    #[arg(long, value_parser = str::parse::<Topology>)]
+    topology: Option<Topology>,
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
@@ -90,9 +97,17 @@ fn run_one(
     dir: &std::path::Path,
     bar: bool,
 ) -> Result<(Summary, hdrhistogram::Histogram<u64>)> {
+    let preset = a.plant.learner_params();
+    let topology = a.topology.unwrap_or(preset.topology);
+    let prediction = a.predict.unwrap_or(match (a.topology, topology) {
+        (None, _) => preset.prediction,
+        (Some(_), Topology::Split) => PredictionMode::Blend,
+        (Some(_), _) => PredictionMode::Nearest,
+    });
     let params = lsogp::Params {
-        prediction: a.predict,
-        ..a.plant.learner_params()
+        prediction,
+        topology,
+        ..preset
     }
     .check()
     .context("learner parameters")?;

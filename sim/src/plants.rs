@@ -69,6 +69,19 @@ impl Mecanum {
     }
 }
 
+/// The world-frame pose of every link of a [`SpiralArm`] (see [`SpiralArm::link_poses`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkPoses {
+    /// Position of joint `k` (the origin of link `k`).
+    pub joints: [DVec3; 7],
+    /// Axis of joint `k`, unit length.
+    pub axes: [DVec3; 7],
+    /// Orientation of link `k` (its `x` axis along the link).
+    pub rotations: [DMat3; 7],
+    /// End-effector position (the far end of link 7).
+    pub end: DVec3,
+}
+
 /// A 7-DOF spiral manipulator: a base column, then seven revolute joints each followed by a
 /// link. Joint `k` rotates about its local `z`; each joint frame carries a fixed bend `β_k`
 /// about `z` and the link frame a fixed twist `α_k` about the link (`x`) axis, so with all
@@ -103,18 +116,32 @@ impl SpiralArm {
 
     /// Joint positions, joint axes (world frame) and the end-effector position at `q`.
     pub fn frames(&self, q: &[f64; 7]) -> ([DVec3; 7], [DVec3; 7], DVec3) {
+        let poses = self.link_poses(q);
+        (poses.joints, poses.axes, poses.end)
+    }
+
+    /// The frame recursion of the type docs, keeping every link's orientation: link `k` is
+    /// the body between joint `k` and joint `k + 1` (or the end effector), and its frame is
+    /// the joint frame turned by `q_k + β_k` (its `x` axis runs along the link).
+    pub fn link_poses(&self, q: &[f64; 7]) -> LinkPoses {
         let mut r = DMat3::IDENTITY;
         let mut p = DVec3::new(0.0, 0.0, self.base);
-        let mut joints = [DVec3::ZERO; 7];
-        let mut axes = [DVec3::ZERO; 7];
+        let mut out = LinkPoses {
+            joints: [DVec3::ZERO; 7],
+            axes: [DVec3::ZERO; 7],
+            rotations: [DMat3::IDENTITY; 7],
+            end: p,
+        };
         for k in 0..7 {
-            joints[k] = p;
-            axes[k] = r * DVec3::Z;
+            out.joints[k] = p;
+            out.axes[k] = r * DVec3::Z;
             r *= DMat3::from_rotation_z(q[k] + self.bend[k]);
+            out.rotations[k] = r;
             p += r * DVec3::new(self.links[k], 0.0, 0.0);
             r *= DMat3::from_rotation_x(self.twist[k]);
         }
-        (joints, axes, p)
+        out.end = p;
+        out
     }
 
     /// Forward kinematics: the end-effector position.

@@ -23,7 +23,8 @@ pub struct Stats {
     pub basis_points: usize,
     /// Largest leaf.
     pub max_leaf_points: usize,
-    /// Sums of the leaves' counters.
+    /// Sums of the leaves' counters, including the leaves a split replaced (a sample that a
+    /// splitting leaf and one of its children-to-be both learned counts twice).
     pub leaf_counters: LeafCounters,
     /// New leaves created.
     pub spawned: u64,
@@ -42,18 +43,12 @@ pub struct Stats {
 impl Lsogp {
     /// Model-wide statistics.
     pub fn stats(&self) -> Stats {
-        let mut c = LeafCounters::default();
+        // Leaves replaced by their children left their counts in `retired`.
+        let mut c = self.retired;
         let mut residual = 0.0f64;
         let mut heap = 0usize;
         for l in &self.leaves {
-            c.added += l.counters.added;
-            c.projected += l.counters.projected;
-            c.pruned += l.counters.pruned;
-            c.forced += l.counters.forced;
-            c.health_checks += l.counters.health_checks;
-            c.rebuilds += l.counters.rebuilds;
-            c.var_clamps += l.counters.var_clamps;
-            c.skipped += l.counters.skipped;
+            c.absorb(&l.counters);
             residual = crate::linalg::nan_max(residual, l.last_residual);
             heap += l.heap_bytes();
         }

@@ -1,12 +1,13 @@
-//! The LSOGP tree (Algorithm 2, Fig. 1) and prediction from it.
+//! The tree of local models, in three topologies ([`Topology`]), and prediction from it.
 //!
 //! Nodes live in an arena. A leaf owns a local model ([`crate::sogp`]); a parent owns a list of
-//! children. Every node keeps the sum and count of the basis points in its subtree, so its
-//! centre (the mean of those points, in the kernel metric's coordinates `z = W x`) is kept
-//! incrementally in `O(depth · d_x)` per change.
+//! children (the paper's tree) or a cut (the split tree). Every node keeps the sum and count of
+//! the basis points in its subtree, so its centre (the mean of those points, in the kernel
+//! metric's coordinates `z = W x`) is kept incrementally in `O(depth · d_x)` per change.
 //!
-//! **Learning** routes `z` from the root to the nearest child at every level. At the leaf the
-//! datum is assessed; if it is significant (`e > ν`) and the leaf already holds `r_max` points:
+//! **[`Topology::Tree`], the paper's Algorithm 2.** Learning routes `z` from the root to the
+//! nearest child at every level. At the leaf the datum is assessed; if it is significant
+//! (`e > ν`) and the leaf already holds `r_max` points:
 //! - if the leaf's parent has fewer than `max_children` children, a new leaf initialised with
 //!   the datum becomes its sibling;
 //! - otherwise (or at the root) the leaf becomes a parent whose two children are its own model
@@ -14,17 +15,29 @@
 //!
 //! Otherwise the leaf learns it by Algorithm 1, then prunes (at most twice, only while it holds
 //! more than `prune_after` points, only points whose score is below `ν`). Cost per sample:
-//! `O(depth · max_children · d_x + r_max²)`.
+//! `O(depth · max_children · d_x + r_max²)`. A new leaf starts from one point, so information
+//! fragments over many thin leaves.
+//!
+//! **[`Topology::Split`].** A full leaf splits into two children along a direction of its
+//! points' spread at their median; each child inherits its half of the parent's points and
+//! what the parent learned there, built over the following calls (`split.rs`). Routing is one
+//! comparison (or one `d_x` dot product) per level, an overlap around each cut is learned by
+//! both children, and smooth gate weights blend the children's predictions across it
+//! (`gate.rs`, `blend.rs`).
+//!
+//! **[`Topology::Single`]** is one local model (SOGP).
 //!
 //! **Prediction.** [`PredictionMode::Nearest`] uses the routed leaf (Eqs. 2, 5) and its exact
-//! gradients (Eqs. 23–25). [`PredictionMode::Mixture`] takes the `k` nearest leaves among the
-//! routed leaf and its sibling leaves (a candidate set bounded by `max_children`) and combines
-//! them as a generalised product of experts: with prior variance `s²`, leaf mean `μₑ` and
-//! variance `vₑ`, weight `w̃ₑ = max(0, ½ ln(s²/vₑ))`, `wₑ = w̃ₑ / Σw̃`, precision
-//! `τ = Σ wₑ/vₑ`, mean `μ = (Σ wₑ μₑ/vₑ)/τ`, variance `1/τ`. A leaf far from the query has
-//! `vₑ → s²` and weight `→ 0`, so it fades out instead of pulling the estimate to the prior.
-//! The Jacobian differentiates this whole expression, weights included. Both modes are
-//! piecewise smooth: the routed leaf and the chosen experts change on Voronoi-like borders.
+//! gradients (Eqs. 23–25). [`PredictionMode::Mixture`] takes `k` leaves near the query (the
+//! routed leaf and its sibling leaves in the tree; the routed leaf and the leaves across the
+//! cuts above it in the split tree) and combines them as a generalised product of experts:
+//! with prior variance `s²`, leaf mean `μₑ` and variance `vₑ`, weight
+//! `w̃ₑ = max(0, ½ ln(s²/vₑ))`, `wₑ = w̃ₑ / Σw̃`, precision `τ = Σ wₑ/vₑ`, mean
+//! `μ = (Σ wₑ μₑ/vₑ)/τ`, variance `1/τ`. A leaf far from the query has `vₑ → s²` and weight
+//! `→ 0`, so it fades out instead of pulling the estimate to the prior. Both are piecewise
+//! smooth: the chosen leaves change on borders. [`PredictionMode::Blend`] (split tree only)
+//! weights every leaf by its gates and is continuously differentiable everywhere. Every
+//! Jacobian differentiates the whole expression, weights included.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -45,9 +58,11 @@ mod mixture;
 mod predict;
 mod split;
 
+#[cfg(feature = "serde")]
 pub(crate) use gate::Gate;
 pub use inspect::{Cut, LeafView, Stats};
 pub use predict::Workspace;
+#[cfg(feature = "serde")]
 pub(crate) use split::SplitJob;
 
 pub(crate) const NO_PARENT: u32 = u32::MAX;
@@ -82,7 +97,7 @@ pub enum LearnOutcome {
     /// it; the leaf projected the datum and its children-to-be learned it.
     Split,
     /// The leaf's state gave a non-finite assessment even after rebuilding `Q`; the datum was
-    /// not used (counted in [`LeafCounters::skipped`]; never expected).
+    /// not used (counted in [`crate::LeafCounters::skipped`]; never expected).
     Skipped,
 }
 
@@ -113,6 +128,8 @@ pub struct Lsogp {
     pub(crate) gate_dir: Vec<f64>,
     pub(crate) job: Option<split::SplitJob>,
     pub(crate) job_dir: Vec<f64>,
+    /// Counters of the leaves that splits replaced.
+    pub(crate) retired: crate::sogp::LeafCounters,
     /// Spare leaf buffers (not model state).
     pool: Vec<Sogp>,
     split_scratch: split::SplitScratch,
@@ -139,6 +156,7 @@ impl Clone for Lsogp {
             gate_dir: self.gate_dir.clone(),
             job: self.job.clone(),
             job_dir: self.job_dir.clone(),
+            retired: self.retired,
             pool: Vec::new(),
             split_scratch: self.split_scratch.clone(),
             scratch: self.scratch.clone(),
@@ -165,6 +183,7 @@ impl PartialEq for Lsogp {
             && self.gate_dir == o.gate_dir
             && self.job == o.job
             && (self.job.is_none() || self.job_dir == o.job_dir)
+            && self.retired == o.retired
     }
 }
 
@@ -195,6 +214,7 @@ impl Lsogp {
             gate_dir: Vec::new(),
             job: None,
             job_dir: vec![0.0; dx],
+            retired: crate::sogp::LeafCounters::default(),
             pool: Vec::with_capacity(4),
             split_scratch: split::SplitScratch::new(cap, dx),
             params,

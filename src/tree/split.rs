@@ -1,31 +1,45 @@
 //! Learning in [`Topology::Split`](crate::Topology::Split): a full leaf splits into two
 //! children that inherit what it learned, built a few `O(R²)` operations per `learn` call.
 //!
-//! **Learners.** A sample is learned by the leaves whose overlap-widened region contains it
-//! (see `gate.rs`), at most [`MAX_LEARNERS`] of them, those with the largest gate weights.
-//! Each learns by Algorithm 1 (add if significant, else project; then prune, as in the tree).
+//! **The learner.** A sample is learned by one leaf: outside every overlap the only leaf whose
+//! region contains it, inside an overlap one of the leaves with a positive gate weight (see
+//! `gate.rs`), drawn with probability equal to its weight from a hash of the sample count (as
+//! LoG-GP assigns overlapping data; deterministic, so every process and every restored
+//! snapshot draws the same). The leaf learns by Algorithm 1 (add if significant, else
+//! project; then prune, as in the tree).
 //!
 //! **A split starts** when a significant datum reaches a full leaf `P` and no other split is
-//! being built (one at a time for the whole model, like the amortised rebuild of `Q`):
-//! 1. the cut: a direction `v` ([`SplitDirection`]), the threshold `c` halfway between the two
-//!    middle offsets `vᵀzᵢ` of `P`'s points (the median), and the half-width `o` such that a
-//!    share [`Params::overlap`](crate::Params::overlap) of them lies within `|s| < o`;
-//! 2. the children, from two pooled buffers: with [`ChildInit::Project`] both start as copies
-//!    of `P` (one `O(R²)` copy, no arithmetic); with [`ChildInit::Rebuild`] both start empty.
+//! being built (one at a time for the whole model, like the amortised rebuild of `Q`; a full
+//! leaf that has to wait projects):
+//! 1. the cut: a direction `v` ([`SplitDirection`]: the widest metric coordinate, or the
+//!    principal axis), the threshold `c` halfway between the two middle offsets `vᵀzᵢ` of
+//!    `P`'s points (the median), and the half-width `o` such that a share
+//!    [`Params::overlap`](crate::Params::overlap) of them lies within `|vᵀz − c| < o`; the
+//!    left child keeps the points with `s < o`, the right one those with `s > −o`, so no
+//!    child starts from fewer than two points and neither from all of them;
+//! 2. two children from the pool of spare leaves (allocated if it is empty,
+//!    [`Lsogp::reserve_leaves`] fills it ahead).
 //!
 //! **While it is built** `P` keeps answering and learning (it only projects, so its basis and
-//! `Q` stay fixed), and every sample that reaches `P` is also learned by the children on its
-//! side. Each `learn` call then advances each child by
-//! [`Params::split_steps`](crate::Params::split_steps) operations: with `Project`, removing
-//! one of the other side's points by Eqs. 13–19 (the parent's posterior projected onto the
-//! child's basis); with `Rebuild`, adding the next of its own points with its stored target
-//! (the exact GP on those points). A child that is full when a significant datum arrives
-//! first removes one of the other side's points, or else drops its least significant point.
+//! `Q` stay fixed, and its health check waits). With [`ChildInit::Project`] the children first
+//! become copies of `P`, a block of rows per operation; every projection `P` makes meanwhile
+//! is applied to the rows already copied, entry for entry as `P` applied it, so the finished
+//! copy equals `P` bit for bit. Then each operation removes one of the other side's points
+//! from a child by Eqs. 13–19: the parent's posterior projected onto the child's basis,
+//! keeping what the removed points and every projected sample taught. With
+//! [`ChildInit::Rebuild`] each operation adds one of the child's own points with the target
+//! the parent stored for it: the exact GP on those points (what `P` only projected is lost).
+//! A sample that reaches `P` once the copy is done is also learned by the child on its side
+//! (in the overlap, one drawn by its gate weight); a full child first removes one of the other
+//! side's points to make room.
+//!
+//! **The budget.** A call may spend [`Params::split_budget`](crate::Params::split_budget)
+//! `O(r_max²)` operations, where an operation on a leaf of `r` points counts `(r/r_max)²` of
+//! one; the build gets what the learner left, and at least one operation per call.
 //!
 //! **Installed**, once both children hold only their own side's points: `P`'s node becomes
-//! the cut, the children its leaves, `P`'s buffers go back to the pool. No call pays the
-//! `O(R³)` of the children at once; [`Lsogp::reserve_leaves`] fills the pool ahead so that
-//! splits allocate nothing.
+//! the cut, the children its leaves (the left one takes `P`'s slot), `P`'s buffers go back to
+//! the pool. No call pays the children's `O(R³)` at once.
 
 use super::gate::{offset, on_side, Gate};
 use super::{path_add, LearnOutcome, Lsogp, NodeKind};
@@ -61,12 +75,7 @@ pub(crate) struct SplitJob {
     /// [`ChildInit::Project`]: the children are still being copied from `P` (each holds `P`'s
     /// leading block and mirrors its projections).
     pub copying: bool,
-    /// Calls in a row in which the build got no operation.
-    pub starved: u32,
 }
-
-/// A build that got no operation this many calls in a row gets one.
-const STARVED: u32 = 4;
 
 /// Matrix entries (lower triangles, per child and matrix) one copy operation moves.
 fn copy_rows(r: usize, from: usize) -> usize {
@@ -146,11 +155,13 @@ fn learn_into(
     when_full: WhenFull,
     readd: bool,
     prune: bool,
-    ops: &mut usize,
+    cost_spent: &mut usize,
     mut changed: impl FnMut(&[f64], f64),
 ) -> Step {
+    let ops = cost_spent;
     let p = cx.p;
-    *ops += 1;
+    let cost = |leaf: &Sogp| leaf.r.max(1) * leaf.r.max(1);
+    *ops += cost(leaf);
     if leaf.r == 0 {
         leaf.init_with(cx.kern, cx.nv, zq, y, sc);
         changed(zq, 1.0);
@@ -167,7 +178,7 @@ fn learn_into(
     }
     let room = a.gamma >= p.min_residual * a.kxx;
     let significant = room && (readd || a.e > p.nu);
-    *ops += 1;
+    *ops += cost(leaf);
     let step = if significant && leaf.r >= p.r_max {
         match when_full {
             WhenFull::Report => return Step::Full,
@@ -181,7 +192,7 @@ fn learn_into(
                 if let Some((i, _)) = leaf.least_significant() {
                     leaf.remove(i, sc, removed);
                     leaf.counters.forced += 1;
-                    *ops += 1;
+                    *ops += cost(leaf);
                     changed(removed, -1.0);
                 }
                 Step::Added
@@ -205,7 +216,7 @@ fn learn_into(
                 Some((i, score)) if score < p.nu => {
                     leaf.remove(i, sc, removed);
                     leaf.counters.pruned += 1;
-                    *ops += 1;
+                    *ops += cost(leaf);
                     changed(removed, -1.0);
                 }
                 _ => break,
@@ -236,21 +247,12 @@ impl Lsogp {
             }
         });
         let (outcome, spent) = self.learn_split_leaf(chosen, zq, y);
-        // The build takes what the call's budget leaves, and at least one operation once it
-        // has gone without for STARVED calls in a row.
-        let mut ops = self.params.params().split_budget.saturating_sub(spent);
-        if let Some(job) = self.job.as_mut() {
-            if ops == 0 {
-                job.starved += 1;
-                if job.starved >= STARVED {
-                    ops = 1;
-                }
-            }
-            if ops > 0 {
-                job.starved = 0;
-            }
-        }
-        self.advance_split(ops);
+        // The build takes what the call's budget leaves, and at least one operation.
+        let p = self.params.params();
+        let left = (p.split_budget * p.r_max * p.r_max)
+            .saturating_sub(spent)
+            .max(1);
+        self.advance_split(left);
         self.repair.step(&mut self.leaves, &self.params.kernel);
         outcome
     }
@@ -302,6 +304,7 @@ impl Lsogp {
                 // The assessment is still in the scratch: the parent projects the datum, and
                 // the children (copied before it) learn it below.
                 self.leaves[li].project(&mut self.scratch);
+                spent += self.leaves[li].r * self.leaves[li].r;
                 started = true;
             } else {
                 // No usable cut (the points do not spread): keep the leaf bounded instead.
@@ -388,9 +391,9 @@ impl Lsogp {
         if child.r >= cx.p.r_max && cx.p.child_init == ChildInit::Project {
             // Make room by doing the build's next removal now.
             if let Some(i) = misplaced(child, side, dir, c, o) {
+                ops += child.r * child.r;
                 child.remove(i, &mut self.scratch, &mut self.removed);
                 child.counters.cut += 1;
-                ops += 1;
             }
         }
         learn_into(
@@ -436,7 +439,6 @@ impl Lsogp {
             children,
             next: [0, 0],
             copying: self.params.params().child_init == ChildInit::Project,
-            starved: 0,
         });
         // A rebuild of P's Q must not land in the middle of the copy.
         if self.repair.job.as_ref().is_some_and(|j| j.leaf == li) {
@@ -548,10 +550,11 @@ impl Lsogp {
         (left >= 2 && right >= 2 && left < r && right < r).then_some((c, o))
     }
 
-    /// Advance the running split by `steps` operations in all (one removal or one add each,
-    /// taken from the child with more left to do); install it when both children hold only
-    /// their own side's points.
-    pub(super) fn advance_split(&mut self, steps: usize) {
+    /// Advance the running split by operations worth `budget` (an operation on a child of
+    /// `r` points costs `r²`, a copy the entries it moves; at least one operation when
+    /// `budget > 0`), each taken from the child with more left to do; install it when both
+    /// children hold only their own side's points.
+    pub(super) fn advance_split(&mut self, budget: usize) {
         let Some(job) = self.job.as_mut() else {
             return;
         };
@@ -578,21 +581,25 @@ impl Lsogp {
                     .count(),
             }
         };
-        let mut steps = steps;
-        while job.copying && steps > 0 {
-            let upto = copy_rows(parent.r, job.children[0].r);
+        let mut spent = 0;
+        while job.copying && spent < budget {
+            let from = job.children[0].r;
+            let upto = copy_rows(parent.r, from);
             for child in &mut job.children {
                 child.ensure_cap(parent.cap);
                 child.copy_rows_from(parent, upto);
             }
+            // Moving an entry into a cold buffer costs about what a rank-1 update of one costs;
+            // 2 children × (1 + n_Ω) matrices, twice for the write.
+            let entries = (upto * (upto + 1) - from * (from + 1)) / 2;
+            spent += 4 * (1 + job.children[0].n_omega) * entries;
             job.copying = upto < parent.r;
-            steps -= 1;
         }
         if job.copying {
             return;
         }
         let mut todo = [left_to_do(job, 0), left_to_do(job, 1)];
-        for _ in 0..steps {
+        while spent < budget {
             let side = usize::from(todo[1] > todo[0]);
             if todo[side] == 0 {
                 break;
@@ -601,6 +608,7 @@ impl Lsogp {
             match init {
                 ChildInit::Project => {
                     if let Some(i) = misplaced(child, side, dir, c, o) {
+                        spent += child.r * child.r;
                         child.remove(i, &mut self.scratch, &mut self.removed);
                         child.counters.cut += 1;
                     }
@@ -624,7 +632,7 @@ impl Lsogp {
                             WhenFull::Force,
                             true,
                             false,
-                            &mut 0,
+                            &mut spent,
                             |_, _| {},
                         );
                     }
@@ -649,6 +657,7 @@ impl Lsogp {
         let ln = self.push_node(node as u32, NodeKind::Leaf(li as u32));
         let rn = self.push_node(node as u32, NodeKind::Leaf(right_li));
         let mut old = std::mem::replace(&mut self.leaves[li], left);
+        self.retired.absorb(&old.counters);
         old.clear();
         self.pool.push(old);
         self.leaves.push(right);
