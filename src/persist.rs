@@ -337,6 +337,18 @@ impl Lsogp {
         if leaf_seen.iter().chain(&gate_seen).any(|s| !s) {
             return Err(Corrupt("orphan leaf or cut"));
         }
+        // Cuts belong to the split topology, parents with child lists to the paper's tree.
+        let split = params.params().topology == crate::params::Topology::Split;
+        let foreign = nodes.iter().any(|n| match n.kind {
+            NodeKind::Gate(_) => !split,
+            NodeKind::Parent(_) => {
+                split || params.params().topology == crate::params::Topology::Single
+            }
+            NodeKind::Leaf(_) => false,
+        });
+        if foreign || (!split && b.job.is_some()) {
+            return Err(Corrupt("node kinds do not match the topology"));
+        }
         for (i, n) in nodes.iter().enumerate() {
             let linked = |c: &u32| nodes[*c as usize].parent as usize == i;
             let ok = match &n.kind {
@@ -426,11 +438,14 @@ impl Lsogp {
         let rp = b.repair;
         let job = match rp.job {
             Some((leaf, generation, r, phase, next)) => {
+                // A splitting leaf's Q is never rebuilt while it is split (its children copy it).
+                let splitting = m.job.as_ref().is_some_and(|j| j.leaf as usize == leaf);
                 let ok = leaf < m.leaves.len()
                     && r == m.leaves[leaf].r
                     && next < r
                     && rp.l.len() == r * r
-                    && rp.x.len() == r * r;
+                    && rp.x.len() == r * r
+                    && !splitting;
                 if !ok {
                     return Err(Corrupt("repair job"));
                 }

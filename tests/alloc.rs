@@ -130,11 +130,18 @@ fn heap_of(m: &Lsogp) -> usize {
 
 #[test]
 fn split_learning_across_splits_and_its_queries_never_allocate_once_leaves_are_reserved() {
+    // 64: a power of two, where a full leaf's buffers stop growing at r_max (not r_max + 1).
+    for r_max in [40, 64] {
+        split_alloc_free(r_max);
+    }
+}
+
+fn split_alloc_free(r_max: usize) {
     let p = Params {
         topology: Topology::Split,
         prediction: PredictionMode::Blend,
-        r_max: 40,
-        prune_after: 20,
+        r_max,
+        prune_after: r_max / 2,
         ..Params::new(7, 3)
     };
     let mut m = Lsogp::new(p.check().unwrap());

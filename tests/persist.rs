@@ -132,3 +132,16 @@ fn json_round_trip_right_after_a_rebuild() {
         })
     ));
 }
+
+#[test]
+fn a_snapshot_whose_nodes_do_not_match_its_topology_is_refused() {
+    // The paper's tree has parents with child lists; the split tree must not accept them.
+    let m = model(PredictionMode::Nearest);
+    let json = m.to_json();
+    assert!(json.contains("\"topology\":\"tree\""));
+    let forged = json.replacen("\"topology\":\"tree\"", "\"topology\":\"split\"", 1);
+    assert!(matches!(
+        Lsogp::from_json(&forged),
+        Err(RestoreError::Corrupt(_))
+    ));
+}

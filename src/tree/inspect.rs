@@ -97,6 +97,9 @@ impl Lsogp {
                 failed += 1;
             }
         }
+        if let Some(li) = self.job.as_ref().map(|j| j.leaf as usize) {
+            self.restart_copy_of(li);
+        }
         failed
     }
 
@@ -105,7 +108,9 @@ impl Lsogp {
     /// kept).
     pub fn rebuild_leaf(&mut self, i: usize) -> Option<bool> {
         let kern = &self.params.kernel;
-        self.leaves.get_mut(i).map(|l| l.rebuild(kern))
+        let done = self.leaves.get_mut(i).map(|l| l.rebuild(kern));
+        self.restart_copy_of(i);
+        done
     }
 
     /// Every basis point of `leaf` (at `node`) lies on its side of every cut above it.

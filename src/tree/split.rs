@@ -265,39 +265,15 @@ impl Lsogp {
         };
         let li = *li as usize;
         let is_parent = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
-        let when_full = if is_parent {
-            WhenFull::Project
-        } else if self.job.is_none() {
+        // While a split is being built (this leaf's or another's), a full leaf projects.
+        let when_full = if self.job.is_none() {
             WhenFull::Report
         } else {
-            // Another split is being built: project until this leaf's turn.
             WhenFull::Project
         };
-        let cx = Ctx {
-            kern: &self.params.kernel,
-            nv: &self.params.noise_var,
-            p: self.params.params(),
-        };
-        let (nodes, count, sum, centre) = (
-            &self.nodes,
-            &mut self.count,
-            &mut self.sum,
-            &mut self.centre,
-        );
         let mut spent = 0;
-        let mut step = learn_into(
-            &mut self.leaves[li],
-            &cx,
-            &mut self.scratch,
-            &mut self.removed,
-            zq,
-            y,
-            when_full,
-            false,
-            !is_parent,
-            &mut spent,
-            |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
-        );
+        let rebuilds_before = self.leaves[li].counters.rebuilds;
+        let mut step = self.learn_leaf(node, li, zq, y, when_full, !is_parent, &mut spent);
         let mut started = false;
         if step == Step::Full {
             if self.start_split(node, li) {
@@ -308,39 +284,23 @@ impl Lsogp {
                 started = true;
             } else {
                 // No usable cut (the points do not spread): keep the leaf bounded instead.
-                let cx = Ctx {
-                    kern: &self.params.kernel,
-                    nv: &self.params.noise_var,
-                    p: self.params.params(),
-                };
-                let (nodes, count, sum, centre) = (
-                    &self.nodes,
-                    &mut self.count,
-                    &mut self.sum,
-                    &mut self.centre,
-                );
-                step = learn_into(
-                    &mut self.leaves[li],
-                    &cx,
-                    &mut self.scratch,
-                    &mut self.removed,
-                    zq,
-                    y,
-                    WhenFull::Force,
-                    false,
-                    true,
-                    &mut spent,
-                    |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
-                );
+                step = self.learn_leaf(node, li, zq, y, WhenFull::Force, true, &mut spent);
             }
         }
         let copying = self.job.as_ref().is_some_and(|j| j.copying);
         let fed = spent
             + if (is_parent || started) && copying {
-                // The children are P's leading block: they take P's projection as P did.
+                // The children are P's leading block: they take P's projection as P did. If P
+                // did not project (a skipped sample) or rebuilt its Q, the copy starts over.
+                let clean = (step == Step::Projected || started)
+                    && self.leaves[li].counters.rebuilds == rebuilds_before;
                 if let Some(job) = self.job.as_mut() {
                     for child in &mut job.children {
-                        child.mirror_projection(&self.scratch);
+                        if clean {
+                            child.mirror_projection(&self.scratch);
+                        } else {
+                            child.clear();
+                        }
                     }
                 }
                 0
@@ -366,6 +326,44 @@ impl Lsogp {
             Step::Skipped => LearnOutcome::Skipped,
         };
         (outcome, fed)
+    }
+
+    /// Tree leaf `li` (at `node`) learns `(zq, y)` by [`learn_into`], the node sums following.
+    #[allow(clippy::too_many_arguments)]
+    fn learn_leaf(
+        &mut self,
+        node: usize,
+        li: usize,
+        zq: &[f64],
+        y: &[f64],
+        when_full: WhenFull,
+        prune: bool,
+        spent: &mut usize,
+    ) -> Step {
+        let cx = Ctx {
+            kern: &self.params.kernel,
+            nv: &self.params.noise_var,
+            p: self.params.params(),
+        };
+        let (nodes, count, sum, centre) = (
+            &self.nodes,
+            &mut self.count,
+            &mut self.sum,
+            &mut self.centre,
+        );
+        learn_into(
+            &mut self.leaves[li],
+            &cx,
+            &mut self.scratch,
+            &mut self.removed,
+            zq,
+            y,
+            when_full,
+            false,
+            prune,
+            spent,
+            |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
+        )
     }
 
     /// A child of the running split learns a sample that reached its parent: the child on
@@ -588,6 +586,7 @@ impl Lsogp {
             for child in &mut job.children {
                 child.ensure_cap(parent.cap);
                 child.copy_rows_from(parent, upto);
+                debug_assert_eq!(child.r, upto, "a child's capacity is below its parent's");
             }
             // Moving an entry into a cold buffer costs about what a rank-1 update of one costs;
             // 2 children × (1 + n_Ω) matrices, twice for the write.
@@ -717,6 +716,19 @@ impl Lsogp {
         self.repair.reserve(cap);
     }
 
+    /// After leaf `li`'s `Q` was rebuilt: if it is the parent of a split whose children are
+    /// still being copied, the copy starts over (rows copied before and after the rebuild
+    /// would belong to different matrices).
+    pub(super) fn restart_copy_of(&mut self, li: usize) {
+        if let Some(job) = self.job.as_mut() {
+            if job.copying && job.leaf as usize == li {
+                for child in &mut job.children {
+                    child.clear();
+                }
+            }
+        }
+    }
+
     /// Whether a split is being built (its children are not yet in the tree).
     pub fn split_in_progress(&self) -> bool {
         self.job.is_some()
@@ -739,6 +751,17 @@ impl Lsogp {
         let dx = self.input_dim();
         let (dy, no) = (self.output_dim(), self.params.n_omega);
         let cap = self.params.params().r_max + 1;
+        // Every buffer in circulation at full size, so that none has to grow later.
+        for leaf in self
+            .leaves
+            .iter_mut()
+            .chain(self.job.iter_mut().flat_map(|j| j.children.iter_mut()))
+        {
+            leaf.ensure_cap(cap);
+        }
+        for leaf in &mut self.pool {
+            leaf.ensure_cap(cap);
+        }
         self.pool.reserve(n + 2);
         while self.pool.len() < n + 1 {
             let mut s = Sogp::empty(dx, dy, no, cap);
