@@ -9,14 +9,12 @@ use lsogp::{Lsogp, Params, Precision, PredictionMode, Workspace};
 
 pub(crate) fn check(params: Params, seed: u64, n_train: usize) {
     let mut r = rng(seed);
-    let (dx, dy) = (params.input_dim, params.output_dim);
+    let dx = params.input_dim;
     let mut m = Lsogp::new(params.check().unwrap());
     feed(&mut m, &mut r, n_train, 1.5, 0.02);
     let mut ws = Workspace::new(&m);
     let h = 1e-5;
     let (mut tested, mut skipped) = (0, 0);
-    let (mut mean, mut var) = (vec![0.0; dy], vec![0.0; dy]);
-    let (mut jac, mut vg) = (vec![0.0; dy * dx], vec![0.0; dy * dx]);
     for _ in 0..60 {
         let x = uniform(&mut r, dx, 1.5);
         let who = m.experts(&x).unwrap();
@@ -33,35 +31,46 @@ pub(crate) fn check(params: Params, seed: u64, n_train: usize) {
             continue;
         }
         tested += 1;
-        m.jacobian(&x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
-            .unwrap();
-        for i in 0..dx {
-            let (mut xp, mut xm) = (x.clone(), x.clone());
-            xp[i] += h;
-            xm[i] -= h;
-            let (mp, vp) = predict(&m, &mut ws, &xp);
-            let (mm, vm) = predict(&m, &mut ws, &xm);
-            for j in 0..dy {
-                let fd = (mp[j] - mm[j]) / (2.0 * h);
-                let fdv = (vp[j] - vm[j]) / (2.0 * h);
-                assert!(
-                    close(jac[j * dx + i], fd, 1e-6, 1e-6),
-                    "dμ{j}/dx{i}: analytic {} vs fd {fd} ({} leaves, experts {who:?})",
-                    jac[j * dx + i],
-                    m.leaf_count()
-                );
-                assert!(
-                    close(vg[j * dx + i], fdv, 1e-6, 1e-6),
-                    "dσ²{j}/dx{i}: analytic {} vs fd {fdv} (experts {who:?})",
-                    vg[j * dx + i]
-                );
-            }
-        }
+        assert_gradients_at(&m, &mut ws, &x, h, 1e-6);
     }
     assert!(
         tested >= 50,
         "only {tested} finite-difference points were away from borders ({skipped} skipped)"
     );
+}
+
+/// The Jacobian and variance gradient of `m` at `x` against central differences of step `h`,
+/// to `1e-6` absolute plus `rtol` relative.
+pub(crate) fn assert_gradients_at(m: &Lsogp, ws: &mut Workspace, x: &[f64], h: f64, rtol: f64) {
+    let (dx, dy) = (m.input_dim(), m.output_dim());
+    let (mut mean, mut var) = (vec![0.0; dy], vec![0.0; dy]);
+    let (mut jac, mut vg) = (vec![0.0; dy * dx], vec![0.0; dy * dx]);
+    m.jacobian(x, ws, &mut mean, &mut var, &mut jac, &mut vg)
+        .unwrap();
+    for i in 0..dx {
+        let (mut xp, mut xm) = (x.to_vec(), x.to_vec());
+        xp[i] += h;
+        xm[i] -= h;
+        let (mp, vp) = predict(m, ws, &xp);
+        let (mm, vm) = predict(m, ws, &xm);
+        for j in 0..dy {
+            let fd = (mp[j] - mm[j]) / (2.0 * h);
+            let fdv = (vp[j] - vm[j]) / (2.0 * h);
+            assert!(
+                close(jac[j * dx + i], fd, 1e-6, rtol),
+                "dμ{j}/dx{i}: analytic {} vs fd {fd} ({} leaves, experts {:?})",
+                jac[j * dx + i],
+                m.leaf_count(),
+                m.experts(x).unwrap()
+            );
+            assert!(
+                close(vg[j * dx + i], fdv, 1e-6, rtol),
+                "dσ²{j}/dx{i}: analytic {} vs fd {fdv} (experts {:?})",
+                vg[j * dx + i],
+                m.experts(x).unwrap()
+            );
+        }
+    }
 }
 
 #[test]

@@ -328,38 +328,13 @@ fn blend_gradients_match_finite_differences_everywhere() {
         let m = grown(p, seed, 1200);
         assert!(m.leaf_count() >= 4);
         let mut ws = Workspace::new(&m);
-        let dy = 3;
-        let (mut mean, mut var) = (vec![0.0; dy], vec![0.0; dy]);
-        let (mut jac, mut vg) = (vec![0.0; dy * dx], vec![0.0; dy * dx]);
         let mut r = rng(seed + 7);
-        let h = 1e-5;
         let mut multi = 0;
         for _ in 0..80 {
+            // No point is skipped: the blend is C¹ across every cut and overlap edge.
             let x = uniform(&mut r, dx, 1.8);
             multi += usize::from(m.experts(&x).unwrap().len() > 1);
-            m.jacobian(&x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
-                .unwrap();
-            for i in 0..dx {
-                let (mut xp, mut xm) = (x.clone(), x.clone());
-                xp[i] += h;
-                xm[i] -= h;
-                let (mp, vp) = predict(&m, &mut ws, &xp);
-                let (mm, vm) = predict(&m, &mut ws, &xm);
-                for j in 0..dy {
-                    let fd = (mp[j] - mm[j]) / (2.0 * h);
-                    let fdv = (vp[j] - vm[j]) / (2.0 * h);
-                    assert!(
-                        close(jac[j * dx + i], fd, 1e-6, 1e-5),
-                        "dμ: {} vs {fd}",
-                        jac[j * dx + i]
-                    );
-                    assert!(
-                        close(vg[j * dx + i], fdv, 1e-6, 1e-5),
-                        "dσ²: {} vs {fdv}",
-                        vg[j * dx + i]
-                    );
-                }
-            }
+            crate::gradients::assert_gradients_at(&m, &mut ws, &x, 1e-5, 1e-5);
         }
         assert!(
             multi >= 5,
