@@ -149,7 +149,7 @@ pub fn run(a: &Args) -> Result<()> {
     }
     md += "\n## Accuracy: the price of bounded cost\n\n";
     md += &format!(
-        "`lsogp-bench accuracy --samples {}`, spiral arm, held-out noise-free targets; the exact GP's update is one fit on all samples.\n\n",
+        "`lsogp-bench accuracy --samples {} --r-max 100,200,400 --target arm,inverse-dynamics`: the paper's tree (LSOGP), the split tree and one SOGP on the spiral arm's kinematics (exploration, trajectories) and inverse dynamics (interleaved and fresh held-out samples), noise-free targets; the exact GP has the same samples and kernel, its update is one fit on all samples.\n\n",
         a.accuracy_samples
     );
     md += &accuracy::table(&accuracy_rows);
