@@ -405,7 +405,7 @@ fn batch_checkpoint(
     rows.push(Row {
         target,
         t,
-        learner: "LSOGP nearest (same samples)".into(),
+        learner: format!("{} (same samples)", tree.name),
         update_p50_us: tree_p50,
         update_p99_us: us(&ht, 0.99),
         updates: ht.len(),
