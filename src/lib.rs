@@ -72,11 +72,6 @@ pub use params::{
 pub use sogp::LeafCounters;
 pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Workspace};
 
-/// The README's examples, compiled and run as doc tests.
-#[cfg(doctest)]
-#[doc = include_str!("../README.md")]
-pub struct ReadmeDoctests;
-
 #[doc(hidden)]
 pub mod __bench {
     //! Internals exposed for the criterion benchmarks only; not a stable API.

@@ -24,6 +24,12 @@
 
 pub mod wire;
 
+/// The repository README's examples, compiled and run as doc tests here (they use this crate
+/// and the core; the core itself has no IPC dependency, not even to test its README).
+#[cfg(doctest)]
+#[doc = include_str!("../../README.md")]
+pub struct ReadmeDoctests;
+
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
