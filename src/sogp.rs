@@ -380,22 +380,13 @@ impl Sogp {
 
     /// Project the assessed datum onto the current basis (Eqs. 10, 11).
     pub fn project(&mut self, sc: &mut LearnScratch) {
-        let (r, dy, cap, scap) = (self.r, self.dy, self.cap, sc.cap);
+        let (r, scap) = (self.r, sc.cap);
         for o in 0..self.n_omega {
             for (si, &bi) in sc.s[o * scap..o * scap + r].iter_mut().zip(&sc.beta[..r]) {
                 *si += bi;
             }
         }
-        for i in 0..r {
-            for j in 0..dy {
-                let o = if self.n_omega == 1 { 0 } else { j };
-                self.alpha[i * dy + j] += sc.s[o * scap + i] * sc.q[j];
-            }
-        }
-        for o in 0..self.n_omega {
-            let blk = &mut self.omega[o * cap * cap..(o + 1) * cap * cap];
-            syr(blk, cap, r, sc.r[o], &sc.s[o * scap..o * scap + r]);
-        }
+        self.apply_projection(sc);
         self.counters.projected += 1;
     }
 
@@ -639,10 +630,12 @@ impl Sogp {
         self.r = self.r.max(upto);
     }
 
-    /// Apply the projection another leaf just made (its scratch, after [`Sogp::project`]) to
-    /// this leaf's points, which must be that leaf's leading block: entry for entry the same
-    /// arithmetic, so a partial copy stays equal to its source bit for bit.
-    pub fn mirror_projection(&mut self, sc: &LearnScratch) {
+    /// The update of Eqs. 10, 11 with `s + β` already in the scratch: `α ← α + (s+β) q`,
+    /// `Ω ← Ω + r (s+β)(s+β)ᵀ` over this leaf's points. [`Sogp::project`] applies it to its own
+    /// basis; applied to a leaf holding another leaf's leading block (a split child being
+    /// copied), right after that leaf projected, it is entry for entry the same arithmetic, so
+    /// the partial copy stays equal to its source bit for bit.
+    pub fn apply_projection(&mut self, sc: &LearnScratch) {
         let (r, dy, cap, scap) = (self.r, self.dy, self.cap, sc.cap);
         for i in 0..r {
             for j in 0..dy {

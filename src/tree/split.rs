@@ -44,7 +44,7 @@
 use super::gate::{offset, on_side, Gate};
 use super::{path_add, LearnOutcome, Lsogp, NodeKind};
 use crate::kernel::Kernel;
-use crate::params::{ChildInit, Params, SplitDirection};
+use crate::params::{ChildInit, Params, SplitDirection, ValidParams};
 use crate::sogp::{LearnScratch, Sogp};
 
 /// A number in `[0, 1)` from `n` and a salt (splitmix64): the model's deterministic draw,
@@ -139,6 +139,16 @@ struct Ctx<'a> {
     kern: &'a Kernel,
     nv: &'a [f64],
     p: &'a Params,
+}
+
+impl<'a> Ctx<'a> {
+    fn of(params: &'a ValidParams) -> Self {
+        Self {
+            kern: &params.kernel,
+            nv: &params.noise_var,
+            p: params.params(),
+        }
+    }
 }
 
 /// Learn `(zq, y)` into `leaf` by Algorithm 1 (module docs). `readd` adds whenever the
@@ -297,7 +307,7 @@ impl Lsogp {
                 if let Some(job) = self.job.as_mut() {
                     for child in &mut job.children {
                         if clean {
-                            child.mirror_projection(&self.scratch);
+                            child.apply_projection(&self.scratch);
                         } else {
                             child.clear();
                         }
@@ -340,11 +350,7 @@ impl Lsogp {
         prune: bool,
         spent: &mut usize,
     ) -> Step {
-        let cx = Ctx {
-            kern: &self.params.kernel,
-            nv: &self.params.noise_var,
-            p: self.params.params(),
-        };
+        let cx = Ctx::of(&self.params);
         let (nodes, count, sum, centre) = (
             &self.nodes,
             &mut self.count,
@@ -374,11 +380,7 @@ impl Lsogp {
         let Some(job) = self.job.as_mut() else {
             return 0;
         };
-        let cx = Ctx {
-            kern: &self.params.kernel,
-            nv: &self.params.noise_var,
-            p: self.params.params(),
-        };
+        let cx = Ctx::of(&self.params);
         let dir = &self.job_dir;
         let (c, o) = (job.threshold, job.half_width);
         let s = offset(dir, c, zq);
@@ -556,11 +558,7 @@ impl Lsogp {
         let Some(job) = self.job.as_mut() else {
             return;
         };
-        let cx = Ctx {
-            kern: &self.params.kernel,
-            nv: &self.params.noise_var,
-            p: self.params.params(),
-        };
+        let cx = Ctx::of(&self.params);
         let dir = &self.job_dir;
         let (c, o) = (job.threshold, job.half_width);
         let parent = &self.leaves[job.leaf as usize];
