@@ -49,9 +49,11 @@ pub enum PredictionMode {
         /// Number of experts, `1..=16`.
         k: usize,
     },
-    /// [`Topology::Split`]: every leaf whose gate weight at the query is positive, weighted by
-    /// the product of the smooth gates on its path (see [`crate::tree`]); the mean is
-    /// continuously differentiable across every cut. The other topologies have no gates: there
+    /// [`Topology::Split`]: every leaf whose gate weight at the query is positive (the product
+    /// of the smooth gates on its path), combined as a product of experts weighted by gate
+    /// weight over variance, so a leaf counts as much as its gate admits and its data inform
+    /// the query (see [`crate::tree`]); the mean is continuously differentiable across every
+    /// cut. The other topologies have no gates: there
     /// it answers as [`PredictionMode::Nearest`].
     Blend,
 }
@@ -180,7 +182,11 @@ pub struct Params {
     pub topology: Topology,
     /// Numerical floor on the projection residual `γ = K(x,x) − kᵀQk`, relative to `K(x,x)`:
     /// a datum with `γ < min_residual · K(x,x)` is always projected, whatever `ν`, because adding
-    /// it would make `K(X_R,X_R)` numerically singular. Default `1e-9`.
+    /// it would make `K(X_R,X_R)` numerically singular. Default `1e-3`: on densely sampled
+    /// trajectories (the inverse-dynamics stream of bench/README.md; `tests/drift.rs`) floors
+    /// of `1e-9` to `1e-4` let `K(X_R,X_R)` reach condition numbers where the incremental `Q`
+    /// loses every digit, and the model answers NaN. The paper has no floor; `1e-9` reproduces this
+    /// library's earlier default.
     pub min_residual: f64,
     /// Check one column of `Q = K(X_R,X_R)⁻¹` for drift every this many updates of a leaf
     /// (`O(R²)`); 0 disables the check. Default 4. See [`crate::sogp`].
@@ -225,7 +231,7 @@ impl Params {
             prune_after: 100,
             prediction: PredictionMode::Blend,
             topology: Topology::Split,
-            min_residual: 1e-9,
+            min_residual: 1e-3,
             health_every: 4,
             rebuild_drift: 1e-6,
             split_direction: SplitDirection::Widest,

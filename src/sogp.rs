@@ -61,7 +61,8 @@ pub struct LeafCounters {
     /// Basis points removed by pruning because their score was below `ν` (Eq. 13).
     pub pruned: u64,
     /// Basis points removed to respect `r_max` although their score was above `ν`
-    /// ([`crate::Topology::Single`] only).
+    /// ([`crate::Topology::Single`], and a full leaf of the split tree while another leaf's
+    /// split is being built or its points allow no cut).
     pub forced: u64,
     /// Column residuals of `Q` measured by the health check.
     pub health_checks: u64,

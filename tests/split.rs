@@ -463,3 +463,108 @@ fn blend_on_the_papers_tree_answers_as_nearest() {
         assert_eq!(a.1, b.1);
     }
 }
+
+#[test]
+fn where_one_leaf_answers_the_blend_is_that_leaf_bit_for_bit() {
+    // Outside every overlap (and before any split) the blend is the routed leaf's answer and
+    // Jacobian exactly, so a split tree with one leaf runs a closed loop as the paper's does.
+    let blend = grown(split_params(3, 2, 20), 73, 800);
+    assert!(blend.leaf_count() >= 4);
+    let mut near = blend.clone();
+    near.set_prediction(PredictionMode::Nearest).unwrap();
+    let (mut wn, mut wb) = (Workspace::new(&near), Workspace::new(&blend));
+    let mut r = rng(74);
+    let (mut alone, mut out) = (
+        0,
+        [
+            [vec![0.0; 2], vec![0.0; 2], vec![0.0; 6], vec![0.0; 6]],
+            [vec![0.0; 2], vec![0.0; 2], vec![0.0; 6], vec![0.0; 6]],
+        ],
+    );
+    for _ in 0..300 {
+        let x = uniform(&mut r, 3, 2.0);
+        if blend.experts(&x).unwrap().len() != 1 {
+            continue;
+        }
+        alone += 1;
+        for (m, ws, o) in [(&near, &mut wn, 0usize), (&blend, &mut wb, 1)] {
+            let [a, b, c, d] = &mut out[o];
+            m.jacobian(&x, ws, a, b, c, d).unwrap();
+        }
+        assert_eq!(out[0], out[1], "at {x:?}");
+    }
+    assert!(alone >= 50, "only {alone} points away from every overlap");
+}
+
+#[test]
+fn a_leaf_being_split_answers_through_its_children_once_they_are_copied() {
+    for rule in [PredictionMode::Blend, PredictionMode::Nearest] {
+        let p = Params {
+            prediction: rule,
+            ..split_params(3, 1, 50)
+        };
+        let mut m = Lsogp::new(p.check().unwrap());
+        until_split(&mut m, 61, 2.0);
+        // A few calls complete the children's copy; the removals take many more.
+        let mut r = rng(62);
+        for _ in 0..4 {
+            let x = uniform(&mut r, 3, 2.0);
+            m.learn(&x, &smooth(&x, 1)).unwrap();
+        }
+        assert!(m.split_in_progress(), "{rule:?}: the split finished early");
+        // The robot enters a new region: the full parent could only project the sample (it
+        // barely moves the mean five length-scales from its points); a child adds it.
+        let far = [6.0, 6.0, 6.0];
+        let mut ws = Workspace::new(&m);
+        let (before, _) = predict(&m, &mut ws, &far);
+        m.learn(&far, &[1.0]).unwrap();
+        assert!(m.split_in_progress());
+        let (after, var) = predict(&m, &mut ws, &far);
+        assert!(before[0].abs() < 0.05, "{rule:?}: {before:?}");
+        assert!(
+            (after[0] - 1.0).abs() < 0.05 && var[0] < 0.01,
+            "{rule:?}: the sample learned mid-split is not answered: {after:?} ± {var:?}"
+        );
+        // Mid-build answers keep exact gradients, across the cut being built as well.
+        for _ in 0..40 {
+            let x = uniform(&mut r, 3, 1.8);
+            crate::gradients::assert_gradients_at(&m, &mut ws, &x, 1e-5, 1e-5);
+        }
+    }
+}
+
+#[test]
+fn a_leaf_being_rebuilt_answers_itself_until_its_children_are_installed() {
+    // Rebuilt children start empty: until installed, the splitting leaf answers.
+    let p = Params {
+        child_init: ChildInit::Rebuild,
+        ..split_params(3, 1, 50)
+    };
+    let mut m = Lsogp::new(p.check().unwrap());
+    let fed = until_split(&mut m, 61, 2.0);
+    let mut ws = Workspace::new(&m);
+    let answers: Vec<(Vec<f64>, Vec<f64>)> = fed[..20]
+        .iter()
+        .map(|(x, _)| predict(&m, &mut ws, x))
+        .collect();
+    for rule in [PredictionMode::Blend, PredictionMode::Nearest] {
+        m.set_prediction(rule).unwrap();
+        let mut r = rng(63);
+        let mut m2 = m.clone();
+        for _ in 0..2 {
+            let x = uniform(&mut r, 3, 2.0);
+            m2.learn(&x, &smooth(&x, 1)).unwrap();
+        }
+        assert!(m2.split_in_progress());
+        for ((x, _), (m0, v0)) in fed[..20].iter().zip(&answers) {
+            // The parent only projected two samples since: its answers barely move (empty
+            // children would answer the prior, variance 1).
+            let (mu, var) = predict(&m2, &mut ws, x);
+            assert!(
+                (var[0] - v0[0]).abs() < 0.05 && (mu[0] - m0[0]).abs() < 0.1,
+                "{rule:?}: {mu:?} ± {var:?}, before the split {m0:?} ± {v0:?}"
+            );
+            assert!(v0[0] < 0.5);
+        }
+    }
+}

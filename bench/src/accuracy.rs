@@ -49,6 +49,17 @@ pub struct Args {
     /// Split topology: O(R²) operations per learn call, the learner's included.
     #[arg(long, default_value_t = 3)]
     pub split_budget: usize,
+    /// The learners' numerical floor on the projection residual (`Params::min_residual`;
+    /// default: the stream's, else the library's).
+    #[arg(long)]
+    pub min_residual: Option<f64>,
+    /// The learners' significance threshold `ν` (`Params::nu`; default: the library's).
+    #[arg(long)]
+    pub nu: Option<f64>,
+    /// Pruning runs only above this many points (`Params::prune_after`; default: the
+    /// library's).
+    #[arg(long)]
+    pub prune_after: Option<usize>,
     /// Held-out points.
     #[arg(long, default_value_t = 1000)]
     pub test_points: usize,
@@ -228,7 +239,12 @@ pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<V
         precision: s
             .precision
             .map_or(lsogp::Precision::Identity, lsogp::Precision::Isotropic),
-        min_residual: s.min_residual.unwrap_or(Params::new(dx, dy).min_residual),
+        min_residual: a
+            .min_residual
+            .or(s.min_residual)
+            .unwrap_or(Params::new(dx, dy).min_residual),
+        nu: a.nu.unwrap_or(Params::new(dx, dy).nu),
+        prune_after: a.prune_after.unwrap_or(Params::new(dx, dy).prune_after),
         ..Params::new(dx, dy)
     });
     let kernel = base.check()?.kernel().clone();

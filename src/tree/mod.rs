@@ -36,7 +36,8 @@
 //! `μ = (Σ wₑ μₑ/vₑ)/τ`, variance `1/τ`. A leaf far from the query has `vₑ → s²` and weight
 //! `→ 0`, so it fades out instead of pulling the estimate to the prior. Both are piecewise
 //! smooth: the chosen leaves change on borders. [`PredictionMode::Blend`] (split tree only)
-//! weights every leaf by its gates and is continuously differentiable everywhere. Every
+//! combines every leaf its gates admit as a product of experts with the gate weights as
+//! expert weights (`blend.rs`), and is continuously differentiable everywhere. Every
 //! Jacobian differentiates the whole expression, weights included.
 
 use std::sync::atomic::{AtomicU64, Ordering};

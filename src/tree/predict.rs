@@ -3,9 +3,11 @@
 
 use std::sync::atomic::Ordering;
 
+use super::gate::offset;
 use super::{Lsogp, NodeKind, MAX_ABS_METRIC};
 use crate::error::PredictError;
 use crate::params::{PredictionMode, Topology, MAX_ABS_VALUE};
+use crate::sogp::Sogp;
 
 fn check_input(x: &[f64], dx: usize) -> Result<(), PredictError> {
     if x.len() != dx {
@@ -91,7 +93,9 @@ impl Lsogp {
 
     /// The leaves (indices `0..leaf_count()`) whose models answer a query at `x`, nearest
     /// first: one in `Nearest` mode, up to `k` in `Mixture` mode. Predictions are smooth
-    /// wherever this set does not change; a diagnostic (it allocates).
+    /// wherever this set does not change, except that a leaf being split answers through its
+    /// children once they are copied (`blend.rs`), which `Nearest` and `Mixture` switch
+    /// between at the cut being built; a diagnostic (it allocates).
     pub fn experts(&self, x: &[f64]) -> Result<Vec<usize>, PredictError> {
         check_input(x, self.input_dim())?;
         let mut ws = Workspace::new(self);
@@ -123,8 +127,10 @@ impl Lsogp {
             .collect())
     }
 
-    /// Leaf `li` answers at `ws.zq` into expert slot `e` (mean, variance and, with `grads`,
-    /// their metric-space gradients); returns the variance clamps.
+    /// Leaf `li` answers at `zq` into expert slot `e` (mean, variance and, with `grads`,
+    /// their metric-space gradients); returns the variance clamps. While `li` is being split
+    /// and its children are copied, the child on `zq`'s side answers in its place
+    /// ([`Lsogp::answering_model`]).
     pub(super) fn expert_predict(
         &self,
         zq: &[f64],
@@ -133,8 +139,33 @@ impl Lsogp {
         ws: &mut Workspace,
         grads: bool,
     ) -> u64 {
+        self.model_predict(self.answering_model(li, zq), zq, e, ws, grads)
+    }
+
+    /// The local model that answers for leaf `li` at `zq`: the leaf itself, or, while it is
+    /// being split with [`crate::ChildInit::Project`] and its children's copy is complete, the
+    /// child on `zq`'s side of the cut (`s < 0` left). The children hold the parent's posterior projected onto their points and
+    /// every sample learned since the copy, which the full parent could only project.
+    pub(super) fn answering_model(&self, li: usize, zq: &[f64]) -> &Sogp {
+        match self.answering_job() {
+            Some(job) if job.leaf as usize == li => {
+                let s = offset(&self.job_dir, job.threshold, zq);
+                &job.children[usize::from(s >= 0.0)]
+            }
+            _ => &self.leaves[li],
+        }
+    }
+
+    /// Local model `leaf` answers at `zq` into expert slot `e` (see [`Self::expert_predict`]).
+    pub(super) fn model_predict(
+        &self,
+        leaf: &Sogp,
+        zq: &[f64],
+        e: usize,
+        ws: &mut Workspace,
+        grads: bool,
+    ) -> u64 {
         let (dx, dy, no) = (self.input_dim(), self.output_dim(), self.params.n_omega);
-        let leaf = &self.leaves[li];
         let (em, ev) = (
             &mut ws.emean[e * dy..(e + 1) * dy],
             &mut ws.evar[e * no..(e + 1) * no],
@@ -255,6 +286,8 @@ pub struct Workspace {
     pub(super) gacc: Vec<f64>,
     /// Gradient of a leaf's gate weight, `d_x` ([`PredictionMode::Blend`]).
     pub(super) gw: Vec<f64>,
+    /// Gradient of the weight of a splitting leaf's child, `d_x` (`blend.rs`).
+    pub(super) gw_child: Vec<f64>,
 }
 
 impl Workspace {
@@ -286,6 +319,7 @@ impl Workspace {
             d_num: vec![0.0; dx],
             gacc: vec![0.0; (dx + dy + no) * cap],
             gw: vec![0.0; dx],
+            gw_child: vec![0.0; dx],
         }
     }
 

@@ -10,7 +10,8 @@
 //!
 //! **A split starts** when a significant datum reaches a full leaf `P` and no other split is
 //! being built (one at a time for the whole model, like the amortised rebuild of `Q`; a full
-//! leaf that has to wait projects):
+//! leaf that has to wait adds the datum and drops its least significant point, as one SOGP
+//! does, counted in `forced`):
 //! 1. the cut: a direction `v` ([`SplitDirection`]: the widest metric coordinate, or the
 //!    principal axis), the threshold `c` halfway between the two middle offsets `vᵀzᵢ` of
 //!    `P`'s points (the median), and the half-width `o` such that a share
@@ -20,9 +21,12 @@
 //! 2. two children from the pool of spare leaves (allocated if it is empty,
 //!    [`Lsogp::reserve_leaves`] fills it ahead).
 //!
-//! **While it is built** `P` keeps answering and learning (it only projects, so its basis and
-//! `Q` stay fixed, and its health check waits). With [`ChildInit::Project`] the children first
-//! become copies of `P`, a block of rows per operation; every projection `P` makes meanwhile
+//! **While it is built** `P` keeps learning (it only projects, so its basis and `Q` stay
+//! fixed, and its health check waits). With [`ChildInit::Project`] it answers until the
+//! children's copy is complete, and from then on the children answer in its place
+//! (`blend.rs`), so a region the robot enters meanwhile is learned by a child that can add
+//! points, not only projected by the full `P`; rebuilt children answer once installed.
+//! Projected children first become copies of `P`, a block of rows per operation; every projection `P` makes meanwhile
 //! is applied to the rows already copied, entry for entry as `P` applied it, so the finished
 //! copy equals `P` bit for bit. Then each operation removes one of the other side's points
 //! from a child by Eqs. 13–19: the parent's posterior projected onto the child's basis,
@@ -275,11 +279,15 @@ impl Lsogp {
         };
         let li = *li as usize;
         let is_parent = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
-        // While a split is being built (this leaf's or another's), a full leaf projects.
+        // While a split is being built, the splitting leaf projects (its children mirror it)
+        // and another full leaf adds a significant datum and drops its least significant
+        // point, as one SOGP does, so a region the robot enters meanwhile is learned.
         let when_full = if self.job.is_none() {
             WhenFull::Report
-        } else {
+        } else if is_parent {
             WhenFull::Project
+        } else {
+            WhenFull::Force
         };
         let mut spent = 0;
         let rebuilds_before = self.leaves[li].counters.rebuilds;
@@ -548,6 +556,15 @@ impl Lsogp {
             right += usize::from(on_side(1, s, o));
         }
         (left >= 2 && right >= 2 && left < r && right < r).then_some((c, o))
+    }
+
+    /// The split being built whose children answer for the splitting leaf (`blend.rs`): with
+    /// [`ChildInit::Project`] once their copy of `P` is complete (each then holds `P`'s
+    /// posterior and what it learned since). Rebuilt children start empty and hold only part
+    /// of `P`'s knowledge until installed, so `P` answers for them.
+    pub(super) fn answering_job(&self) -> Option<&SplitJob> {
+        let project = self.params.params().child_init == ChildInit::Project;
+        self.job.as_ref().filter(|j| project && !j.copying)
     }
 
     /// Advance the running split by operations worth `budget` (an operation on a child of
