@@ -21,6 +21,7 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -83,30 +84,71 @@ pub enum ServiceError {
     },
 }
 
-/// Write `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename,
-/// fsync of the folder. A crash leaves either the old or the new file, never a torn one.
+/// Write `bytes` to `path` atomically and owner-only: a fresh temporary file in the same
+/// folder, created exclusively (`O_EXCL`, so a symlink or file already at any name is never
+/// followed or truncated) with mode 0600 (the `tempfile` crate), written, fsynced, renamed
+/// over `path`, then the folder fsynced. A crash leaves either the old or the new file, never a
+/// torn one, and no other user can read the learned data.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)?;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let stem = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&format!(".{stem}."))
+        .suffix(".tmp")
+        .tempfile_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    // On failure the temporary file is removed when the error's handle drops.
+    tmp.persist(path).map_err(|e| e.error)?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
     }
     Ok(())
 }
 
-/// The snapshot file's content: the model (binary format) and the per-stream progress, so a
+/// Remove the temporary files [`write_atomically`] leaves for `path` when the process dies
+/// mid-write (`.NAME.*.tmp` regular files beside it); returns how many. Called at start.
+pub fn remove_stale_temporaries(path: &Path) -> usize {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let Some(stem) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return 0;
+    };
+    let prefix = format!(".{stem}.");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with(&prefix)
+                && name.ends_with(".tmp")
+                && e.file_type().is_ok_and(|t| t.is_file())
+        })
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
+/// Magic of the service's snapshot file, version 2 (version 1, `LSOGPSV1`, had no checksum).
+const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV2";
+
+/// The snapshot file's content: `LSOGPSV2`, the CRC-32 (IEEE) of everything after these 12
+/// bytes (little-endian u32), then the model (binary format) and the per-stream progress, so a
 /// restarted service keeps answering read-your-writes queries of the clients it had.
 fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, Stream>) -> Vec<u8> {
     let m = model.to_bytes();
-    let mut out = Vec::with_capacity(16 + m.len() + streams.len() * 16);
-    out.extend_from_slice(b"LSOGPSV1");
+    let mut out = Vec::with_capacity(20 + m.len() + streams.len() * 16);
+    out.extend_from_slice(SNAPSHOT_MAGIC);
+    out.extend_from_slice(&[0; 4]);
     out.extend_from_slice(&(m.len() as u64).to_le_bytes());
     out.extend_from_slice(&m);
     out.extend_from_slice(&(streams.len() as u64).to_le_bytes());
@@ -114,6 +156,8 @@ fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, Stream>) -> Vec<u8> {
         out.extend_from_slice(&id.to_le_bytes());
         out.extend_from_slice(&st.seq.to_le_bytes());
     }
+    let crc = crc32fast::hash(&out[12..]);
+    out[8..12].copy_from_slice(&crc.to_le_bytes());
     out
 }
 
@@ -122,22 +166,46 @@ fn decode_snapshot(
     dx: usize,
     dy: usize,
 ) -> Result<(Lsogp, HashMap<u64, Stream>), String> {
+    let b = if b.get(..8) == Some(b"LSOGPSV1".as_slice()) {
+        // Written before snapshots carried a checksum: restored unchecked (the next snapshot
+        // is written as version 2).
+        tracing::warn!("restoring a version 1 snapshot, which has no checksum");
+        &b[8..]
+    } else if b.get(..8) == Some(SNAPSHOT_MAGIC.as_slice()) {
+        let stored = b
+            .get(8..12)
+            .and_then(|s| s.try_into().ok())
+            .map(u32::from_le_bytes)
+            .ok_or("truncated header")?;
+        let computed = crc32fast::hash(&b[12..]);
+        if stored != computed {
+            return Err(format!(
+                "checksum mismatch (stored {stored:#010x}, computed {computed:#010x}): the file \
+                 is corrupt"
+            ));
+        }
+        &b[12..]
+    } else {
+        return Err("not an lsogp-service snapshot".into());
+    };
     let u64_at = |o: usize| -> Result<u64, String> {
         b.get(o..o + 8)
             .and_then(|s| s.try_into().ok())
             .map(u64::from_le_bytes)
             .ok_or_else(|| "truncated".to_string())
     };
-    if b.get(..8) != Some(b"LSOGPSV1".as_slice()) {
-        return Err("not an lsogp-service snapshot".into());
-    }
-    let n = u64_at(8)? as usize;
-    let model_bytes = b.get(16..16 + n).ok_or("truncated model")?;
+    let n = usize::try_from(u64_at(0)?).map_err(|_| "model length")?;
+    let model_bytes = b
+        .get(8..8usize.saturating_add(n))
+        .ok_or("truncated model")?;
     let model = Lsogp::from_bytes_expecting(model_bytes, dx, dy).map_err(|e| e.to_string())?;
-    let k = u64_at(16 + n)? as usize;
+    let k = usize::try_from(u64_at(8 + n)?).map_err(|_| "stream count")?;
+    if k > (b.len() - 16 - n) / 16 {
+        return Err("truncated stream table".into());
+    }
     let mut streams = HashMap::with_capacity(k);
     for i in 0..k {
-        let o = 24 + n + 16 * i;
+        let o = 16 + n + 16 * i;
         let seq = u64_at(o + 8)?;
         streams.insert(u64_at(o)?, Stream { seq, learn_ns: 0 });
     }
@@ -213,6 +281,57 @@ struct State {
     request_ns: hdrhistogram::Histogram<u64>,
     /// 0 spin, 1 event (reported to clients).
     wait_mode: u64,
+    /// Rate limit of the "samples missing" warnings.
+    gap_log: GapLog,
+}
+
+/// Warnings about gaps in streams, at most one a second: a flood of dropped samples writes one
+/// line per second with the gaps summed, not one per gap.
+#[derive(Debug, Default)]
+struct GapLog {
+    last: Option<Instant>,
+    /// Gaps and missing samples since the last line.
+    gaps: u64,
+    missing: u64,
+}
+
+impl GapLog {
+    /// Count a gap of `missing` samples in `stream`; log if a second has passed since the
+    /// last line. Returns whether it logged.
+    fn note(&mut self, stream: u64, missing: u64) -> bool {
+        self.gaps = self.gaps.saturating_add(1);
+        self.missing = self.missing.saturating_add(missing);
+        let now = Instant::now();
+        if self
+            .last
+            .is_some_and(|t| now.duration_since(t) < Duration::from_secs(1))
+        {
+            return false;
+        }
+        tracing::warn!(
+            last_stream = stream,
+            gaps = self.gaps,
+            missing = self.missing,
+            "samples missing from streams (overflow); at most one such line a second"
+        );
+        self.last = Some(now);
+        self.gaps = 0;
+        self.missing = 0;
+        true
+    }
+
+    /// Log the gaps counted since the last line, if any (at shutdown).
+    fn flush(&mut self) {
+        if self.gaps > 0 {
+            tracing::warn!(
+                gaps = self.gaps,
+                missing = self.missing,
+                "samples missing from streams (overflow) since the last such line"
+            );
+            self.gaps = 0;
+            self.missing = 0;
+        }
+    }
 }
 
 impl State {
@@ -283,27 +402,24 @@ impl State {
     }
 
     fn on_sample(&mut self, s: &Sample) {
-        self.counters.received += 1;
+        // Counters saturate: a stream that jumps to seq 2⁶⁴−1 pins `dropped`, never wraps it.
+        self.counters.received = self.counters.received.saturating_add(1);
         let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
         let ok_shape = s.version == PROTOCOL_VERSION && s.dx as usize == dx && s.dy as usize == dy;
         let t0 = Instant::now();
         let learned = ok_shape && self.model.learn(&s.x[..dx], &s.y[..dy]).is_ok();
         let ns = t0.elapsed().as_nanos() as u64;
         if learned {
-            self.counters.learned += 1;
+            self.counters.learned = self.counters.learned.saturating_add(1);
         } else {
-            self.counters.rejected += 1;
+            self.counters.rejected = self.counters.rejected.saturating_add(1);
         }
         if s.stream_id != 0 {
             let st = self.streams.entry(s.stream_id).or_default();
-            if s.seq > st.seq + 1 {
+            if s.seq > st.seq.saturating_add(1) {
                 let gap = s.seq - st.seq - 1;
-                self.counters.dropped += gap;
-                tracing::warn!(
-                    stream = s.stream_id,
-                    gap,
-                    "samples missing from stream (overflow)"
-                );
+                self.counters.dropped = self.counters.dropped.saturating_add(gap);
+                self.gap_log.note(s.stream_id, gap);
             }
             st.seq = st.seq.max(s.seq);
             st.learn_ns = ns;
@@ -320,7 +436,28 @@ impl State {
 
     /// Whether a request must be held until its stream has been processed further.
     fn must_wait(&self, r: &Request) -> bool {
-        r.stream_id != 0 && self.stream_seq(r) < r.min_learned_seq
+        r.stream_id != 0 && self.stream_seq(r) < r.min_learned_seq && !self.refused_at_once(r)
+    }
+
+    /// Whether `r` is answered with an error whatever the stream's progress (a bad version,
+    /// an unknown kind, wrong dimensions, a non-finite or too large input, a snapshot request
+    /// without a snapshot path): such a request is answered at once, never held for its
+    /// stream.
+    fn refused_at_once(&self, r: &Request) -> bool {
+        let dx = self.model.input_dim();
+        r.version != PROTOCOL_VERSION
+            || match Kind::from_u32(r.kind) {
+                None => true,
+                Some(Kind::Predict | Kind::Jacobian) => {
+                    r.dx as usize != dx
+                        || r.x[..dx]
+                            .iter()
+                            .any(|v| !v.is_finite() || v.abs() > lsogp::params::MAX_ABS_VALUE)
+                }
+                // Without a snapshot path the answer is `Failed` whenever it comes.
+                Some(Kind::Snapshot) => self.snapshot.is_none(),
+                Some(_) => false,
+            }
     }
 
     /// Answer `r` into `resp`, the response loaned in shared memory (default-initialised), in
@@ -383,9 +520,9 @@ impl State {
             }
         };
         resp.status = status as u32;
-        self.counters.requests += 1;
+        self.counters.requests = self.counters.requests.saturating_add(1);
         if status != Status::Ok {
-            self.counters.bad_requests += 1;
+            self.counters.bad_requests = self.counters.bad_requests.saturating_add(1);
         }
         resp.learned_total = self.model.learned();
         resp.stats = if kind == Some(Kind::Stats) {
@@ -404,8 +541,8 @@ impl State {
         resp.dy = self.model.output_dim() as u32;
         resp.stream_seq = self.stream_seq(r);
         resp.learned_total = self.model.learned();
-        self.counters.requests += 1;
-        self.counters.bad_requests += 1;
+        self.counters.requests = self.counters.requests.saturating_add(1);
+        self.counters.bad_requests = self.counters.bad_requests.saturating_add(1);
         resp.stats = self.counters_only();
     }
 
@@ -459,7 +596,7 @@ fn take<T, E: std::fmt::Debug>(r: Result<Option<T>, E>, count: &mut u64, port: &
 }
 
 fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
-    *count += 1;
+    *count = count.saturating_add(1);
     // Log the first few and then every 1000th, never per sample.
     if *count <= 5 || *count % 1000 == 0 {
         tracing::warn!(port, error = ?e, count = *count, "iceoryx2 port error (ignored)");
@@ -479,6 +616,20 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     }
     // iceoryx2's default signal handling records SIGINT/SIGTERM; the loop polls it.
     let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
+    // SIGINT and SIGTERM also set a flag of our own, which no later signal clears: iceoryx2
+    // keeps only the last signal it caught, so SIGTERM followed at once by SIGCONT (systemd,
+    // `timeout`) would otherwise be forgotten. Registered after iceoryx2's own handlers,
+    // which stay chained behind ours.
+    // iceoryx2 installs its handlers lazily, at the first wait: make that happen now, so
+    // ours chain to them instead of being replaced later.
+    let _ = node.wait(Duration::ZERO);
+    let term = Arc::new(AtomicBool::new(false));
+    let term_ids: Vec<signal_hook::SigId> =
+        [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM]
+            .into_iter()
+            .filter_map(|sig| signal_hook::flag::register(sig, Arc::clone(&term)).ok())
+            .collect();
+    let running = || !stop.load(Ordering::Relaxed) && !term.load(Ordering::Relaxed);
     // The protocol's service settings are defined once, in the client crate.
     let access = lsogp_client::Access::OpenOrCreate;
     let samples = lsogp_client::open_samples(&node, &cfg.name, access).map_err(ipc)?;
@@ -497,6 +648,15 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         .map_err(ipc)?;
     // Scratch for one batch answer, allocated once.
     let mut batch_out = vec![0.0f64; MAX_BATCH * 2 * dy];
+    if let Some(path) = &cfg.snapshot {
+        let stale = remove_stale_temporaries(path);
+        if stale > 0 {
+            tracing::info!(
+                stale,
+                "removed temporary snapshot files of an interrupted write"
+            );
+        }
+    }
     let (model, streams) = match &cfg.snapshot {
         Some(path) if path.exists() => {
             let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
@@ -524,6 +684,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
         wait_mode: u64::from(cfg.wait == Wait::Event),
+        gap_log: GapLog::default(),
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
@@ -590,9 +751,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 }
                 status
             };
-            st.counters.requests += 1;
+            st.counters.requests = st.counters.requests.saturating_add(1);
             if status != Status::Ok {
-                st.counters.bad_requests += 1;
+                st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
             }
             let len = if status == Status::Ok { n * 2 * dy } else { 0 };
             if let Ok(mut slot) = active.loan_slice_uninit(len) {
@@ -625,10 +786,16 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         Wait::Spin => {
             let backoff = crossbeam_utils::Backoff::new();
             let mut tick = 0u32;
-            while !stop.load(Ordering::Relaxed) {
+            while running() {
                 tick = tick.wrapping_add(1);
                 if tick % 4096 == 0 {
-                    if node.wait(Duration::ZERO).is_err() {
+                    // Only SIGINT or SIGTERM stop the service; a wait cut short by any other
+                    // signal (stop and continue, a debugger attaching, SIGURG, SIGWINCH, …)
+                    // resumes the loop.
+                    if matches!(
+                        node.wait(Duration::ZERO),
+                        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+                    ) {
                         tracing::info!("termination requested");
                         break;
                     }
@@ -650,7 +817,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 .create::<ipc::Service>()
                 .map_err(ipc)?;
             let _guard = waitset.attach_notification(&listener).map_err(ipc)?;
-            while !stop.load(Ordering::Relaxed) {
+            while running() {
                 // Sleep until a client notifies, or 10 ms pass (held requests' timeouts,
                 // snapshots, signals).
                 let r = waitset
@@ -659,11 +826,10 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                         Duration::from_millis(10),
                     )
                     .map_err(ipc)?;
-                if matches!(
-                    r,
-                    iceoryx2::waitset::WaitSetRunResult::TerminationRequest
-                        | iceoryx2::waitset::WaitSetRunResult::Interrupt
-                ) {
+                // `Interrupt` is a wait cut short by a signal: SIGINT and SIGTERM also set
+                // iceoryx2's termination flag, which the next wait reports as
+                // `TerminationRequest`; any other signal resumes the loop.
+                if r == iceoryx2::waitset::WaitSetRunResult::TerminationRequest {
                     tracing::info!("termination requested");
                     break;
                 }
@@ -673,6 +839,13 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             }
         }
     }
+    if term.load(Ordering::Relaxed) {
+        tracing::info!("termination requested");
+    }
+    for id in term_ids {
+        signal_hook::low_level::unregister(id);
+    }
+    st.gap_log.flush();
     st.snapshot(true);
     let c = st.counters;
     tracing::info!(
@@ -684,4 +857,162 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         "lsogp-service stopped"
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+    use super::*;
+
+    fn small() -> (Lsogp, HashMap<u64, Stream>) {
+        let p = lsogp::Params {
+            r_max: 8,
+            ..lsogp::Params::new(2, 1)
+        };
+        let mut m = Lsogp::new(p.check().unwrap());
+        for i in 0..30 {
+            let x = [(i as f64 * 0.37).sin() * 2.0, (i as f64 * 0.91).cos() * 2.0];
+            m.learn(&x, &[x[0] * x[1]]).unwrap();
+        }
+        let streams = [(7u64, 30u64), (9, 4)]
+            .into_iter()
+            .map(|(id, seq)| (id, Stream { seq, learn_ns: 0 }))
+            .collect();
+        (m, streams)
+    }
+
+    fn state() -> State {
+        let (model, _) = small();
+        State {
+            ws: Workspace::new(&model),
+            model,
+            streams: HashMap::new(),
+            counters: Counters::default(),
+            started: Instant::now(),
+            snapshot: None,
+            writer: None,
+            request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap(),
+            wait_mode: 0,
+            gap_log: GapLog::default(),
+        }
+    }
+
+    fn sample(stream_id: u64, seq: u64) -> Sample {
+        let mut s = Sample {
+            version: PROTOCOL_VERSION,
+            dx: 2,
+            dy: 1,
+            stream_id,
+            seq,
+            ..Sample::default()
+        };
+        s.x[0] = 0.3;
+        s
+    }
+
+    #[test]
+    fn stream_counters_saturate_instead_of_wrapping() {
+        let mut st = state();
+        st.on_sample(&sample(5, 1));
+        st.on_sample(&sample(5, u64::MAX));
+        assert_eq!(st.counters.dropped, u64::MAX - 2);
+        assert_eq!(st.streams[&5].seq, u64::MAX);
+        // Past the end: no gap can be computed, nothing wraps or panics.
+        st.on_sample(&sample(5, u64::MAX));
+        st.on_sample(&sample(5, 3));
+        st.on_sample(&sample(6, u64::MAX));
+        assert_eq!(st.counters.dropped, u64::MAX);
+        assert_eq!(st.counters.received, 5);
+    }
+
+    #[test]
+    fn gap_warnings_are_at_most_one_a_second() {
+        let mut log = GapLog::default();
+        let logged = (0..100_000u64).filter(|&i| log.note(1, i % 7 + 1)).count();
+        assert_eq!(logged, 1, "a flood within a second logs one line");
+        assert!(
+            log.gaps > 0 && log.missing > 0,
+            "the rest is summed for the next line"
+        );
+        log.last = log.last.map(|t| t - Duration::from_secs(2));
+        assert!(log.note(1, 1));
+        assert_eq!((log.gaps, log.missing), (0, 0));
+    }
+
+    #[test]
+    fn a_snapshot_round_trips() {
+        let (m, s) = small();
+        let (m2, s2) = decode_snapshot(&encode_snapshot(&m, &s), 2, 1).unwrap();
+        assert!(m2 == m);
+        assert_eq!(s2.len(), 2);
+        assert_eq!(s2[&7].seq, 30);
+        assert_eq!(s2[&9].seq, 4);
+    }
+
+    #[test]
+    fn a_flipped_bit_or_byte_anywhere_is_refused() {
+        let (m, s) = small();
+        let good = encode_snapshot(&m, &s);
+        for i in 0..good.len() {
+            for mask in [0x01u8, 0x80, 0xFF] {
+                let mut bad = good.clone();
+                bad[i] ^= mask;
+                let r = decode_snapshot(&bad, 2, 1);
+                assert!(r.is_err(), "byte {i} ^ {mask:#04x} was accepted");
+                if i >= 12 || (8..12).contains(&i) {
+                    let e = r.err().unwrap();
+                    assert!(e.contains("checksum"), "byte {i}: {e}");
+                }
+            }
+        }
+        // Truncation anywhere is refused too.
+        for n in 0..good.len() {
+            assert!(
+                decode_snapshot(&good[..n], 2, 1).is_err(),
+                "truncated to {n}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_version_1_snapshot_still_restores() {
+        let (m, s) = small();
+        let v2 = encode_snapshot(&m, &s);
+        let mut v1 = b"LSOGPSV1".to_vec();
+        v1.extend_from_slice(&v2[12..]);
+        let (m1, s1) = decode_snapshot(&v1, 2, 1).unwrap();
+        assert!(m1 == m);
+        assert_eq!(s1.len(), 2);
+    }
+
+    #[test]
+    fn snapshots_are_written_owner_only_and_never_through_a_symlink() {
+        use std::os::unix::fs::{symlink, PermissionsExt};
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim");
+        std::fs::write(&victim, "precious").unwrap();
+        let path = dir.path().join("m.snap");
+        // The fixed temporary name earlier versions used, and a guess at a random one.
+        symlink(&victim, dir.path().join("m.tmp")).unwrap();
+        symlink(&victim, dir.path().join("m.snap.tmp")).unwrap();
+        write_atomically(&path, b"first").unwrap();
+        write_atomically(&path, b"second").unwrap();
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+        assert_eq!(std::fs::read(&path).unwrap(), b"second");
+        let meta = std::fs::symlink_metadata(&path).unwrap();
+        assert!(meta.file_type().is_file());
+        assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+        // Nothing else is left in the folder.
+        let mut names: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["m.snap", "m.snap.tmp", "m.tmp", "victim"]);
+        // What a write killed midway leaves is removed at the next start, and nothing else.
+        std::fs::write(dir.path().join(".m.snap.AbC123.tmp"), "torn").unwrap();
+        assert_eq!(remove_stale_temporaries(&path), 1);
+        assert_eq!(std::fs::read(&path).unwrap(), b"second");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 4);
+    }
 }

@@ -550,3 +550,153 @@ fn a_client_dying_mid_request_does_not_disturb_the_service() {
     drop(c);
     lsogp_service::cleanup_dead_nodes();
 }
+
+#[test]
+fn benign_signals_leave_the_service_answering_in_both_wait_modes() {
+    let _w = watchdog(90);
+    for wait in ["event", "spin"] {
+        let name = format!("lsogp-test-{}-signals-{wait}", std::process::id());
+        let mut svc = Service::start_with(&name, &["--wait", wait]);
+        let mut c = svc.client();
+        let mut last = 0;
+        for (x, y) in samples(100, 11) {
+            last = c.learn(&x, &y).unwrap();
+        }
+        let probe = [0.1, 0.2, -0.3, 0.0, 0.4, -0.2, 0.1];
+        let mut before = Estimate::new(7, 3);
+        c.jacobian(&probe, Some(last), &mut before).unwrap();
+        let pid = svc.child.id().to_string();
+        // Stop and continue (a debugger or `strace -p` attaching does the same), then signals
+        // whose default action is to be ignored, then one iceoryx2 fetches but that asks for
+        // no termination.
+        for sigs in [&["STOP", "CONT"][..], &["URG"], &["WINCH"], &["USR1"]] {
+            for sig in sigs {
+                let ok = Command::new("kill")
+                    .args([&format!("-{sig}"), &pid])
+                    .status()
+                    .unwrap();
+                assert!(ok.success(), "kill -{sig}");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            // Longer than the event loop's 10 ms wait and the spin loop's signal check.
+            std::thread::sleep(Duration::from_millis(300));
+            assert!(
+                svc.child.try_wait().unwrap().is_none(),
+                "{wait}: SIG{sigs:?} ended the service"
+            );
+            let mut after = Estimate::new(7, 3);
+            c.jacobian(&probe, None, &mut after)
+                .unwrap_or_else(|e| panic!("{wait}: after SIG{sigs:?}: {e}"));
+            assert_eq!(before, after, "{wait}: after SIG{sigs:?}");
+        }
+        drop(c);
+        // A termination request still stops it, cleanly, even when another signal follows at
+        // once (systemd and `timeout` send SIGCONT right after SIGTERM; iceoryx2 alone keeps
+        // only the last signal).
+        for sig in ["TERM", "CONT", "URG"] {
+            Command::new("kill")
+                .args([&format!("-{sig}"), &pid])
+                .status()
+                .unwrap();
+        }
+        let status = wait_with_deadline(&mut svc.child, Duration::from_secs(10));
+        svc.reaped = true;
+        assert!(status.success(), "{wait}: SIGTERM+CONT exit {status:?}");
+    }
+}
+
+/// Wait for `child` to exit; SIGKILL, reap and fail after `limit` (so a regression cannot
+/// leave a process behind or hang until the watchdog).
+fn wait_with_deadline(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("process {} did not exit within {limit:?}", child.id());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn a_corrupt_snapshot_is_refused_by_name_and_left_as_it_was() {
+    use std::os::unix::fs::PermissionsExt;
+    let _w = watchdog(60);
+    let snap = snapshot_path("corrupt");
+    let name = format!("lsogp-test-{}-corrupt", std::process::id());
+    let args = [
+        "--snapshot",
+        snap.to_str().unwrap(),
+        "--snapshot-every",
+        "0",
+    ];
+    let mut svc = Service::start_with(&name, &args);
+    let mut c = svc.client();
+    for (x, y) in samples(200, 12) {
+        c.learn(&x, &y).unwrap();
+    }
+    drop(c);
+    assert!(svc.terminate().success());
+    let mode = std::fs::metadata(&snap).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "snapshot mode {mode:o}");
+    // Eight bytes overwritten in the middle, as the reproduction did.
+    let mut bytes = std::fs::read(&snap).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 8] {
+        *b ^= 0x5A;
+    }
+    std::fs::write(&snap, &bytes).unwrap();
+    let log = std::env::temp_dir().join(format!("{name}-2.log"));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["--name", &format!("{name}-2"), "--preset", "arm"])
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let status = wait_with_deadline(&mut child, Duration::from_secs(20));
+    assert!(!status.success(), "a corrupt snapshot was restored");
+    let err = std::fs::read_to_string(&log).unwrap();
+    let _ = std::fs::remove_file(&log);
+    assert!(
+        err.contains("checksum") && err.contains(snap.to_str().unwrap()),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&snap).unwrap(), bytes, "the file was changed");
+    let _ = std::fs::remove_file(&snap);
+}
+
+#[test]
+fn an_invalid_request_naming_a_stream_is_answered_at_once_not_held() {
+    let _w = watchdog(60);
+    let svc = Service::start("invalid-held");
+    let mut c = svc.client();
+    let mut last = 0;
+    for (x, y) in samples(20, 13) {
+        last = c.learn(&x, &y).unwrap();
+    }
+    // Ask to wait for a sample that never comes, with an input the service must refuse: the
+    // refusal comes at once (before, the request was held for its whole wait and answered
+    // `Timeout`).
+    c.set_timeout(Duration::from_secs(20));
+    let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let mut e = Estimate::new(7, 3);
+    let r = c.predict(&nan, Some(last + 1_000_000), &mut e);
+    assert!(
+        matches!(
+            r,
+            Err(ClientError::Rejected {
+                reason: Status::BadInput
+            })
+        ),
+        "{r:?}"
+    );
+    // A valid request for the same unreached sample is still held, and times out.
+    c.set_timeout(Duration::from_millis(300));
+    let r = c.predict(&[0.1; 7], Some(last + 1_000_000), &mut e);
+    assert!(matches!(r, Err(ClientError::Timeout(_))), "{r:?}");
+}
