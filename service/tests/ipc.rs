@@ -288,17 +288,27 @@ fn snapshot_path(test: &str) -> std::path::PathBuf {
     p
 }
 
-#[test]
-fn sigterm_writes_a_snapshot_and_a_restarted_service_answers_identically() {
-    let _w = watchdog(60);
-    let snap = snapshot_path("term");
-    let name = format!("lsogp-test-{}-term", std::process::id());
+/// A snapshot path, a unique service name and the arguments of a service that writes its
+/// snapshot only on request and at exit.
+fn with_snapshot(test: &str) -> (std::path::PathBuf, String, Vec<String>) {
+    let snap = snapshot_path(test);
+    let name = format!("lsogp-test-{}-{test}", std::process::id());
     let args = [
         "--snapshot",
         snap.to_str().unwrap(),
         "--snapshot-every",
         "0",
-    ];
+    ]
+    .map(String::from)
+    .to_vec();
+    (snap, name, args)
+}
+
+#[test]
+fn sigterm_writes_a_snapshot_and_a_restarted_service_answers_identically() {
+    let _w = watchdog(60);
+    let (snap, name, args) = with_snapshot("term");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut svc = Service::start_with(&name, &args);
     let mut c = svc.client();
     let mut last = 0;
@@ -626,14 +636,8 @@ fn wait_with_deadline(child: &mut Child, limit: Duration) -> std::process::ExitS
 fn a_corrupt_snapshot_is_refused_by_name_and_left_as_it_was() {
     use std::os::unix::fs::PermissionsExt;
     let _w = watchdog(60);
-    let snap = snapshot_path("corrupt");
-    let name = format!("lsogp-test-{}-corrupt", std::process::id());
-    let args = [
-        "--snapshot",
-        snap.to_str().unwrap(),
-        "--snapshot-every",
-        "0",
-    ];
+    let (snap, name, args) = with_snapshot("corrupt");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut svc = Service::start_with(&name, &args);
     let mut c = svc.client();
     for (x, y) in samples(200, 12) {
