@@ -1,5 +1,5 @@
 /*
- * lsogp wire protocol, version 2: the payload types of the lsogp learner service for C and C++
+ * lsogp wire protocol, version 3: the payload types of the lsogp learner service for C and C++
  * iceoryx2 clients. The meaning of every field, the services and their settings are in
  * client/PROTOCOL.md; this header mirrors client/src/wire.rs, and a test
  * (client/tests/c_header.rs) compiles a C program against it with gcc and compares every size,
@@ -29,7 +29,7 @@
 extern "C" {
 #endif
 
-#define LSOGP_PROTOCOL_VERSION 2u
+#define LSOGP_PROTOCOL_VERSION 3u
 #define LSOGP_MAX_DX 32
 #define LSOGP_MAX_DY 8
 #define LSOGP_MAX_BATCH 1024
@@ -91,7 +91,7 @@ typedef struct lsogp_Request {
     double x[LSOGP_MAX_DX];
 } lsogp_Request;
 
-/* Service counters (128 bytes). */
+/* Service counters (136 bytes). */
 typedef struct lsogp_WireStats {
     uint64_t received;
     uint64_t learned;
@@ -109,9 +109,10 @@ typedef struct lsogp_WireStats {
     uint64_t request_p99_ns; /* stats responses only */
     uint64_t request_max_ns; /* stats responses only */
     uint64_t wait_mode;      /* 0 spin, 1 event */
+    uint64_t duplicates;     /* samples whose seq was not above their stream's last */
 } lsogp_WireStats;
 
-/* The answer to an lsogp_Request (4416 bytes). */
+/* The answer to an lsogp_Request (4424 bytes). */
 typedef struct lsogp_Response {
     uint32_t version;
     uint32_t status; /* LSOGP_STATUS_* */
@@ -156,11 +157,11 @@ LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, x) == 40, "lsogp_Sample.x at 40");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, y) == 296, "lsogp_Sample.y at 296");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_Request) == 296, "lsogp_Request is 296 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Request, x) == 40, "lsogp_Request.x at 40");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 128, "lsogp_WireStats is 128 bytes");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 136, "lsogp_WireStats is 136 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, mean) == 48, "lsogp_Response.mean at 48");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, stats) == 4272, "lsogp_Response.stats at 4272");
-LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4400, "lsogp_Response.held_ns at 4400");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4416, "lsogp_Response is 4416 bytes");
+LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4408, "lsogp_Response.held_ns at 4408");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4424, "lsogp_Response is 4424 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_BatchHeader) == 40, "lsogp_BatchHeader is 40 bytes");
 
 #endif /* LSOGP_PROTOCOL_H */

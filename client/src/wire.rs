@@ -6,7 +6,7 @@ use iceoryx2::prelude::*;
 
 /// Protocol version carried by every message. A mismatch is answered with
 /// [`Status::BadVersion`] (requests) or counted as rejected (samples).
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Largest input dimension on the wire.
 pub const MAX_DX: usize = 32;
 /// Largest output dimension on the wire.
@@ -272,6 +272,9 @@ pub struct WireStats {
     pub request_max_ns: u64,
     /// How the service waits: 0 spin, 1 event (clients must then notify `N/wake`).
     pub wait_mode: u64,
+    /// Samples of a named stream whose `seq` was not above the stream's last (repeated, out
+    /// of order or 0): counted, not learned.
+    pub duplicates: u64,
 }
 
 /// The answer to a [`Request`].
@@ -365,20 +368,20 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 16 * 8);
+        assert_eq!(size_of::<WireStats>(), 17 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8
         );
         assert_eq!(
             offset_of!(Response, learn_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8 + 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8 + 8
         );
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 16 * 8 + 16
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8 + 16
         );
     }
 }

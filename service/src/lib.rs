@@ -255,6 +255,7 @@ struct Counters {
     dropped: u64,
     requests: u64,
     bad_requests: u64,
+    duplicates: u64,
 }
 
 /// Progress of one client stream.
@@ -383,6 +384,7 @@ impl State {
             input_dim: self.model.input_dim() as u64,
             output_dim: self.model.output_dim() as u64,
             wait_mode: self.wait_mode,
+            duplicates: c.duplicates,
             ..WireStats::default()
         }
     }
@@ -404,6 +406,12 @@ impl State {
     fn on_sample(&mut self, s: &Sample) {
         // Counters saturate: a stream that jumps to seq 2⁶⁴−1 pins `dropped`, never wraps it.
         self.counters.received = self.counters.received.saturating_add(1);
+        // A named stream's seq only rises: a repeat, a step back or 0 is a duplicate, counted
+        // and not learned (its stream's progress and learn time stay as they were).
+        if s.stream_id != 0 && self.streams.get(&s.stream_id).map_or(0, |st| st.seq) >= s.seq {
+            self.counters.duplicates = self.counters.duplicates.saturating_add(1);
+            return;
+        }
         let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
         let ok_shape = s.version == PROTOCOL_VERSION && s.dx as usize == dx && s.dy as usize == dy;
         let t0 = Instant::now();
@@ -923,6 +931,27 @@ mod tests {
         st.on_sample(&sample(6, u64::MAX));
         assert_eq!(st.counters.dropped, u64::MAX);
         assert_eq!(st.counters.received, 5);
+    }
+
+    #[test]
+    fn duplicates_are_counted_and_not_learned() {
+        let mut st = state();
+        let learned0 = st.model.learned();
+        for seq in [1u64, 2, 2, 1, 0, 3, 3] {
+            st.on_sample(&sample(5, seq));
+        }
+        assert_eq!(st.counters.duplicates, 4);
+        assert_eq!(st.counters.learned, 3);
+        assert_eq!(st.model.learned(), learned0 + 3);
+        assert_eq!(st.streams[&5].seq, 3);
+        assert_eq!(st.counters.dropped, 0);
+        // Stream 0 names no stream: any order is learned.
+        for seq in [0u64, 0, 7, 1] {
+            st.on_sample(&sample(0, seq));
+        }
+        assert_eq!((st.counters.duplicates, st.counters.learned), (4, 7));
+        assert_eq!(st.counters.received, 11);
+        assert_eq!(st.counters_only().duplicates, 4);
     }
 
     #[test]

@@ -105,7 +105,8 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
             let s = c.stats()?;
             let j = serde_json::json!({
                 "received": s.received, "learned": s.learned, "rejected": s.rejected,
-                "dropped": s.dropped, "requests": s.requests, "bad_requests": s.bad_requests,
+                "dropped": s.dropped, "duplicates": s.duplicates,
+                "requests": s.requests, "bad_requests": s.bad_requests,
                 "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
                 "uptime_s": s.uptime_ns as f64 * 1e-9,
                 "input_dim": s.input_dim, "output_dim": s.output_dim,

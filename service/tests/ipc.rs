@@ -459,6 +459,7 @@ fn config_file_and_ctl_stats() {
         assert!(j.get(k).is_some(), "ctl stats lacks {k}: {j}");
     }
     assert_eq!(j["learned"], 1);
+    assert_eq!(j["duplicates"], 0);
     // A configuration that does not validate is refused with a message.
     std::fs::write(&cfg, "input-dim = 5\noutput-dim = 2\nnu = -1\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))

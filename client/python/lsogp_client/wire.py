@@ -1,4 +1,4 @@
-"""The wire types of client/PROTOCOL.md (protocol version 2) as ctypes structures.
+"""The wire types of client/PROTOCOL.md (protocol version 3) as ctypes structures.
 
 Layouts equal the Rust ``#[repr(C)]`` types in client/src/wire.rs (checked by the tests), and
 ``type_name()`` returns the same names, which iceoryx2 matches when a service is opened.
@@ -6,7 +6,7 @@ Layouts equal the Rust ``#[repr(C)]`` types in client/src/wire.rs (checked by th
 
 import ctypes
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_DX = 32
 MAX_DY = 8
 MAX_BATCH = 1024
@@ -83,7 +83,7 @@ class Request(ctypes.Structure):
 
 
 class WireStats(ctypes.Structure):
-    """Service counters (128 bytes)."""
+    """Service counters (136 bytes)."""
 
     _fields_ = [
         (name, ctypes.c_uint64)
@@ -104,6 +104,7 @@ class WireStats(ctypes.Structure):
             "request_p99_ns",
             "request_max_ns",
             "wait_mode",
+            "duplicates",
         )
     ]
 
@@ -114,7 +115,7 @@ class WireStats(ctypes.Structure):
 
 
 class Response(ctypes.Structure):
-    """The answer to a :class:`Request` (4416 bytes)."""
+    """The answer to a :class:`Request` (4424 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),
