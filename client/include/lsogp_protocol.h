@@ -91,7 +91,7 @@ typedef struct lsogp_Request {
     double x[LSOGP_MAX_DX];
 } lsogp_Request;
 
-/* Service counters (136 bytes). */
+/* Service counters (144 bytes). */
 typedef struct lsogp_WireStats {
     uint64_t received;
     uint64_t learned;
@@ -110,9 +110,10 @@ typedef struct lsogp_WireStats {
     uint64_t request_max_ns; /* stats responses only */
     uint64_t wait_mode;      /* 0 spin, 1 event */
     uint64_t duplicates;     /* samples whose seq was not above their stream's last */
+    uint64_t evicted_streams; /* streams dropped from the table (--max-streams) */
 } lsogp_WireStats;
 
-/* The answer to an lsogp_Request (4424 bytes). */
+/* The answer to an lsogp_Request (4432 bytes). */
 typedef struct lsogp_Response {
     uint32_t version;
     uint32_t status; /* LSOGP_STATUS_* */
@@ -157,11 +158,11 @@ LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, x) == 40, "lsogp_Sample.x at 40");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, y) == 296, "lsogp_Sample.y at 296");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_Request) == 296, "lsogp_Request is 296 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Request, x) == 40, "lsogp_Request.x at 40");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 136, "lsogp_WireStats is 136 bytes");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 144, "lsogp_WireStats is 144 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, mean) == 48, "lsogp_Response.mean at 48");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, stats) == 4272, "lsogp_Response.stats at 4272");
-LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4408, "lsogp_Response.held_ns at 4408");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4424, "lsogp_Response is 4424 bytes");
+LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4416, "lsogp_Response.held_ns at 4416");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4432, "lsogp_Response is 4432 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_BatchHeader) == 40, "lsogp_BatchHeader is 40 bytes");
 
 #endif /* LSOGP_PROTOCOL_H */

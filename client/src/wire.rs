@@ -275,6 +275,9 @@ pub struct WireStats {
     /// Samples of a named stream whose `seq` was not above the stream's last (repeated, out
     /// of order or 0): counted, not learned.
     pub duplicates: u64,
+    /// Streams dropped from the service's table to keep it within `--max-streams` (the one
+    /// that sent least recently goes first).
+    pub evicted_streams: u64,
 }
 
 /// The answer to a [`Request`].
@@ -368,20 +371,20 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 17 * 8);
+        assert_eq!(size_of::<WireStats>(), 18 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8
         );
         assert_eq!(
             offset_of!(Response, learn_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8 + 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8 + 8
         );
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 17 * 8 + 16
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8 + 16
         );
     }
 }

@@ -43,7 +43,7 @@ fn program() -> (BTreeMap<String, usize>, String) {
         WireStats {
             received, learned, rejected, dropped, requests, bad_requests, leaves, basis_points,
             depth, uptime_ns, input_dim, output_dim, request_p50_ns, request_p99_ns,
-            request_max_ns, wait_mode, duplicates,
+            request_max_ns, wait_mode, duplicates, evicted_streams,
         }
         Response {
             version, status, kind, dx, dy, reserved, learned_total, stream_seq, server_ns, mean,

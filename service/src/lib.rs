@@ -45,7 +45,13 @@ pub struct Config {
     pub snapshot_every: Option<Duration>,
     /// How the service waits for work.
     pub wait: Wait,
+    /// Streams whose progress the service keeps (for read-your-writes and gap counting); a
+    /// new stream past this many evicts the one that sent least recently. At least 1.
+    pub max_streams: usize,
 }
+
+/// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
+pub const DEFAULT_MAX_STREAMS: usize = 4096;
 
 /// How the service waits for samples and requests.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -207,7 +213,14 @@ fn decode_snapshot(
     for i in 0..k {
         let o = 16 + n + 16 * i;
         let seq = u64_at(o + 8)?;
-        streams.insert(u64_at(o)?, Stream { seq, learn_ns: 0 });
+        streams.insert(
+            u64_at(o)?,
+            Stream {
+                seq,
+                learn_ns: 0,
+                last: 0,
+            },
+        );
     }
     Ok((model, streams))
 }
@@ -256,6 +269,7 @@ struct Counters {
     requests: u64,
     bad_requests: u64,
     duplicates: u64,
+    evicted_streams: u64,
 }
 
 /// Progress of one client stream.
@@ -265,6 +279,8 @@ struct Stream {
     seq: u64,
     /// Service time spent learning its last processed sample, ns (not in snapshots).
     learn_ns: u64,
+    /// `received` when the stream last sent (the eviction order; not in snapshots).
+    last: u64,
 }
 
 type ActiveReq = iceoryx2::active_request::ActiveRequest<ipc::Service, Request, (), Response, ()>;
@@ -284,6 +300,8 @@ struct State {
     wait_mode: u64,
     /// Rate limit of the "samples missing" warnings.
     gap_log: GapLog,
+    /// [`Config::max_streams`].
+    max_streams: usize,
 }
 
 /// Warnings about gaps in streams, at most one a second: a flood of dropped samples writes one
@@ -385,6 +403,7 @@ impl State {
             output_dim: self.model.output_dim() as u64,
             wait_mode: self.wait_mode,
             duplicates: c.duplicates,
+            evicted_streams: c.evicted_streams,
             ..WireStats::default()
         }
     }
@@ -423,7 +442,22 @@ impl State {
             self.counters.rejected = self.counters.rejected.saturating_add(1);
         }
         if s.stream_id != 0 {
+            if !self.streams.contains_key(&s.stream_id) && self.streams.len() >= self.max_streams {
+                // Evict the stream that sent least recently (a scan, only when a new stream
+                // arrives at the cap).
+                if let Some(old) = self
+                    .streams
+                    .iter()
+                    .min_by_key(|(_, st)| st.last)
+                    .map(|(&k, _)| k)
+                {
+                    self.streams.remove(&old);
+                    self.counters.evicted_streams = self.counters.evicted_streams.saturating_add(1);
+                }
+            }
+            let now = self.counters.received;
             let st = self.streams.entry(s.stream_id).or_default();
+            st.last = now;
             if s.seq > st.seq.saturating_add(1) {
                 let gap = s.seq - st.seq - 1;
                 self.counters.dropped = self.counters.dropped.saturating_add(gap);
@@ -693,6 +727,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
         wait_mode: u64::from(cfg.wait == Wait::Event),
         gap_log: GapLog::default(),
+        max_streams: cfg.max_streams.max(1),
     };
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
@@ -884,7 +919,16 @@ mod tests {
         }
         let streams = [(7u64, 30u64), (9, 4)]
             .into_iter()
-            .map(|(id, seq)| (id, Stream { seq, learn_ns: 0 }))
+            .map(|(id, seq)| {
+                (
+                    id,
+                    Stream {
+                        seq,
+                        learn_ns: 0,
+                        last: 0,
+                    },
+                )
+            })
             .collect();
         (m, streams)
     }
@@ -902,6 +946,7 @@ mod tests {
             request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap(),
             wait_mode: 0,
             gap_log: GapLog::default(),
+            max_streams: 3,
         }
     }
 
@@ -952,6 +997,32 @@ mod tests {
         assert_eq!((st.counters.duplicates, st.counters.learned), (4, 7));
         assert_eq!(st.counters.received, 11);
         assert_eq!(st.counters_only().duplicates, 4);
+    }
+
+    #[test]
+    fn the_stream_table_keeps_the_most_recent_streams_within_its_cap() {
+        // `state()` caps the table at 3 streams.
+        let mut st = state();
+        for id in 1..=3u64 {
+            st.on_sample(&sample(id, 1));
+        }
+        st.on_sample(&sample(1, 2)); // stream 1 is now the most recent
+        st.on_sample(&sample(4, 1)); // evicts stream 2, the least recent
+        assert_eq!(st.streams.len(), 3);
+        assert!(!st.streams.contains_key(&2));
+        assert_eq!(st.counters.evicted_streams, 1);
+        for id in 5..1005u64 {
+            st.on_sample(&sample(id, 1));
+        }
+        assert_eq!(st.streams.len(), 3);
+        assert_eq!(st.counters.evicted_streams, 1001);
+        let mut kept: Vec<u64> = st.streams.keys().copied().collect();
+        kept.sort_unstable();
+        assert_eq!(kept, [1002, 1003, 1004]);
+        // An evicted stream that sends again starts afresh (not a duplicate).
+        st.on_sample(&sample(2, 1));
+        assert_eq!(st.counters.duplicates, 0);
+        assert_eq!(st.counters_only().evicted_streams, 1002);
     }
 
     #[test]

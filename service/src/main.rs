@@ -43,6 +43,11 @@ struct ServeArgs {
     /// Period of the automatic snapshots, seconds (0: only on request and at exit).
     #[arg(long, default_value_t = 10.0)]
     snapshot_every: f64,
+    /// Client streams whose progress is kept (read-your-writes, gap counting, snapshots); a
+    /// new stream past this many evicts the one that sent least recently.
+    #[arg(long, default_value_t = lsogp_service::DEFAULT_MAX_STREAMS,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    max_streams: usize,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -106,6 +111,7 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
             let j = serde_json::json!({
                 "received": s.received, "learned": s.learned, "rejected": s.rejected,
                 "dropped": s.dropped, "duplicates": s.duplicates,
+                "evicted_streams": s.evicted_streams,
                 "requests": s.requests, "bad_requests": s.bad_requests,
                 "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
                 "uptime_s": s.uptime_ns as f64 * 1e-9,
@@ -187,6 +193,7 @@ fn main() -> Result<()> {
         params,
         snapshot: a.snapshot,
         snapshot_every: (a.snapshot_every > 0.0).then(|| Duration::from_secs_f64(a.snapshot_every)),
+        max_streams: a.max_streams,
         wait: match a.wait {
             Wait::Event => lsogp_service::Wait::Event,
             Wait::Spin => lsogp_service::Wait::Spin,

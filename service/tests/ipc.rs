@@ -460,6 +460,7 @@ fn config_file_and_ctl_stats() {
     }
     assert_eq!(j["learned"], 1);
     assert_eq!(j["duplicates"], 0);
+    assert_eq!(j["evicted_streams"], 0);
     // A configuration that does not validate is refused with a message.
     std::fs::write(&cfg, "input-dim = 5\noutput-dim = 2\nnu = -1\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))

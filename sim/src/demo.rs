@@ -62,6 +62,7 @@ pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Res
         params,
         snapshot: None,
         snapshot_every: None,
+        max_streams: lsogp_service::DEFAULT_MAX_STREAMS,
         wait: match wait {
             WaitMode::Event => lsogp_service::Wait::Event,
             WaitMode::Spin => lsogp_service::Wait::Spin,

@@ -83,7 +83,7 @@ class Request(ctypes.Structure):
 
 
 class WireStats(ctypes.Structure):
-    """Service counters (136 bytes)."""
+    """Service counters (144 bytes)."""
 
     _fields_ = [
         (name, ctypes.c_uint64)
@@ -105,6 +105,7 @@ class WireStats(ctypes.Structure):
             "request_max_ns",
             "wait_mode",
             "duplicates",
+            "evicted_streams",
         )
     ]
 
@@ -115,7 +116,7 @@ class WireStats(ctypes.Structure):
 
 
 class Response(ctypes.Structure):
-    """The answer to a :class:`Request` (4424 bytes)."""
+    """The answer to a :class:`Request` (4432 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),
