@@ -5,7 +5,9 @@
 use iceoryx2::prelude::*;
 
 /// Protocol version carried by every message. A mismatch is answered with
-/// [`Status::BadVersion`] (requests) or counted as rejected (samples).
+/// [`Status::BadVersion`] (requests) or counted as rejected (samples); a client built for
+/// another version whose payload sizes differ (version 2's `Response` was 4416 bytes) cannot
+/// open the services at all (iceoryx2 compares the type details).
 pub const PROTOCOL_VERSION: u32 = 3;
 /// Largest input dimension on the wire.
 pub const MAX_DX: usize = 32;
