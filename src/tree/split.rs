@@ -26,9 +26,9 @@
 //! children's copy is complete, and from then on the children answer in its place
 //! (`blend.rs`), so a region the robot enters meanwhile is learned by a child that can add
 //! points, not only projected by the full `P`; rebuilt children answer once installed.
-//! Projected children first become copies of `P`, a block of rows per operation; every projection `P` makes meanwhile
-//! is applied to the rows already copied, entry for entry as `P` applied it, so the finished
-//! copy equals `P` bit for bit. Then each operation removes one of the other side's points
+//! Projected children first become copies of `P`, a block of rows per operation; every
+//! projection `P` makes meanwhile is applied to the rows already copied, entry for entry as
+//! `P` applied it, so the finished copy equals `P` bit for bit. Then each operation removes one of the other side's points
 //! from a child by Eqs. 13–19: the parent's posterior projected onto the child's basis,
 //! keeping what the removed points and every projected sample taught. With
 //! [`ChildInit::Rebuild`] each operation adds one of the child's own points with the target
