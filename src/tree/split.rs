@@ -28,9 +28,10 @@
 //! points, not only projected by the full `P`; rebuilt children answer once installed.
 //! Projected children first become copies of `P`, a block of rows per operation; every
 //! projection `P` makes meanwhile is applied to the rows already copied, entry for entry as
-//! `P` applied it, so the finished copy equals `P` bit for bit. Then each operation removes one of the other side's points
-//! from a child by Eqs. 13–19: the parent's posterior projected onto the child's basis,
-//! keeping what the removed points and every projected sample taught. With
+//! `P` applied it, so the finished copy equals `P` bit for bit. Then each operation removes
+//! one of the other side's points from a child by Eqs. 13–19: the parent's posterior
+//! projected onto the child's basis, keeping what the removed points and every projected
+//! sample taught. With
 //! [`ChildInit::Rebuild`] each operation adds one of the child's own points with the target
 //! the parent stored for it: the exact GP on those points (what `P` only projected is lost).
 //! A sample that reaches `P` once the copy is done is also learned by the child on its side
