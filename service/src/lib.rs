@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 
 mod snapshot;
 
-use snapshot::{decode_snapshot, encode_snapshot};
+use snapshot::encode_snapshot;
 pub use snapshot::{read_snapshot, remove_stale_temporaries, write_atomically};
 
 use iceoryx2::prelude::*;
@@ -565,14 +565,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     let mut evicted_at_restore = 0u64;
     let (model, mut streams) = match &cfg.snapshot {
         Some(path) if path.exists() => {
-            let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
-                path: path.clone(),
-                reason: e.to_string(),
-            })?;
-            let (m, s) = decode_snapshot(&b, dx, dy).map_err(|reason| ServiceError::Snapshot {
-                path: path.clone(),
-                reason,
-            })?;
+            let (m, s) = snapshot::read_with_streams(path, dx, dy)?;
             tracing::info!(path = %path.display(), learned = m.learned(), leaves = m.leaf_count(), "restored snapshot");
             (m, s)
         }

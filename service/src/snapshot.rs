@@ -146,16 +146,21 @@ pub(crate) fn decode_snapshot(
 
 /// Restore a snapshot for a model of dimensions `(dx, dy)`.
 pub fn read_snapshot(path: &Path, dx: usize, dy: usize) -> Result<Lsogp, ServiceError> {
-    let b = std::fs::read(path).map_err(|e| ServiceError::Snapshot {
+    read_with_streams(path, dx, dy).map(|(m, _)| m)
+}
+
+/// The model and the per-stream progress of the snapshot at `path`; errors name the file.
+pub(crate) fn read_with_streams(
+    path: &Path,
+    dx: usize,
+    dy: usize,
+) -> Result<(Lsogp, HashMap<u64, Stream>), ServiceError> {
+    let err = |reason: String| ServiceError::Snapshot {
         path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    decode_snapshot(&b, dx, dy)
-        .map(|(m, _)| m)
-        .map_err(|reason| ServiceError::Snapshot {
-            path: path.to_path_buf(),
-            reason,
-        })
+        reason,
+    };
+    let b = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    decode_snapshot(&b, dx, dy).map_err(err)
 }
 
 #[cfg(test)]

@@ -124,15 +124,7 @@ impl Lsogp {
         if answered == 1 {
             // One expert, of weight exactly 1 (the gate weights sum to 1) and weight gradient 0
             // to rounding: its own answer, bit for bit (`τμ / τ` would round it), in slot 0.
-            for j in 0..dy {
-                let o = if no == 1 { 0 } else { j };
-                mean[j] = ws.emean[j];
-                var[j] = ws.evar[o];
-                if grads {
-                    ws.gm[j * dx..(j + 1) * dx].copy_from_slice(&ws.egm[j * dx..(j + 1) * dx]);
-                    ws.gv[j * dx..(j + 1) * dx].copy_from_slice(&ws.egv[o * dx..(o + 1) * dx]);
-                }
-            }
+            ws.answer_alone(dy, dx, no, mean, var, grads);
             return clamps;
         }
         for j in 0..dy {

@@ -239,18 +239,7 @@ impl Lsogp {
             self.query_clamps.fetch_add(clamps, Ordering::Relaxed);
         }
         if ne == 1 {
-            mean.copy_from_slice(&ws.emean[..dy]);
-            for j in 0..dy {
-                var[j] = ws.evar[if no == 1 { 0 } else { j }];
-            }
-            if grads {
-                ws.gm.copy_from_slice(&ws.egm[..dy * dx]);
-                for j in 0..dy {
-                    let o = if no == 1 { 0 } else { j };
-                    let (src, dst) = (o * dx, j * dx);
-                    ws.gv[dst..dst + dx].copy_from_slice(&ws.egv[src..src + dx]);
-                }
-            }
+            ws.answer_alone(dy, dx, no, mean, var, grads);
             return Ok(());
         }
         ws.combine(prior, dy, dx, no, mean, var, grads);
@@ -291,6 +280,28 @@ pub struct Workspace {
 }
 
 impl Workspace {
+    /// The answer of the expert in slot 0 alone, bit for bit: its mean and variance into
+    /// `mean` and `var` and, with `grads`, its gradients into `gm` and `gv`.
+    pub(super) fn answer_alone(
+        &mut self,
+        dy: usize,
+        dx: usize,
+        no: usize,
+        mean: &mut [f64],
+        var: &mut [f64],
+        grads: bool,
+    ) {
+        mean.copy_from_slice(&self.emean[..dy]);
+        for j in 0..dy {
+            let o = if no == 1 { 0 } else { j };
+            var[j] = self.evar[o];
+            if grads {
+                self.gm[j * dx..(j + 1) * dx].copy_from_slice(&self.egm[j * dx..(j + 1) * dx]);
+                self.gv[j * dx..(j + 1) * dx].copy_from_slice(&self.egv[o * dx..(o + 1) * dx]);
+            }
+        }
+    }
+
     /// Scratch sized for `model` (its `r_max`, dimensions and mixture size).
     pub fn new(model: &Lsogp) -> Self {
         let p = model.params.params();
