@@ -286,13 +286,18 @@ pub fn run(a: Args) -> Result<String> {
                 })?,
         );
         let mut remote = Client::connect(&name, Duration::from_secs(10))?;
+        // The warm-up goes through the acknowledged ingest: published back to back, 5000
+        // samples would overflow the service's 4096-sample buffer while it learns (that, not
+        // the 1 kHz stream, was where the earlier reports' drops came from).
         let mut traj = Trajectory::new(7, false);
-        let mut last = 0;
+        let (mut wx, mut wy) = (Vec::new(), Vec::new());
         for _ in 0..a.warmup {
             let (x, y) = traj.next_sample();
-            last = remote.learn(&x, &y)?;
+            wx.extend_from_slice(&x);
+            wy.extend_from_slice(&y);
         }
-        remote.predict(&[0.0; 7], Some(last), &mut est)?;
+        remote.learn_batch(&wx, &wy)?;
+        remote.predict(&[0.0; 7], None, &mut est)?;
         // Idle CPU of the service over 3 s with no traffic.
         let pid = svc.0.id();
         let c0 = cpu_seconds(pid);

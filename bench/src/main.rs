@@ -17,6 +17,9 @@
 //!   1000-point batch round trips over iceoryx2 at fixed request rates (100 Hz, 1 kHz, 10 kHz,
 //!   back to back), idle and while a 1 kHz sample stream is learned, against the same calls in
 //!   process; writes `.hgrm` files, a table and percentile plots.
+//! - `soak` runs the service under two 1 kHz streams, a 1 kHz query client and a 10 Hz batch
+//!   client for a long time, kills it with SIGKILL and restarts it from its snapshot every
+//!   minute, and reports drops, probe answers after each restart, RSS and latency.
 //!
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
 //! micro-benchmarks are criterion benches in `benches/kernels.rs`.
@@ -31,6 +34,7 @@ mod latency;
 mod replay;
 mod report;
 mod scaling;
+mod soak;
 mod stream;
 
 use clap::{Parser, Subcommand};
@@ -58,6 +62,9 @@ enum Cmd {
     Accuracy(accuracy::Args),
     /// Run scaling, accuracy and latency at report size and write bench/RESULTS.md.
     Report(report::Args),
+    /// The service under load for a long time, killed and restarted from its snapshot:
+    /// drops, probe answers, RSS and latency.
+    Soak(soak::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -70,5 +77,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),
         Cmd::Accuracy(a) => accuracy::run(&a).map(|_| ()),
         Cmd::Report(a) => report::run(&a),
+        Cmd::Soak(a) => soak::run(&a),
     }
 }

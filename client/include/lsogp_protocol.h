@@ -5,17 +5,22 @@
  * (client/tests/c_header.rs) compiles a C program against it with gcc and compares every size,
  * alignment and offset with Rust's.
  *
- * Services for model name N (iceoryx2 0.10, ipc service type):
+ * Services for model name N (iceoryx2 0.10, ipc service type). The service creates them
+ * with maxima from its --max-clients M (default 16); an opener's maxima are lower bounds, so
+ * a client asks for none (only safe overflow must match):
  *   N/samples  publish-subscribe, payload lsogp_Sample (type name "lsogp::Sample"),
- *              max publishers 16, max subscribers 4, subscriber buffer 4096, history 0,
+ *              M publishers, max subscribers 4, subscriber buffer 4096, history 0,
  *              safe overflow on.
  *   N/query    request-response, request lsogp_Request ("lsogp::Request"), response
- *              lsogp_Response ("lsogp::Response"), max clients 16, max servers 2, active
- *              requests per client 4, response buffer 2.
+ *              lsogp_Response ("lsogp::Response"), M + 2 clients (2 for control
+ *              connections), max servers 2, active requests per client 4, response buffer 2.
  *   N/batch    request-response, [double] slices with user header lsogp_BatchHeader
- *              ("lsogp::BatchHeader") on both sides, the same limits as N/query.
- *   N/wake     event, max notifiers 32, max listeners 2; notify event id 1 after a sample and
- *              2 after a request when the service reports wait_mode 1 (event).
+ *              ("lsogp::BatchHeader") on both sides, M clients, otherwise as N/query.
+ *   N/ingest   request-response, request a [double] slice with user header
+ *              lsogp_IngestHeader ("lsogp::IngestHeader"), response lsogp_IngestHeader,
+ *              M + 2 clients, otherwise as N/query.
+ *   N/wake     event, 2 (M + 2) notifiers, max listeners 2; notify event id 1 after a sample
+ *              and 2 after a request when the service reports wait_mode 1 (event).
  * iceoryx2 matches payload types by type name, size and alignment: use these names when you
  * open the services from C or C++.
  */
@@ -37,15 +42,14 @@ extern "C" {
 #define LSOGP_EVENT_SAMPLE 1u
 #define LSOGP_EVENT_REQUEST 2u
 
-/* iceoryx2 service settings (every participant must open the services with these). */
-#define LSOGP_SAMPLES_MAX_PUBLISHERS 16
+/* iceoryx2 service settings the service creates (openers' maxima are lower bounds). */
+#define LSOGP_DEFAULT_MAX_CLIENTS 16
+#define LSOGP_CONTROL_CONNECTIONS 2
 #define LSOGP_SAMPLES_MAX_SUBSCRIBERS 4
 #define LSOGP_SAMPLES_BUFFER 4096
-#define LSOGP_QUERY_MAX_CLIENTS 16
 #define LSOGP_QUERY_MAX_SERVERS 2
 #define LSOGP_QUERY_MAX_ACTIVE_REQUESTS 4
 #define LSOGP_QUERY_RESPONSE_BUFFER 2
-#define LSOGP_WAKE_MAX_NOTIFIERS 32
 #define LSOGP_WAKE_MAX_LISTENERS 2
 /* A batch client's initial slice length, in doubles (the largest request). */
 #define LSOGP_BATCH_MAX_SLICE_LEN (LSOGP_MAX_BATCH * LSOGP_MAX_DX)
@@ -145,6 +149,24 @@ typedef struct lsogp_BatchHeader {
     uint64_t server_ns;     /* responses */
 } lsogp_BatchHeader;
 
+/* User header of N/ingest requests (payload: n rows of dx inputs then dy outputs), and the
+ * whole response (80 bytes). Row i has seq first_seq + i of stream_id. */
+typedef struct lsogp_IngestHeader {
+    uint32_t version;
+    uint32_t status; /* responses */
+    uint32_t n;      /* rows, at most LSOGP_MAX_BATCH */
+    uint32_t dx;
+    uint32_t dy;
+    uint32_t reserved;
+    uint64_t stream_id;
+    uint64_t first_seq;
+    uint64_t learned;       /* responses */
+    uint64_t rejected;      /* responses */
+    uint64_t duplicates;    /* responses */
+    uint64_t learned_total; /* responses */
+    uint64_t server_ns;     /* responses */
+} lsogp_IngestHeader;
+
 #ifdef __cplusplus
 }
 #define LSOGP_STATIC_ASSERT(c, m) static_assert(c, m)
@@ -164,5 +186,6 @@ LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, stats) == 4272, "lsogp_Response.sta
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4416, "lsogp_Response.held_ns at 4416");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4432, "lsogp_Response is 4432 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_BatchHeader) == 40, "lsogp_BatchHeader is 40 bytes");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_IngestHeader) == 80, "lsogp_IngestHeader is 80 bytes");
 
 #endif /* LSOGP_PROTOCOL_H */

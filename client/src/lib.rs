@@ -22,7 +22,17 @@
 //! # Ok(()) }
 //! ```
 
+mod ingest;
+mod services;
 pub mod wire;
+
+pub use ingest::{IngestReport, INGEST_ATTEMPTS};
+use services::ipc;
+pub use services::{
+    cleanup_dead_nodes, open_batch, open_ingest, open_query, open_samples, open_wake,
+    quiet_iceoryx2_logs, service_exists, Access, BatchFactory, IngestFactory, QueryFactory,
+    SamplesFactory, WakeFactory,
+};
 
 /// The repository README's examples, compiled and run as doc tests here (they use this crate
 /// and the core; the core itself has no IPC dependency, not even to test its README).
@@ -35,8 +45,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use lsogp::{Estimate, Learner};
 use wire::{
-    BatchHeader, Kind, Request, Response, Sample, Status, WireStats, MAX_BATCH, MAX_DX, MAX_DY,
-    PROTOCOL_VERSION,
+    BatchHeader, IngestHeader, Kind, Request, Response, Sample, Status, WireStats, MAX_BATCH,
+    MAX_DX, MAX_DY, PROTOCOL_VERSION,
 };
 
 /// Why a client call failed.
@@ -74,10 +84,35 @@ pub enum ClientError {
     /// SIGINT or SIGTERM arrived while [`Client::connect`] was waiting for the service.
     #[error("interrupted while waiting for the service")]
     Interrupted,
-}
-
-fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
-    ClientError::Ipc(format!("{e:?}"))
+    /// The service is at one of its capacity limits (`lsogp-service --max-clients`): close
+    /// another client or start the service with a higher limit. A control connection
+    /// ([`Client::connect_control`], used by `lsogp-service ctl`) has slots of its own.
+    #[error(
+        "the service accepts at most {max} {what}, and all are taken (close a client, or \
+         start lsogp-service with a higher --max-clients)"
+    )]
+    CapacityExceeded {
+        /// Which limit: `publishers on N/samples`, `clients on N/query`, ….
+        what: &'static str,
+        /// The limit (0 when the service could not be asked).
+        max: usize,
+    },
+    /// [`Client::learn_batch`] got no answer to one of its requests, sent
+    /// [`INGEST_ATTEMPTS`] times: `report` covers the rows acknowledged before it
+    /// (`report.rows` of them, from the first). Call `learn_batch` again with the rows from
+    /// `report.rows` on: the unanswered request's rows keep their seqs, so whatever of them
+    /// the service did learn is not learned twice.
+    #[error("learn_batch: no answer within {timeout:?}; the first {} rows were acknowledged", report.rows)]
+    IngestTimeout {
+        /// The per-attempt timeout.
+        timeout: Duration,
+        /// What the acknowledged requests did.
+        report: IngestReport,
+    },
+    /// A control connection ([`Client::connect_control`]) publishes no samples and makes no
+    /// batch predictions; it learns through [`Client::learn_batch`] only.
+    #[error("{0} is not available on a control connection (use Client::connect)")]
+    ControlConnection(&'static str),
 }
 
 type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
@@ -85,31 +120,34 @@ type Notifier = iceoryx2::port::notifier::Notifier<ipc::Service>;
 type BatchClient =
     iceoryx2::port::client::Client<ipc::Service, [f64], BatchHeader, [f64], BatchHeader>;
 type ReqClient = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
-type SamplesFactory =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Sample, ()>;
-type QueryFactory = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    Request,
-    (),
-    Response,
-    (),
->;
+type IngestClient =
+    iceoryx2::port::client::Client<ipc::Service, [f64], IngestHeader, IngestHeader, ()>;
 
 /// A connection to one learner service. Not `Send` (iceoryx2 ports are not).
 pub struct Client {
     name: String,
     timeout: Duration,
     _node: Node<ipc::Service>,
-    publisher: Pub,
+    /// `None` on a control connection.
+    publisher: Option<Pub>,
     client: ReqClient,
     stream_id: u64,
     seq: u64,
+    /// The stream of [`Client::learn_batch`]'s rows, apart from the published samples' (an
+    /// acknowledged row must not overtake a published sample still queued, which the
+    /// duplicate rule would then drop).
+    ingest_stream_id: u64,
+    /// The last seq of the ingest stream handed out.
+    ingest_seq: u64,
     dims: (usize, usize),
     last: Response,
     /// Set when the service waits on events: every sample and request is followed by a
     /// notification on `N/wake`.
     wake: Option<Notifier>,
-    batch: BatchClient,
+    /// `None` on a control connection.
+    batch: Option<BatchClient>,
+    /// Created at the first [`Client::learn_batch`].
+    ingest: Option<IngestClient>,
     /// Origin of the samples' monotonic timestamps.
     epoch: Instant,
     /// The two services, kept to see whether the learner's ports are present.
@@ -128,122 +166,12 @@ impl std::fmt::Debug for Client {
     }
 }
 
-/// Whether a participant only opens a service (clients) or may create it (the learner).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Access {
-    /// Open an existing service; fail if there is none.
-    Open,
-    /// Open it, or create it if it does not exist yet.
-    OpenOrCreate,
-}
-
-/// Open the sample service with the protocol's settings.
-pub fn open_samples(
-    node: &Node<ipc::Service>,
-    name: &str,
-    access: Access,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Sample, ()>,
-    ClientError,
-> {
-    use wire::settings::*;
-    let sname: ServiceName = wire::samples_service(name)
-        .as_str()
-        .try_into()
-        .map_err(ipc)?;
-    let b = node
-        .service_builder(&sname)
-        .publish_subscribe::<Sample>()
-        .max_publishers(SAMPLES_MAX_PUBLISHERS)
-        .max_subscribers(SAMPLES_MAX_SUBSCRIBERS)
-        .subscriber_max_buffer_size(SAMPLES_BUFFER)
-        .history_size(0)
-        .enable_safe_overflow(true);
-    match access {
-        Access::Open => b.open().map_err(ipc),
-        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
-    }
-}
-
-/// Open the query service with the protocol's settings.
-pub fn open_query(
-    node: &Node<ipc::Service>,
-    name: &str,
-    access: Access,
-) -> Result<
-    iceoryx2::service::port_factory::request_response::PortFactory<
-        ipc::Service,
-        Request,
-        (),
-        Response,
-        (),
-    >,
-    ClientError,
-> {
-    use wire::settings::*;
-    let qname: ServiceName = wire::query_service(name).as_str().try_into().map_err(ipc)?;
-    let b = node
-        .service_builder(&qname)
-        .request_response::<Request, Response>()
-        .max_clients(QUERY_MAX_CLIENTS)
-        .max_servers(QUERY_MAX_SERVERS)
-        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER);
-    match access {
-        Access::Open => b.open().map_err(ipc),
-        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
-    }
-}
-
-/// The port factory of `N/batch`.
-pub type BatchFactory = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    [f64],
-    BatchHeader,
-    [f64],
-    BatchHeader,
->;
-
-/// Open the batch prediction service with the protocol's settings.
-pub fn open_batch(
-    node: &Node<ipc::Service>,
-    name: &str,
-    access: Access,
-) -> Result<BatchFactory, ClientError> {
-    use wire::settings::*;
-    let bname: ServiceName = wire::batch_service(name).as_str().try_into().map_err(ipc)?;
-    let b = node
-        .service_builder(&bname)
-        .request_response::<[f64], [f64]>()
-        .request_user_header::<BatchHeader>()
-        .response_user_header::<BatchHeader>()
-        .max_clients(QUERY_MAX_CLIENTS)
-        .max_servers(QUERY_MAX_SERVERS)
-        .max_active_requests_per_client(QUERY_MAX_ACTIVE_REQUESTS)
-        .max_response_buffer_size(QUERY_RESPONSE_BUFFER);
-    match access {
-        Access::Open => b.open().map_err(ipc),
-        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
-    }
-}
-
-/// Open the wake-up event service (event mode) with the protocol's settings.
-pub fn open_wake(
-    node: &Node<ipc::Service>,
-    name: &str,
-    access: Access,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, ClientError> {
-    use wire::settings::*;
-    let ename: ServiceName = wire::wake_service(name).as_str().try_into().map_err(ipc)?;
-    let b = node
-        .service_builder(&ename)
-        .event()
-        .max_notifiers(WAKE_MAX_NOTIFIERS)
-        .max_listeners(WAKE_MAX_LISTENERS);
-    match access {
-        Access::Open => b.open().map_err(ipc),
-        Access::OpenOrCreate => b.open_or_create().map_err(ipc),
-    }
+/// splitmix64's output function, never 0.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (z ^ (z >> 31)).max(1)
 }
 
 fn random_stream_id() -> u64 {
@@ -252,69 +180,55 @@ fn random_stream_id() -> u64 {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64);
-    let mut z = nanos ^ (u64::from(std::process::id()) << 32) ^ (&t as *const _ as u64);
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    (z ^ (z >> 31)).max(1)
+    mix(nanos ^ (u64::from(std::process::id()) << 32) ^ (&t as *const _ as u64))
 }
 
-/// Remove the iceoryx2 resources of nodes whose processes died (a `kill -9` leaves them
-/// behind, and with them a dead service's ports). Returns how many nodes were removed.
-pub fn cleanup_dead_nodes() -> usize {
-    let mut removed = 0;
-    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            if view.try_remove_stale_resources().is_ok() {
-                removed += 1;
-            }
-        }
-        CallbackProgression::Continue
-    });
-    removed
-}
-
-/// Let iceoryx2 log only errors unless the environment variable `IOX2_LOG_LEVEL` says
-/// otherwise (its default level warns on every start that no config file was found, which
-/// is the normal case: the protocol sets every service setting itself).
-pub fn quiet_iceoryx2_logs() {
-    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-}
-
-/// Whether any of the four services of model `name` (`N/samples`, `N/query`, `N/batch`,
-/// `N/wake`) exists: a running service, or a client still holding them open. After every
-/// participant has exited (or its dead node was cleaned up) this is `false`.
-pub fn service_exists(name: &str) -> bool {
-    use iceoryx2::service::messaging_pattern::MessagingPattern as P;
-    let cfg = iceoryx2::config::Config::global_config();
-    [
-        (wire::samples_service(name), P::PublishSubscribe),
-        (wire::query_service(name), P::RequestResponse),
-        (wire::batch_service(name), P::RequestResponse),
-        (wire::wake_service(name), P::Event),
-    ]
-    .iter()
-    .any(|(n, p)| {
-        ServiceName::new(n)
-            .ok()
-            .and_then(|sn| ipc::Service::does_exist(&sn, cfg, *p).ok())
-            .unwrap_or(false)
-    })
+/// The error of creating a port: a full service is [`ClientError::CapacityExceeded`].
+fn port_error<E: std::fmt::Debug>(e: E, full: bool, what: &'static str, max: usize) -> ClientError {
+    if full {
+        ClientError::CapacityExceeded { what, max }
+    } else {
+        ipc(e)
+    }
 }
 
 impl Client {
     /// Connect to the service `name`, waiting up to `timeout` for it to appear; `timeout` is
-    /// also the default per-call timeout.
+    /// also the default per-call timeout. Takes one of the service's `--max-clients` slots
+    /// (a publisher on `N/samples` and a client on `N/query` and `N/batch`); with every slot
+    /// taken it fails at once with [`ClientError::CapacityExceeded`].
     pub fn connect(name: &str, timeout: Duration) -> Result<Self, ClientError> {
+        Self::open(name, timeout, false)
+    }
+
+    /// Connect without publishing: a client on `N/query` from the slots the service keeps
+    /// for control connections ([`wire::settings::CONTROL_CONNECTIONS`], beyond
+    /// `--max-clients`), so an operator's `lsogp-service ctl` works while every client slot
+    /// is taken. It predicts, answers stats, snapshot and reset, and learns through
+    /// [`Client::learn_batch`]; [`Learner::learn`] and [`Client::predict_batch`] fail with
+    /// [`ClientError::ControlConnection`].
+    pub fn connect_control(name: &str, timeout: Duration) -> Result<Self, ClientError> {
+        Self::open(name, timeout, true)
+    }
+
+    fn open(name: &str, timeout: Duration, control: bool) -> Result<Self, ClientError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(ipc)?;
         let deadline = Instant::now() + timeout;
         let (samples, query, batch) = loop {
-            match (
+            let opened = (
                 open_samples(&node, name, Access::Open),
                 open_query(&node, name, Access::Open),
-                open_batch(&node, name, Access::Open),
-            ) {
+                if control {
+                    Ok(None)
+                } else {
+                    open_batch(&node, name, Access::Open).map(Some)
+                },
+            );
+            match opened {
                 (Ok(s), Ok(q), Ok(b)) => break (s, q, b),
+                (Err(e @ ClientError::CapacityExceeded { .. }), _, _)
+                | (_, Err(e @ ClientError::CapacityExceeded { .. }), _)
+                | (_, _, Err(e @ ClientError::CapacityExceeded { .. })) => return Err(e),
                 _ if Instant::now() >= deadline => {
                     return Err(ClientError::ServiceNotFound {
                         name: name.to_string(),
@@ -331,13 +245,38 @@ impl Client {
                 }
             }
         };
-        let publisher = samples.publisher_builder().create().map_err(ipc)?;
-        let client = query.client_builder().create().map_err(ipc)?;
-        let batch = batch
-            .client_builder()
-            .initial_max_slice_len(MAX_BATCH * MAX_DX)
-            .create()
-            .map_err(ipc)?;
+        // The publisher first: it is what `--max-clients` counts, so a client past the limit
+        // fails here without taking one of the control connections' query slots.
+        let (publisher, batch) = match batch {
+            None => (None, None),
+            Some(batch) => {
+                use iceoryx2::port::publisher::PublisherCreateError as P;
+                use iceoryx2::service::port_factory::client::ClientCreateError as C;
+                let max = samples.static_config().max_publishers();
+                let publisher = samples.publisher_builder().create().map_err(|e| {
+                    let full = matches!(e, P::ExceedsMaxSupportedPublishers);
+                    port_error(e, full, "publishers on N/samples", max)
+                })?;
+                let max = batch.static_config().max_clients();
+                let batch = batch
+                    .client_builder()
+                    .initial_max_slice_len(MAX_BATCH * MAX_DX)
+                    .create()
+                    .map_err(|e| {
+                        let full = matches!(e, C::ExceedsMaxSupportedClients);
+                        port_error(e, full, "clients on N/batch", max)
+                    })?;
+                (Some(publisher), Some(batch))
+            }
+        };
+        let client = {
+            use iceoryx2::service::port_factory::client::ClientCreateError as C;
+            let max = query.static_config().max_clients();
+            query.client_builder().create().map_err(|e| {
+                let full = matches!(e, C::ExceedsMaxSupportedClients);
+                port_error(e, full, "clients on N/query", max)
+            })?
+        };
         // A request sent before the server port exists reaches no one, and a sample published
         // before the subscriber exists is lost: wait until the service's ports are up.
         while query.dynamic_config().number_of_servers() == 0
@@ -350,6 +289,7 @@ impl Client {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
+        let stream_id = random_stream_id();
         let mut c = Self {
             samples,
             query,
@@ -358,12 +298,15 @@ impl Client {
             _node: node,
             publisher,
             client,
-            stream_id: random_stream_id(),
+            stream_id,
             seq: 0,
+            ingest_stream_id: mix(stream_id ^ 0x696e_6765_7374),
+            ingest_seq: 0,
             dims: (0, 0),
             last: Response::default(),
             wake: None,
             batch,
+            ingest: None,
             epoch: Instant::now(),
         };
         // An event-mode service wakes at least every 10 ms, so this first call is answered
@@ -371,10 +314,20 @@ impl Client {
         let s = c.stats()?;
         c.dims = (s.input_dim as usize, s.output_dim as usize);
         if s.wait_mode == 1 {
-            let wake = open_wake(&c._node, name, Access::Open)?;
-            c.wake = Some(wake.notifier_builder().create().map_err(ipc)?);
+            c.wake = Some(c.notifier()?);
         }
         Ok(c)
+    }
+
+    /// A notifier on `N/wake`.
+    fn notifier(&self) -> Result<Notifier, ClientError> {
+        use iceoryx2::port::notifier::NotifierCreateError as N;
+        let wake = open_wake(&self._node, &self.name, Access::Open)?;
+        let max = wake.static_config().max_notifiers();
+        wake.notifier_builder().create().map_err(|e| {
+            let full = matches!(e, N::ExceedsMaxSupportedNotifiers);
+            port_error(e, full, "notifiers on N/wake", max)
+        })
     }
 
     /// The model name this client talks to.
@@ -456,8 +409,7 @@ impl Client {
         let s = self.stats()?;
         self.dims = (s.input_dim as usize, s.output_dim as usize);
         if s.wait_mode == 1 && self.wake.is_none() {
-            let wake = open_wake(&self._node, &self.name, Access::Open)?;
-            self.wake = Some(wake.notifier_builder().create().map_err(ipc)?);
+            self.wake = Some(self.notifier()?);
         } else if s.wait_mode != 1 {
             self.wake = None;
         }
@@ -551,8 +503,11 @@ impl Client {
                 got: means.len().min(vars.len()),
             });
         }
+        let Some(batch) = &self.batch else {
+            return Err(ClientError::ControlConnection("predict_batch"));
+        };
         let start = Instant::now();
-        let mut req = self.batch.loan_slice_uninit(xs.len()).map_err(ipc)?;
+        let mut req = batch.loan_slice_uninit(xs.len()).map_err(ipc)?;
         *req.user_header_mut() = BatchHeader {
             version: PROTOCOL_VERSION,
             n: n as u32,
@@ -670,8 +625,11 @@ impl Learner for Client {
                 got: y.len(),
             });
         }
+        let Some(publisher) = &self.publisher else {
+            return Err(ClientError::ControlConnection("learn"));
+        };
         // Loaned in shared memory (default-initialised) and filled in place.
-        let mut sample = self.publisher.loan().map_err(ipc)?;
+        let mut sample = publisher.loan().map_err(ipc)?;
         let s = sample.payload_mut();
         s.version = PROTOCOL_VERSION;
         s.dx = dx as u32;

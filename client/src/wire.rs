@@ -14,27 +14,70 @@ pub const MAX_DX: usize = 32;
 /// Largest output dimension on the wire.
 pub const MAX_DY: usize = 8;
 
-/// iceoryx2 service settings. Every participant must use the same values, since opening a
-/// service with other settings fails.
+/// iceoryx2 service settings. The service creates the services with them; an opener's maxima
+/// are lower bounds (iceoryx2 opens a service whose maxima are at least the ones asked for),
+/// so clients ask for what one client needs, and booleans (safe overflow) must match.
 pub mod settings {
-    /// `N/samples`: publishers (one per streaming client).
-    pub const SAMPLES_MAX_PUBLISHERS: usize = 16;
+    /// Default of `lsogp-service --max-clients`: clients that stream and query at once.
+    pub const DEFAULT_MAX_CLIENTS: usize = 16;
+    /// Query and ingest client slots the service keeps beyond `--max-clients` for control
+    /// connections (`lsogp-service ctl`, [`crate::Client::connect_control`]), which publish
+    /// nothing: with every client slot taken, `ctl` still connects.
+    pub const CONTROL_CONNECTIONS: usize = 2;
     /// `N/samples`: subscribers (the service, plus monitors).
     pub const SAMPLES_MAX_SUBSCRIBERS: usize = 4;
     /// `N/samples`: subscriber buffer, samples. 4096 is 4 s of a 1 kHz stream.
     pub const SAMPLES_BUFFER: usize = 4096;
-    /// `N/query`: clients.
-    pub const QUERY_MAX_CLIENTS: usize = 16;
-    /// `N/query`: servers (the one learner).
+    /// `N/query`, `N/batch`, `N/ingest`: servers (the one learner).
     pub const QUERY_MAX_SERVERS: usize = 2;
-    /// `N/query`: requests in flight per client.
+    /// `N/query`, `N/batch`, `N/ingest`: requests in flight per client.
     pub const QUERY_MAX_ACTIVE_REQUESTS: usize = 4;
-    /// `N/query`: response buffer per pending response.
+    /// `N/query`, `N/batch`, `N/ingest`: response buffer per pending response.
     pub const QUERY_RESPONSE_BUFFER: usize = 2;
-    /// `N/wake`: notifiers (one per client).
-    pub const WAKE_MAX_NOTIFIERS: usize = 32;
     /// `N/wake`: listeners (the service).
     pub const WAKE_MAX_LISTENERS: usize = 2;
+
+    /// The maxima the service creates for `max_clients` clients (`lsogp-service
+    /// --max-clients`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub struct Capacity {
+        /// Clients that stream: publishers on `N/samples`, clients on `N/batch`.
+        pub max_clients: usize,
+    }
+
+    impl Default for Capacity {
+        fn default() -> Self {
+            Self {
+                max_clients: DEFAULT_MAX_CLIENTS,
+            }
+        }
+    }
+
+    impl Capacity {
+        /// `N/samples` publishers: one per client.
+        pub fn publishers(self) -> usize {
+            self.max_clients.max(1)
+        }
+        /// `N/batch` clients: one per client.
+        pub fn batch_clients(self) -> usize {
+            self.max_clients.max(1)
+        }
+        /// `N/query` and `N/ingest` clients: one per client, plus
+        /// [`CONTROL_CONNECTIONS`].
+        pub fn query_clients(self) -> usize {
+            self.max_clients.max(1) + CONTROL_CONNECTIONS
+        }
+        /// `N/wake` notifiers: one per client or control connection, twice over (a client
+        /// being replaced may hold one while its successor opens another).
+        pub fn notifiers(self) -> usize {
+            2 * self.query_clients()
+        }
+        /// Processes (iceoryx2 nodes) that may open each service: every client and control
+        /// connection, the servers and the subscribers.
+        pub fn nodes(self) -> usize {
+            self.query_clients() + QUERY_MAX_SERVERS + SAMPLES_MAX_SUBSCRIBERS
+        }
+    }
 }
 
 /// Name of the sample stream service for model name `name`.
@@ -77,6 +120,48 @@ pub struct BatchHeader {
     /// Samples learned in total (responses).
     pub learned_total: u64,
     /// Service time, ns (responses).
+    pub server_ns: u64,
+}
+
+/// Name of the acknowledged ingest service for model name `name`.
+pub fn ingest_service(name: &str) -> String {
+    format!("{name}/ingest")
+}
+
+/// The request's user header and the whole response on `N/ingest` (request-response, request
+/// payload an `[f64]` slice of `n` rows of `dx` inputs then `dy` outputs, response payload
+/// this struct). The service learns the rows in order, under the duplicate rule of
+/// `N/samples` with row `i` taking seq `first_seq + i` of `stream_id` (so a request sent
+/// again after a lost answer is not learned twice), and answers when every row is processed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("lsogp::IngestHeader")]
+#[repr(C)]
+pub struct IngestHeader {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// A [`Status`] (responses; 0 in requests).
+    pub status: u32,
+    /// Rows, at most [`MAX_BATCH`].
+    pub n: u32,
+    /// Input dimension.
+    pub dx: u32,
+    /// Output dimension.
+    pub dy: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// The stream the rows belong to (non-zero: duplicates are detected; 0: none).
+    pub stream_id: u64,
+    /// Seq of the first row; row `i` has `first_seq + i`.
+    pub first_seq: u64,
+    /// Rows learned (responses).
+    pub learned: u64,
+    /// Rows refused by the model: non-finite or too large values (responses).
+    pub rejected: u64,
+    /// Rows whose seq the stream had already processed: not learned (responses).
+    pub duplicates: u64,
+    /// Samples learned in total after the last row (responses).
+    pub learned_total: u64,
+    /// Service time from receipt to answer, ns (responses).
     pub server_ns: u64,
 }
 
@@ -375,6 +460,11 @@ mod layout {
         );
         assert_eq!(size_of::<WireStats>(), 18 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
+        assert_eq!(offset_of!(IngestHeader, stream_id), 24);
+        assert_eq!(offset_of!(IngestHeader, first_seq), 32);
+        assert_eq!(offset_of!(IngestHeader, learned), 40);
+        assert_eq!(offset_of!(IngestHeader, server_ns), 72);
+        assert_eq!(size_of::<IngestHeader>(), 80);
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),

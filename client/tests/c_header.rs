@@ -9,7 +9,7 @@ use std::mem::{align_of, offset_of, size_of};
 use std::path::Path;
 use std::process::Command;
 
-use lsogp_client::wire::{BatchHeader, Request, Response, Sample, WireStats};
+use lsogp_client::wire::{BatchHeader, IngestHeader, Request, Response, Sample, WireStats};
 
 /// `(struct, field)` pairs, expanded into both the C program and the Rust values.
 macro_rules! layout {
@@ -50,6 +50,10 @@ fn program() -> (BTreeMap<String, usize>, String) {
             var, jacobian, var_grad, stats, held_ns, learn_ns,
         }
         BatchHeader { version, status, n, dx, dy, reserved, learned_total, server_ns }
+        IngestHeader {
+            version, status, n, dx, dy, reserved, stream_id, first_seq, learned, rejected,
+            duplicates, learned_total, server_ns,
+        }
     };
     let src = format!(
         "#include <stdio.h>\n#include \"lsogp_protocol.h\"\n#ifdef __cplusplus\n#define _Alignof alignof\n#endif\nint main(void) {{\n  printf(\"version %u\\n\", LSOGP_PROTOCOL_VERSION);\n  printf(\"max_dx %d\\n\", LSOGP_MAX_DX);\n  printf(\"max_dy %d\\n\", LSOGP_MAX_DY);\n  printf(\"max_batch %d\\n\", LSOGP_MAX_BATCH);\n{body}  return 0;\n}}\n"
@@ -82,14 +86,13 @@ fn program() -> (BTreeMap<String, usize>, String) {
         ("LSOGP_STATUS_BAD_INPUT", Status::BadInput as usize),
         ("LSOGP_STATUS_TIMEOUT", Status::Timeout as usize),
         ("LSOGP_STATUS_FAILED", Status::Failed as usize),
-        ("LSOGP_SAMPLES_MAX_PUBLISHERS", SAMPLES_MAX_PUBLISHERS),
+        ("LSOGP_DEFAULT_MAX_CLIENTS", DEFAULT_MAX_CLIENTS),
+        ("LSOGP_CONTROL_CONNECTIONS", CONTROL_CONNECTIONS),
         ("LSOGP_SAMPLES_MAX_SUBSCRIBERS", SAMPLES_MAX_SUBSCRIBERS),
         ("LSOGP_SAMPLES_BUFFER", SAMPLES_BUFFER),
-        ("LSOGP_QUERY_MAX_CLIENTS", QUERY_MAX_CLIENTS),
         ("LSOGP_QUERY_MAX_SERVERS", QUERY_MAX_SERVERS),
         ("LSOGP_QUERY_MAX_ACTIVE_REQUESTS", QUERY_MAX_ACTIVE_REQUESTS),
         ("LSOGP_QUERY_RESPONSE_BUFFER", QUERY_RESPONSE_BUFFER),
-        ("LSOGP_WAKE_MAX_NOTIFIERS", WAKE_MAX_NOTIFIERS),
         ("LSOGP_WAKE_MAX_LISTENERS", WAKE_MAX_LISTENERS),
         (
             "LSOGP_BATCH_MAX_SLICE_LEN",

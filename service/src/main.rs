@@ -48,6 +48,12 @@ struct ServeArgs {
     #[arg(long, default_value_t = lsogp_service::DEFAULT_MAX_STREAMS,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     max_streams: usize,
+    /// Clients that may stream and query at once: publishers on N/samples, clients on
+    /// N/query, N/batch and N/ingest (`ctl` has 2 slots of its own beyond them). The next
+    /// client fails to connect with "the service accepts at most …".
+    #[arg(long, default_value_t = lsogp_client::wire::settings::DEFAULT_MAX_CLIENTS,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
+    max_clients: usize,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -100,12 +106,133 @@ enum CtlOp {
         #[arg(allow_hyphen_values = true)]
         x: String,
     },
+    /// Learn a recorded log, every row acknowledged (nothing dropped), and print the counts
+    /// and the rate.
+    Learn {
+        /// CSV with a header row `x0,…,x{d-1},y0,…,y{m-1}` (the bench's format), one sample
+        /// per row.
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// Rows per request (at most 1024).
+        #[arg(long, default_value_t = 256,
+              value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
+        rows: usize,
+    },
+}
+
+/// The input and output dimensions a bench CSV header names: `x0 … x{d-1}` then
+/// `y0 … y{m-1}`.
+fn csv_dims(path: &std::path::Path, header: &csv::StringRecord) -> Result<(usize, usize)> {
+    let dx = header.iter().take_while(|c| c.starts_with('x')).count();
+    let dy = header.len() - dx;
+    let names = (0..dx)
+        .map(|i| format!("x{i}"))
+        .chain((0..dy).map(|j| format!("y{j}")));
+    if dx == 0 || dy == 0 || !header.iter().zip(names).all(|(c, want)| c == want) {
+        bail!(
+            "{}: the header must be x0,…,x{{d-1}},y0,…,y{{m-1}}, not {:?}",
+            path.display(),
+            header.iter().collect::<Vec<_>>().join(",")
+        );
+    }
+    Ok((dx, dy))
+}
+
+/// `ctl learn`: read the file a block of rows at a time and learn each block acknowledged.
+fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serde_json::Value> {
+    let mut r = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let header = r.headers()?.clone();
+    let (dx, dy) = csv_dims(path, &header)?;
+    let (mdx, mdy) = c.dims();
+    if (dx, dy) != (mdx, mdy) {
+        bail!(
+            "{} has {dx} inputs and {dy} outputs, the running model takes {mdx} and {mdy}",
+            path.display()
+        );
+    }
+    let (mut xs, mut ys) = (Vec::with_capacity(rows * dx), Vec::with_capacity(rows * dy));
+    let mut total = lsogp_client::IngestReport::default();
+    let start = std::time::Instant::now();
+    let mut record = csv::StringRecord::new();
+    let mut line = 1u64;
+    let mut add = |rep: &lsogp_client::IngestReport| {
+        total.rows += rep.rows;
+        total.learned += rep.learned;
+        total.rejected += rep.rejected;
+        total.duplicates += rep.duplicates;
+        total.resent += rep.resent;
+        total.learned_total = rep.learned_total;
+    };
+    // One block, resumed after a request that got no answer (its rows keep their seqs, so
+    // none is learned twice), at most three times.
+    let mut flush = |c: &mut Client, xs: &mut Vec<f64>, ys: &mut Vec<f64>| -> Result<()> {
+        let (mut done, mut resumes) = (0usize, 0u32);
+        while done * dx < xs.len() {
+            match c.learn_batch(&xs[done * dx..], &ys[done * dy..]) {
+                Ok(rep) => {
+                    add(&rep);
+                    break;
+                }
+                Err(lsogp_client::ClientError::IngestTimeout { report, .. }) if resumes < 3 => {
+                    add(&report);
+                    done += report.rows as usize;
+                    resumes += 1;
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        xs.clear();
+        ys.clear();
+        Ok(())
+    };
+    while r.read_record(&mut record)? {
+        line += 1;
+        if record.len() != dx + dy {
+            bail!(
+                "{}:{line}: {} fields, the header has {}",
+                path.display(),
+                record.len(),
+                dx + dy
+            );
+        }
+        for (i, f) in record.iter().enumerate() {
+            let v: f64 = f.parse().with_context(|| {
+                format!(
+                    "{}:{line}: field {} is not a number: {f:?}",
+                    path.display(),
+                    i + 1
+                )
+            })?;
+            if i < dx {
+                xs.push(v);
+            } else {
+                ys.push(v);
+            }
+        }
+        if xs.len() == rows * dx {
+            flush(c, &mut xs, &mut ys)?;
+        }
+    }
+    flush(c, &mut xs, &mut ys)?;
+    let secs = start.elapsed().as_secs_f64();
+    Ok(serde_json::json!({
+        "rows": total.rows, "learned": total.learned, "rejected": total.rejected,
+        "duplicates": total.duplicates, "resent": total.resent,
+        "learned_total": total.learned_total,
+        "seconds": secs, "rows_per_s": total.rows as f64 / secs.max(1e-9),
+    }))
 }
 
 fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
-    let mut c = Client::connect(name, timeout)?;
+    // A control connection: it publishes nothing and has slots of its own, so it works while
+    // every client slot is taken.
+    let mut c = Client::connect_control(name, timeout)?;
     let jac = matches!(op, CtlOp::Jacobian { .. });
     match op {
+        CtlOp::Learn { data, rows } => println!("{}", ctl_learn(&mut c, &data, rows)?),
         CtlOp::Stats => {
             let s = c.stats()?;
             let j = serde_json::json!({
@@ -194,6 +321,9 @@ fn main() -> Result<()> {
         snapshot: a.snapshot,
         snapshot_every: (a.snapshot_every > 0.0).then(|| Duration::from_secs_f64(a.snapshot_every)),
         max_streams: a.max_streams,
+        capacity: lsogp_client::wire::settings::Capacity {
+            max_clients: a.max_clients,
+        },
         wait: match a.wait {
             Wait::Event => lsogp_service::Wait::Event,
             Wait::Spin => lsogp_service::Wait::Spin,

@@ -7,7 +7,8 @@ use std::path::Path;
 
 use lsogp::Lsogp;
 
-use crate::{ServiceError, Stream};
+use crate::state::Stream;
+use crate::ServiceError;
 
 /// Write `bytes` to `path` atomically and owner-only: a fresh temporary file in the same
 /// folder, created exclusively (`O_EXCL`, so a symlink or file already at any name is never
@@ -147,6 +148,17 @@ pub(crate) fn decode_snapshot(
 /// Restore a snapshot for a model of dimensions `(dx, dy)`.
 pub fn read_snapshot(path: &Path, dx: usize, dy: usize) -> Result<Lsogp, ServiceError> {
     read_with_streams(path, dx, dy).map(|(m, _)| m)
+}
+
+/// The model of the snapshot at `path` and each stream's progress in it: `(stream_id, the
+/// highest seq processed)`, what a restored service resumes from (a soak harness compares
+/// the first sample after a restart with it).
+pub fn read_snapshot_with_streams(
+    path: &Path,
+    dx: usize,
+    dy: usize,
+) -> Result<(Lsogp, Vec<(u64, u64)>), ServiceError> {
+    read_with_streams(path, dx, dy).map(|(m, s)| (m, s.iter().map(|(k, v)| (*k, v.seq)).collect()))
 }
 
 /// The model and the per-stream progress of the snapshot at `path`; errors name the file.

@@ -63,6 +63,7 @@ pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Res
         snapshot: None,
         snapshot_every: None,
         max_streams: lsogp_service::DEFAULT_MAX_STREAMS,
+        capacity: lsogp_client::wire::settings::Capacity::default(),
         wait: match wait {
             WaitMode::Event => lsogp_service::Wait::Event,
             WaitMode::Spin => lsogp_service::Wait::Spin,

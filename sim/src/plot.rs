@@ -242,6 +242,67 @@ pub fn loglog(
     Ok(())
 }
 
+/// Two panels over the same time axis (seconds): `top` on a linear axis and `bottom` on a log
+/// axis, each `(axis label, points)`, with a vertical line at each of `marks` (restarts).
+pub fn timeline(
+    file: &Path,
+    title: &str,
+    top: (&str, &[(f64, f64)]),
+    bottom: (&str, &[(f64, f64)]),
+    marks: &[f64],
+) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(file, (1000, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let (up, down) = root.split_vertically(330);
+    let t_end = top
+        .1
+        .iter()
+        .chain(bottom.1)
+        .map(|p| p.0)
+        .fold(1.0, f64::max);
+    let (lo, hi) = bounds(top.1.iter().map(|p| p.1));
+    let mut c = ChartBuilder::on(&up)
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..t_end, lo.min(0.0)..hi)
+        .map_err(err)?;
+    c.configure_mesh().y_desc(top.0).draw().map_err(err)?;
+    c.draw_series(LineSeries::new(top.1.iter().copied(), &BLUE))
+        .map_err(err)?;
+    for &m in marks {
+        c.draw_series(LineSeries::new([(m, lo.min(0.0)), (m, hi)], &RED))
+            .map_err(err)?;
+    }
+    let pos = bottom.1.iter().map(|p| p.1).filter(|v| *v > 0.0);
+    let blo = pos.clone().fold(f64::INFINITY, f64::min).clamp(1e-3, 1e9);
+    let bhi = pos.fold(0.0, f64::max).max(blo * 10.0);
+    let mut c = ChartBuilder::on(&down)
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..t_end, (blo * 0.8..bhi * 1.25).log_scale())
+        .map_err(err)?;
+    c.configure_mesh()
+        .x_desc("seconds since start (red: kill -9 and restart)")
+        .y_desc(bottom.0)
+        .draw()
+        .map_err(err)?;
+    c.draw_series(LineSeries::new(
+        bottom.1.iter().copied().filter(|p| p.1 > 0.0),
+        &BLUE,
+    ))
+    .map_err(err)?;
+    for &m in marks {
+        c.draw_series(LineSeries::new([(m, blo), (m, bhi)], &RED))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
 /// Latency percentile curves (HdrHistogram's percentile-distribution plot): for each
 /// `(label, histogram of ns)`, latency in µs against the percentile on a `1/(1 − q)` log axis
 /// (ticks 0 %, 90 %, 99 %, 99.9 %, …), log latency axis; `bound_us` draws a horizontal line

@@ -9,8 +9,10 @@
 
 from .client import (
     Client,
+    LsogpCapacityError,
     LsogpDimensionError,
     LsogpError,
+    LsogpIngestTimeout,
     LsogpIpcError,
     LsogpRejected,
     LsogpServiceNotFound,
@@ -26,5 +28,7 @@ __all__ = [
     "LsogpDimensionError",
     "LsogpRejected",
     "LsogpIpcError",
+    "LsogpCapacityError",
+    "LsogpIngestTimeout",
     "wire",
 ]

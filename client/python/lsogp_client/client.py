@@ -41,6 +41,35 @@ class LsogpIpcError(LsogpError):
     """An iceoryx2 operation failed (a port could not be created, a loan or send failed)."""
 
 
+class LsogpIngestTimeout(LsogpTimeout):
+    """:meth:`Client.learn_batch` got no answer to a request sent 3 times. ``report`` covers
+    the rows acknowledged before it (``report["rows"]`` of them, from the first): call
+    ``learn_batch`` again with the rows from there on; the unanswered request's rows keep their
+    sequence numbers, so none is learned twice."""
+
+    def __init__(self, message: str, report: Dict[str, int]):
+        super().__init__(message)
+        self.report = report
+
+
+class LsogpCapacityError(LsogpError):
+    """The service is at its client limit (``lsogp-service --max-clients``): close another
+    client or start the service with a higher limit."""
+
+
+def _port(create, what: str):
+    """Create a port; a full service raises :class:`LsogpCapacityError`."""
+    try:
+        return create()
+    except _IOX2_ERRORS as e:
+        if "ExceedsMax" in f"{e!r} {e}":
+            raise LsogpCapacityError(
+                f"the service accepts no more {what}, all are taken (close a client, or start "
+                "lsogp-service with a higher --max-clients)"
+            ) from e
+        raise LsogpIpcError(f"cannot create the client's {what} port: {e!r}") from e
+
+
 class LsogpRejected(LsogpError):
     """The service answered with an error status (bad input, bad version, ...)."""
 
@@ -92,6 +121,7 @@ class Client:
         self._closed = False
         self._wake = None
         self._publisher = self._client = self._batch_client = None
+        self._ingest = self._ingest_client = None
         try:
             with _KeepPythonSignals():
                 self._connect(name, wait)
@@ -112,10 +142,6 @@ class Client:
                 self._samples = (
                     self._node.service_builder(samples_name)
                     .publish_subscribe(wire.Sample)
-                    .max_publishers(wire.SAMPLES_MAX_PUBLISHERS)
-                    .max_subscribers(wire.SAMPLES_MAX_SUBSCRIBERS)
-                    .subscriber_max_buffer_size(wire.SAMPLES_BUFFER)
-                    .history_size(0)
                     .enable_safe_overflow(True)
                     .open()
                 )
@@ -133,21 +159,22 @@ class Client:
                 )
                 break
             except _IOX2_ERRORS as e:  # iceoryx2 raises one exception type per open failure
+                if "ExceedsMaxNumberOfNodes" in f"{e!r} {e}":
+                    raise LsogpCapacityError(
+                        f"the service {name!r} accepts no more processes (iceoryx2 nodes), all are taken"
+                    ) from e
                 if time.monotonic() >= deadline:
                     raise LsogpServiceNotFound(
                         f"no lsogp service named {name!r} (is lsogp-service running with --name {name}?)"
                     ) from e
                 time.sleep(0.005)
-        try:
-            self._publisher = self._samples.publisher_builder().create()
-            self._client = self._query.client_builder().create()
-            self._batch_client = (
-                self._batch.client_builder()
-                .initial_max_slice_len(wire.MAX_BATCH * wire.MAX_DX)
-                .create()
-            )
-        except _IOX2_ERRORS as e:
-            raise LsogpIpcError(f"cannot create the client's ports: {e!r}") from e
+        # The publisher first: it is what --max-clients counts.
+        self._publisher = _port(lambda: self._samples.publisher_builder().create(), "publishers on N/samples")
+        self._batch_client = _port(
+            lambda: self._batch.client_builder().initial_max_slice_len(wire.MAX_BATCH * wire.MAX_DX).create(),
+            "clients on N/batch",
+        )
+        self._client = _port(lambda: self._query.client_builder().create(), "clients on N/query")
         # A request sent before the server port exists reaches no one: wait for the service.
         while (
             self._query.dynamic_config.number_of_servers == 0
@@ -159,6 +186,9 @@ class Client:
         # Unique per client (not from the `random` module, which user code may seed).
         self.stream_id = secrets.randbits(64) | 1
         self._seq = 0
+        # learn_batch's rows are a stream of their own (see Client::learn_batch in Rust).
+        self._ingest_stream_id = secrets.randbits(64) | 1
+        self._ingest_seq = 0
         self._wake_service = None
         self.input_dim = 0
         self.output_dim = 0
@@ -173,17 +203,11 @@ class Client:
         if wait_mode == 1 and self._wake is None:
             with _KeepPythonSignals():
                 try:
-                    wake = (
-                        self._node.service_builder(_service_name(self.name, "wake"))
-                        .event()
-                        .max_notifiers(wire.WAKE_MAX_NOTIFIERS)
-                        .max_listeners(wire.WAKE_MAX_LISTENERS)
-                        .open()
-                    )
-                    self._wake_service = wake
-                    self._wake = wake.notifier_builder().create()
+                    wake = self._node.service_builder(_service_name(self.name, "wake")).event().open()
                 except _IOX2_ERRORS as e:
-                    raise LsogpIpcError(f"cannot create the wake-up notifier: {e!r}") from e
+                    raise LsogpIpcError(f"cannot open the wake-up service: {e!r}") from e
+                self._wake_service = wake
+                self._wake = _port(lambda: wake.notifier_builder().create(), "notifiers on N/wake")
         elif wait_mode != 1 and self._wake is not None:
             self._wake.delete()
             self._wake = None
@@ -206,14 +230,7 @@ class Client:
         self._sync_wake(int(s["wait_mode"]))
 
     def _rr(self, name, part, req, resp):
-        return (
-            self._node.service_builder(_service_name(name, part))
-            .request_response(req, resp)
-            .max_clients(wire.QUERY_MAX_CLIENTS)
-            .max_servers(wire.QUERY_MAX_SERVERS)
-            .max_active_requests_per_client(wire.QUERY_MAX_ACTIVE_REQUESTS)
-            .max_response_buffer_size(wire.QUERY_RESPONSE_BUFFER)
-        )
+        return self._node.service_builder(_service_name(name, part)).request_response(req, resp)
 
     def _notify(self, event: int) -> None:
         if self._wake is not None:
@@ -360,6 +377,89 @@ class Client:
         out = np.ctypeslib.as_array(buf).copy().reshape(n, 2, dy)
         return out[:, 0, :].copy(), out[:, 1, :].copy()
 
+    def learn_batch(self, xs: ArrayLike, ys: ArrayLike) -> Dict[str, int]:
+        """Learn ``n`` samples acknowledged (``xs`` of shape ``(n, d_x)``, ``ys`` of shape
+        ``(n, d_y)``): returns once the service has processed every row, so nothing is dropped
+        and later queries see them all. Sends up to 1024 rows per request on ``N/ingest``;
+        a request whose answer does not come within the timeout is sent again (the same rows
+        and seqs, never learned twice) up to 3 times, then :class:`LsogpIngestTimeout` (whose
+        ``report`` says how far it got: resume from ``report["rows"]``). Set the timeout above
+        the time the service takes to learn 1024 rows. Returns
+        ``{"rows", "learned", "rejected", "duplicates", "resent", "learned_total"}``."""
+        self._open()
+        dx, dy = self.input_dim, self.output_dim
+        xs = np.ascontiguousarray(xs, dtype=np.float64)
+        ys = np.ascontiguousarray(ys, dtype=np.float64)
+        if xs.ndim != 2 or xs.shape[1] != dx or ys.shape != (xs.shape[0], dy):
+            raise LsogpDimensionError(f"xs {xs.shape} and ys {ys.shape} must be (n, {dx}) and (n, {dy})")
+        if self._ingest_client is None:
+            with _KeepPythonSignals():
+                try:
+                    self._ingest = (
+                        self._rr(self.name, "ingest", iox2.Slice[ctypes.c_double], wire.IngestHeader)
+                        .request_header(wire.IngestHeader)
+                        .open()
+                    )
+                except _IOX2_ERRORS as e:
+                    raise LsogpIpcError(f"cannot open N/ingest: {e!r}") from e
+                self._ingest_client = _port(
+                    lambda: self._ingest.client_builder().initial_max_slice_len(wire.MAX_BATCH * (dx + dy)).create(),
+                    "clients on N/ingest",
+                )
+        rows = np.hstack([xs, ys]) if xs.shape[0] else np.zeros((0, dx + dy))
+        report = {"rows": 0, "learned": 0, "rejected": 0, "duplicates": 0, "resent": 0, "learned_total": 0}
+        for start in range(0, rows.shape[0], wire.MAX_BATCH):
+            block = np.ascontiguousarray(rows[start : start + wire.MAX_BATCH])
+            m = block.shape[0]
+            first = self._ingest_seq + 1
+            # Spent once acknowledged; without an answer the next call resends these rows
+            # (the caller resumes from report["rows"]) with the same seqs.
+            self._ingest_seq += m
+            answer = None
+            for attempt in range(3):
+                if attempt:
+                    report["resent"] += 1
+                answer = self._ingest_once(block, first)
+                if answer is not None:
+                    break
+            if answer is None:
+                self._ingest_seq = first - 1
+                raise LsogpIngestTimeout(
+                    f"no answer to a learn_batch request within {self.timeout} s, 3 times; "
+                    f"the first {report['rows']} rows were acknowledged",
+                    report,
+                )
+            if answer.status == 3:
+                raise LsogpDimensionError(f"the running model takes {answer.dx} inputs and {answer.dy} outputs")
+            if answer.status != 0:
+                raise LsogpRejected(answer.status)
+            report["rows"] += m
+            for k in ("learned", "rejected", "duplicates"):
+                report[k] += int(getattr(answer, k))
+            report["learned_total"] = int(answer.learned_total)
+        return report
+
+    def _ingest_once(self, block: np.ndarray, first: int) -> Optional[wire.IngestHeader]:
+        """Send one ingest request; the answer, or None if none came within the timeout."""
+        m, row = block.shape
+        try:
+            with _KeepPythonSignals():
+                req = self._ingest_client.loan_slice_uninit(m * row)
+            h = req.user_header().contents
+            h.version, h.n, h.dx, h.dy = wire.PROTOCOL_VERSION, m, self.input_dim, self.output_dim
+            h.stream_id, h.first_seq = self._ingest_stream_id, first
+            if m:
+                ctypes.memmove(req.payload_ptr, block.ctypes.data, m * row * 8)
+            pending = req.assume_init().send()
+        except _IOX2_ERRORS as e:
+            raise LsogpIpcError(f"sending the ingest request failed: {e!r}") from e
+        self._notify(wire.EVENT_REQUEST)
+        try:
+            resp = self._await(pending)
+        except LsogpTimeout:
+            return None
+        return wire.IngestHeader.from_buffer_copy(resp.payload().contents)
+
     def stats(self) -> Dict[str, int]:
         """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...)."""
         r = self._call(wire.KIND_STATS)
@@ -369,12 +469,12 @@ class Client:
         """Release the ports, the services and the node (also done when the client is
         garbage collected); later calls raise :class:`LsogpError`."""
         self._closed = True
-        for attr in ("_wake", "_batch_client", "_client", "_publisher"):
+        for attr in ("_wake", "_ingest_client", "_batch_client", "_client", "_publisher"):
             port = getattr(self, attr, None)
             if port is not None and hasattr(port, "delete"):
                 port.delete()
             setattr(self, attr, None)
-        for attr in ("_wake_service", "_batch", "_query", "_samples", "_node"):
+        for attr in ("_wake_service", "_ingest", "_batch", "_query", "_samples", "_node"):
             setattr(self, attr, None)
 
     def __enter__(self) -> "Client":

@@ -29,16 +29,13 @@ STATUS_NAMES = {
     6: "Failed",
 }
 
-# iceoryx2 service settings, the same in every participant (opening with others fails).
-SAMPLES_MAX_PUBLISHERS = 16
-SAMPLES_MAX_SUBSCRIBERS = 4
+# iceoryx2 service settings. The service creates the services with maxima from its
+# --max-clients (default DEFAULT_MAX_CLIENTS, plus CONTROL_CONNECTIONS query slots for ctl);
+# an opener's maxima are lower bounds, so this client asks for none and only the safe
+# overflow flag must match.
+DEFAULT_MAX_CLIENTS = 16
+CONTROL_CONNECTIONS = 2
 SAMPLES_BUFFER = 4096
-QUERY_MAX_CLIENTS = 16
-QUERY_MAX_SERVERS = 2
-QUERY_MAX_ACTIVE_REQUESTS = 4
-QUERY_RESPONSE_BUFFER = 2
-WAKE_MAX_NOTIFIERS = 32
-WAKE_MAX_LISTENERS = 2
 
 
 class Sample(ctypes.Structure):
@@ -161,3 +158,28 @@ class BatchHeader(ctypes.Structure):
     def type_name() -> str:
         """The iceoryx2 type name (the Rust type's)."""
         return "lsogp::BatchHeader"
+
+
+class IngestHeader(ctypes.Structure):
+    """User header of ``N/ingest`` requests, and the whole response (80 bytes)."""
+
+    _fields_ = [
+        ("version", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("n", ctypes.c_uint32),
+        ("dx", ctypes.c_uint32),
+        ("dy", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("stream_id", ctypes.c_uint64),
+        ("first_seq", ctypes.c_uint64),
+        ("learned", ctypes.c_uint64),
+        ("rejected", ctypes.c_uint64),
+        ("duplicates", ctypes.c_uint64),
+        ("learned_total", ctypes.c_uint64),
+        ("server_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return "lsogp::IngestHeader"

@@ -32,10 +32,10 @@ def unique(tag):
 class Service:
     """An lsogp-service child with a watchdog-style bounded stop."""
 
-    def __init__(self, name, wait="event", preset="arm"):
+    def __init__(self, name, wait="event", preset="arm", extra=()):
         self.name = name
         self.proc = subprocess.Popen(
-            [SERVICE, "--name", name, "--preset", preset, "--wait", wait],
+            [SERVICE, "--name", name, "--preset", preset, "--wait", wait, *extra],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -87,6 +87,10 @@ class Layouts(unittest.TestCase):
         self.assertEqual(ctypes.sizeof(wire.Response), 4432)
         self.assertEqual(ctypes.sizeof(wire.BatchHeader), 40)
         self.assertEqual(wire.BatchHeader.server_ns.offset, 32)
+        self.assertEqual(ctypes.sizeof(wire.IngestHeader), 80)
+        self.assertEqual(wire.IngestHeader.stream_id.offset, 24)
+        self.assertEqual(wire.IngestHeader.learned.offset, 40)
+        self.assertEqual(wire.IngestHeader.server_ns.offset, 72)
 
 
 class Conformance(unittest.TestCase):
@@ -194,6 +198,51 @@ class Errors(unittest.TestCase):
             with self.assertRaises(lsogp_client.LsogpTimeout):
                 c.predict(np.zeros(7))
             c.close()
+        finally:
+            svc.stop()
+
+
+class Ingest(unittest.TestCase):
+    def test_learn_batch_learns_every_row_once(self):
+        svc = Service(unique("ingest"), wait="event")
+        try:
+            c = lsogp_client.Client(svc.name, timeout=5.0, connect_timeout=30.0)
+            rng = np.random.default_rng(5)
+            xs = rng.uniform(-1.5, 1.5, (2500, 7))  # three requests: 1024, 1024, 452
+            ys = np.array([arm_like(q) for q in xs])
+            ys[7, 1] = float("nan")  # one row the model refuses
+            r = c.learn_batch(xs, ys)
+            self.assertEqual(r["rows"], 2500)
+            self.assertEqual(r["learned"], 2499)
+            self.assertEqual(r["rejected"], 1)
+            self.assertEqual(r["duplicates"], 0)
+            self.assertEqual(r["learned_total"], 2499)
+            st = c.stats()
+            self.assertEqual((st["learned"], st["rejected"], st["dropped"]), (2499, 1, 0))
+            # Without waiting for anything, a query sees every row: the model equals the one
+            # ctl sees, and answers as learned.
+            q = xs[3]
+            m, _ = c.predict(q)
+            rust = svc.ctl("predict", ",".join(repr(float(v)) for v in q))
+            self.assertEqual(m.tolist(), rust["mean"])
+            with self.assertRaises(lsogp_client.LsogpDimensionError):
+                c.learn_batch(np.zeros((2, 6)), np.zeros((2, 3)))
+            c.close()
+        finally:
+            svc.stop()
+
+class Capacity(unittest.TestCase):
+    def test_a_full_service_refuses_a_client_clearly_and_ctl_still_works(self):
+        svc = Service(unique("full"), wait="spin", extra=("--max-clients", "1"))
+        try:
+            a = lsogp_client.Client(svc.name, timeout=5.0, connect_timeout=30.0)
+            with self.assertRaises(lsogp_client.LsogpCapacityError) as e:
+                lsogp_client.Client(svc.name, timeout=5.0)
+            self.assertIn("--max-clients", str(e.exception))
+            self.assertEqual(svc.ctl("stats")["input_dim"], 7)  # ctl has slots of its own
+            a.close()
+            b = lsogp_client.Client(svc.name, timeout=5.0)  # the freed slot is taken again
+            b.close()
         finally:
             svc.stop()
 
