@@ -192,15 +192,21 @@ fn rate_name(r: f64) -> String {
     }
 }
 
-/// Run the measurements; returns the markdown it also prints.
-pub fn run(a: Args) -> Result<String> {
-    let exe = match &a.service {
-        Some(p) => p.clone(),
+/// The lsogp-service binary: `given`, or the one next to this executable (both are built by
+/// `cargo build --release`).
+pub fn service_exe(given: Option<&std::path::Path>) -> Result<PathBuf> {
+    Ok(match given {
+        Some(p) => p.to_path_buf(),
         None => std::env::current_exe()?
             .parent()
             .context("no parent folder")?
             .join("lsogp-service"),
-    };
+    })
+}
+
+/// Run the measurements; returns the markdown it also prints.
+pub fn run(a: Args) -> Result<String> {
+    let exe = service_exe(a.service.as_deref())?;
     std::fs::create_dir_all(&a.out)?;
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();

@@ -330,13 +330,7 @@ pub fn run(a: &Args) -> Result<()> {
     if !(a.duration > 0.0 && a.rate > 0.0 && a.batch_hz > 0.0) {
         bail!("--duration, --rate and --batch-hz must be positive");
     }
-    let exe = match &a.service {
-        Some(p) => p.clone(),
-        None => std::env::current_exe()?
-            .parent()
-            .context("no parent folder")?
-            .join("lsogp-service"),
-    };
+    let exe = crate::latency::service_exe(a.service.as_deref())?;
     std::fs::create_dir_all(a.out.join("logs"))?;
     let name = format!("lsogp-soak-{}", std::process::id());
     let snap = a.out.join("soak.snap");

@@ -13,7 +13,7 @@ use std::time::Instant;
 use iceoryx2::prelude::*;
 
 use crate::wire::{self, IngestHeader, Status, MAX_BATCH, PROTOCOL_VERSION};
-use crate::{ipc, open_ingest, port_error, Access, Client, ClientError};
+use crate::{ipc, open_ingest, poll_until, port_error, Access, Client, ClientError};
 
 /// How often one request of [`Client::learn_batch`] is sent before the call gives up with
 /// [`ClientError::Timeout`] (each attempt waits the client's timeout).
@@ -180,20 +180,7 @@ impl Client {
         });
         let pending = req.send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
-        let deadline = start + self.timeout;
-        let backoff = crossbeam_utils::Backoff::new();
-        loop {
-            if let Some(resp) = pending.receive().map_err(ipc)? {
-                return Ok(Some(*resp.payload()));
-            }
-            if Instant::now() >= deadline {
-                return Ok(None);
-            }
-            if backoff.is_completed() {
-                std::thread::yield_now();
-            } else {
-                backoff.snooze();
-            }
-        }
+        let answer = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?;
+        Ok(answer.map(|r| *r.payload()))
     }
 }

@@ -183,6 +183,28 @@ fn random_stream_id() -> u64 {
     mix(nanos ^ (u64::from(std::process::id()) << 32) ^ (&t as *const _ as u64))
 }
 
+/// Poll `receive` until it yields a value, or `Ok(None)` once `deadline` has passed; spins
+/// briefly, then yields the core between polls.
+fn poll_until<T>(
+    deadline: Instant,
+    mut receive: impl FnMut() -> Result<Option<T>, ClientError>,
+) -> Result<Option<T>, ClientError> {
+    let backoff = crossbeam_utils::Backoff::new();
+    loop {
+        if let Some(v) = receive()? {
+            return Ok(Some(v));
+        }
+        if Instant::now() >= deadline {
+            return Ok(None);
+        }
+        if backoff.is_completed() {
+            std::thread::yield_now();
+        } else {
+            backoff.snooze();
+        }
+    }
+}
+
 /// The error of creating a port: a full service is [`ClientError::CapacityExceeded`].
 fn port_error<E: std::fmt::Debug>(e: E, full: bool, what: &'static str, max: usize) -> ClientError {
     if full {
@@ -516,44 +538,33 @@ impl Client {
         };
         let pending = req.write_from_slice(xs).send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
-        let deadline = start + self.timeout;
-        let backoff = crossbeam_utils::Backoff::new();
-        loop {
-            if let Some(resp) = pending.receive().map_err(ipc)? {
-                let h = *resp.user_header();
-                match Status::from_u32(h.status) {
-                    Some(Status::Ok) => {}
-                    Some(reason) => return Err(ClientError::Rejected { reason }),
-                    None => {
-                        return Err(ClientError::Rejected {
-                            reason: Status::Failed,
-                        })
-                    }
-                }
-                let p = resp.payload();
-                if p.len() != n * 2 * dy {
-                    return Err(ClientError::Ipc(format!(
-                        "batch response has {} values, expected {}",
-                        p.len(),
-                        n * 2 * dy
-                    )));
-                }
-                for i in 0..n {
-                    means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
-                    vars[i * dy..(i + 1) * dy]
-                        .copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
-                }
-                return Ok(());
-            }
-            if Instant::now() >= deadline {
-                return Err(ClientError::Timeout(self.timeout));
-            }
-            if backoff.is_completed() {
-                std::thread::yield_now();
-            } else {
-                backoff.snooze();
+        let Some(resp) = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?
+        else {
+            return Err(ClientError::Timeout(self.timeout));
+        };
+        let h = *resp.user_header();
+        match Status::from_u32(h.status) {
+            Some(Status::Ok) => {}
+            Some(reason) => return Err(ClientError::Rejected { reason }),
+            None => {
+                return Err(ClientError::Rejected {
+                    reason: Status::Failed,
+                })
             }
         }
+        let p = resp.payload();
+        if p.len() != n * 2 * dy {
+            return Err(ClientError::Ipc(format!(
+                "batch response has {} values, expected {}",
+                p.len(),
+                n * 2 * dy
+            )));
+        }
+        for i in 0..n {
+            means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
+            vars[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
+        }
+        Ok(())
     }
 
     fn notify(&self, id: usize) {

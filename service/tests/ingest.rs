@@ -103,6 +103,14 @@ fn an_ingest_of_100000_samples_learns_exactly_100000_while_queries_are_answered(
     let _ = std::fs::remove_file(cfg);
 }
 
+/// Ingest rows from inputs (4 each) and outputs (3 each): each row's inputs, then its outputs.
+fn interleave(xs: &[f64], ys: &[f64]) -> Vec<f64> {
+    xs.chunks(4)
+        .zip(ys.chunks(3))
+        .flat_map(|(x, y)| x.iter().chain(y).copied())
+        .collect()
+}
+
 /// Raw ports on `N/ingest`: what a client the Rust `Client` cannot imitate sends.
 fn raw_ingest(
     node: &Node<ipc::Service>,
@@ -141,14 +149,7 @@ fn a_request_sent_again_is_not_learned_twice_and_bad_requests_are_refused_at_onc
     let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
     let port = raw_ingest(&node, &svc.name);
     let (xs, ys) = rows(50, 2);
-    let payload: Vec<f64> = (0..50)
-        .flat_map(|i| {
-            xs[i * 4..i * 4 + 4]
-                .iter()
-                .chain(&ys[i * 3..i * 3 + 3])
-                .copied()
-        })
-        .collect();
+    let payload = interleave(&xs, &ys);
     let h = IngestHeader {
         version: PROTOCOL_VERSION,
         n: 50,
@@ -170,14 +171,7 @@ fn a_request_sent_again_is_not_learned_twice_and_bad_requests_are_refused_at_onc
     assert_eq!((again.learned, again.duplicates), (0, 50));
     // Overlapping seqs 26..=75: 25 duplicates, 25 learned.
     let (xs2, ys2) = rows(50, 3);
-    let payload2: Vec<f64> = (0..50)
-        .flat_map(|i| {
-            xs2[i * 4..i * 4 + 4]
-                .iter()
-                .chain(&ys2[i * 3..i * 3 + 3])
-                .copied()
-        })
-        .collect();
+    let payload2 = interleave(&xs2, &ys2);
     let overlap = send(&port, IngestHeader { first_seq: 26, ..h }, &payload2);
     assert_eq!((overlap.learned, overlap.duplicates), (25, 25));
     assert_eq!(overlap.learned_total, 75);
