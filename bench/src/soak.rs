@@ -27,6 +27,7 @@
 //!   the per-second worst predict/jacobian latency over time, with the restarts marked.
 
 use std::collections::HashMap;
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -160,11 +161,13 @@ fn streamer(
     let mut last_epoch = 0u64;
     paced(&sh, hz, t0, |_, _| {
         let (x, y) = traj.next_sample();
-        let epoch = sh.epoch.load(Ordering::Acquire);
+        // `up` first: the supervisor moves the epoch to even before it sets `up` again, so
+        // a stream that sees `up` also sees the restarted service's epoch.
         if !sh.up.load(Ordering::Acquire) {
             tally.lost_while_down += 1;
             return Ok(());
         }
+        let epoch = sh.epoch.load(Ordering::Acquire);
         let t = Instant::now();
         match c.learn(&x, &y) {
             Ok(seq) => {
@@ -344,6 +347,9 @@ pub fn run(a: &Args) -> Result<()> {
             .args(["--snapshot-every", &a.snapshot_every.to_string()])
             .stdout(Stdio::null())
             .stderr(log)
+            // Its own process group: Ctrl-C in the terminal stops this harness (which then
+            // writes its summary), not the service under it.
+            .process_group(0)
             .spawn()
             .with_context(|| format!("cannot start {}", exe.display()))?;
         Ok(Svc(child))
@@ -451,9 +457,10 @@ pub fn run(a: &Args) -> Result<()> {
             let wait_end = Instant::now() + Duration::from_secs(10);
             loop {
                 let m = sh.streams.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
-                if m.iter().all(|(id, v)| v.len() > mark[id]) || Instant::now() > wait_end {
+                let seen = |id: &u64, v: &Vec<u64>| v.len() > mark.get(id).copied().unwrap_or(0);
+                if m.iter().all(|(id, v)| seen(id, v)) || Instant::now() > wait_end {
                     for (id, v) in m.iter() {
-                        match v.get(mark[id]) {
+                        match v.get(mark.get(id).copied().unwrap_or(0)) {
                             Some(first) => {
                                 let base = restored.get(id).copied().unwrap_or(0);
                                 restart_gaps += first.saturating_sub(base + 1);

@@ -16,7 +16,7 @@ use crate::wire::{self, IngestHeader, Status, MAX_BATCH, PROTOCOL_VERSION};
 use crate::{ipc, open_ingest, poll_until, port_error, Access, Client, ClientError};
 
 /// How often one request of [`Client::learn_batch`] is sent before the call gives up with
-/// [`ClientError::Timeout`] (each attempt waits the client's timeout).
+/// [`ClientError::IngestIncomplete`] (each attempt waits the client's timeout).
 pub const INGEST_ATTEMPTS: u32 = 3;
 
 /// What [`Client::learn_batch`] did.
@@ -56,8 +56,8 @@ impl Client {
     /// [`MAX_BATCH`] rows; each waits the client's timeout for its answer (set it above the
     /// time the service takes to learn that many rows: about 30 µs a row at `r_max = 200`,
     /// more during splits) and is sent again (the same rows, the same seqs: never learned
-    /// twice) up to [`INGEST_ATTEMPTS`] times, then [`ClientError::IngestTimeout`] says how
-    /// far it got. The service learns one row between two looks at its request ports, so
+    /// twice) up to [`INGEST_ATTEMPTS`] times; any failure returns
+    /// [`ClientError::IngestIncomplete`], which says how far it got. The service learns one row between two looks at its request ports, so
     /// queries are answered while a batch is being learned.
     ///
     /// Acknowledged is not durable: rows learned after the service's last snapshot are lost
@@ -115,41 +115,50 @@ impl Client {
                 &xs[start * dx..(start + m) * dx],
                 &ys[start * dy..(start + m) * dy],
             );
-            let mut answered = None;
-            for attempt in 0..INGEST_ATTEMPTS {
-                if attempt > 0 {
-                    report.resent += 1;
-                }
-                if let Some(h) = self.ingest_once(&header, rows_x, rows_y)? {
-                    answered = Some(h);
-                    break;
-                }
-            }
-            let Some(h) = answered else {
-                self.ingest_seq = spent;
-                return Err(ClientError::IngestTimeout {
-                    timeout: self.timeout,
-                    report,
-                });
-            };
-            match Status::from_u32(h.status) {
-                Some(Status::Ok) => report.add(m as u64, &h),
-                Some(Status::DimensionMismatch) => {
-                    return Err(ClientError::DimensionMismatch {
-                        what: "rows (inputs + outputs)",
-                        expected: (h.dx + h.dy) as usize,
-                        got: dx + dy,
-                    })
-                }
-                Some(reason) => return Err(ClientError::Rejected { reason }),
-                None => {
-                    return Err(ClientError::Rejected {
-                        reason: Status::Failed,
-                    })
+            match self.ingest_request(&header, rows_x, rows_y, &mut report) {
+                Ok(h) => report.add(m as u64, &h),
+                Err(cause) => {
+                    self.ingest_seq = spent;
+                    return Err(ClientError::IngestIncomplete {
+                        report,
+                        cause: Box::new(cause),
+                    });
                 }
             }
         }
         Ok(report)
+    }
+
+    /// One request, sent up to [`INGEST_ATTEMPTS`] times until answered: its answer if the
+    /// service learned it, else why not.
+    fn ingest_request(
+        &mut self,
+        header: &IngestHeader,
+        xs: &[f64],
+        ys: &[f64],
+        report: &mut IngestReport,
+    ) -> Result<IngestHeader, ClientError> {
+        for attempt in 0..INGEST_ATTEMPTS {
+            if attempt > 0 {
+                report.resent += 1;
+            }
+            let Some(h) = self.ingest_once(header, xs, ys)? else {
+                continue;
+            };
+            return match Status::from_u32(h.status) {
+                Some(Status::Ok) => Ok(h),
+                Some(Status::DimensionMismatch) => Err(ClientError::DimensionMismatch {
+                    what: "rows (inputs + outputs)",
+                    expected: (h.dx + h.dy) as usize,
+                    got: (header.dx + header.dy) as usize,
+                }),
+                Some(reason) => Err(ClientError::Rejected { reason }),
+                None => Err(ClientError::Rejected {
+                    reason: Status::Failed,
+                }),
+            };
+        }
+        Err(ClientError::Timeout(self.timeout))
     }
 
     /// Send one ingest request and wait the client's timeout for its answer (`None` if none

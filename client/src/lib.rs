@@ -97,17 +97,20 @@ pub enum ClientError {
         /// The limit (0 when the service could not be asked).
         max: usize,
     },
-    /// [`Client::learn_batch`] got no answer to one of its requests, sent
-    /// [`INGEST_ATTEMPTS`] times: `report` covers the rows acknowledged before it
-    /// (`report.rows` of them, from the first). Call `learn_batch` again with the rows from
-    /// `report.rows` on: the unanswered request's rows keep their seqs, so whatever of them
-    /// the service did learn is not learned twice.
-    #[error("learn_batch: no answer within {timeout:?}; the first {} rows were acknowledged", report.rows)]
-    IngestTimeout {
-        /// The per-attempt timeout.
-        timeout: Duration,
+    /// [`Client::learn_batch`] stopped before every request was acknowledged: `report`
+    /// covers the requests acknowledged before (`report.rows` rows, from the first), `cause`
+    /// is why the next one failed ([`ClientError::Timeout`] after [`INGEST_ATTEMPTS`]
+    /// attempts, an IPC error, a refusal). The failed request's seqs are not spent: call
+    /// `learn_batch` again on the same client with the rows from `report.rows` on, and
+    /// whatever of them the service did learn is not learned twice. (The next call reuses
+    /// those seqs whatever rows it carries: rows other than the failed ones may then be
+    /// taken for duplicates of rows the service learned unacknowledged.)
+    #[error("learn_batch: {cause}; the first {} rows were acknowledged", report.rows)]
+    IngestIncomplete {
         /// What the acknowledged requests did.
         report: IngestReport,
+        /// Why the next request failed.
+        cause: Box<ClientError>,
     },
     /// A control connection ([`Client::connect_control`]) publishes no samples and makes no
     /// batch predictions; it learns through [`Client::learn_batch`] only.
@@ -470,21 +473,9 @@ impl Client {
         }
         let pending = req.send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
-        let deadline = start + self.timeout;
-        let backoff = crossbeam_utils::Backoff::new();
-        loop {
-            if let Some(resp) = pending.receive().map_err(ipc)? {
-                self.last = *resp.payload();
-                break;
-            }
-            if Instant::now() >= deadline {
-                return Err(ClientError::Timeout(self.timeout));
-            }
-            if backoff.is_completed() {
-                std::thread::yield_now();
-            } else {
-                backoff.snooze();
-            }
+        match poll_until(start + self.timeout, || pending.receive().map_err(ipc))? {
+            Some(resp) => self.last = *resp.payload(),
+            None => return Err(ClientError::Timeout(self.timeout)),
         }
         match Status::from_u32(self.last.status) {
             Some(Status::Ok) => Ok(&self.last),

@@ -239,6 +239,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             evicted_at_restore += 1;
         }
     }
+    // The stream table's first 4096 entries allocated now, not on the learning path.
+    streams.reserve(cap.min(DEFAULT_MAX_STREAMS).saturating_sub(streams.len()));
     let ws = Workspace::new(&model);
     let mut st = State {
         model,
@@ -257,10 +259,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     st.counters.evicted_streams = evicted_at_restore;
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
-    // Room for every request that can be held (each query client's active requests), so
-    // holding one never allocates.
+    // Room for every request that can be held, twice over (a client that gave up frees its
+    // slot before the service's deadline for it passes), from the service's own limits (an
+    // existing service keeps those it was created with), so holding one never allocates.
     let mut deferred: Vec<(ActiveReq, Instant, Instant)> = Vec::with_capacity(
-        cfg.capacity.query_clients() * wire::settings::QUERY_MAX_ACTIVE_REQUESTS,
+        2 * query.static_config().max_clients() * wire::settings::QUERY_MAX_ACTIVE_REQUESTS,
     );
     let mut port_errors = 0u64;
     // The ingest request being learned, and the pass count (its share of the passes).
@@ -307,7 +310,10 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         while i < deferred.len() {
             let now = Instant::now();
             let req = *deferred[i].0.payload();
-            if !st.must_wait(&req) {
+            if !deferred[i].0.is_connected() {
+                // Its client gave up or died: nobody waits for the answer.
+                let _ = deferred.swap_remove(i);
+            } else if !st.must_wait(&req) {
                 let (a, t0, _) = deferred.swap_remove(i);
                 st.reply(a, &req, t0, now - t0, false);
                 busy = true;

@@ -158,6 +158,7 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
     let start = std::time::Instant::now();
     let mut record = csv::StringRecord::new();
     let mut line = 1u64;
+    // Adds a report to the total; returns the rows acknowledged so far.
     let mut add = |rep: &lsogp_client::IngestReport| {
         total.rows += rep.rows;
         total.learned += rep.learned;
@@ -165,6 +166,7 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
         total.duplicates += rep.duplicates;
         total.resent += rep.resent;
         total.learned_total = rep.learned_total;
+        total.rows
     };
     // One block, resumed after a request that got no answer (its rows keep their seqs, so
     // none is learned twice), at most three times.
@@ -176,12 +178,24 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
                     add(&rep);
                     break;
                 }
-                Err(lsogp_client::ClientError::IngestTimeout { report, .. }) if resumes < 3 => {
+                Err(lsogp_client::ClientError::IngestIncomplete { report, cause })
+                    if resumes < 3 && matches!(*cause, lsogp_client::ClientError::Timeout(_)) =>
+                {
                     add(&report);
                     done += report.rows as usize;
                     resumes += 1;
                 }
-                Err(e) => return Err(e.into()),
+                Err(e) => {
+                    let acked = match &e {
+                        lsogp_client::ClientError::IngestIncomplete { report, .. } => add(report),
+                        _ => add(&lsogp_client::IngestReport::default()),
+                    };
+                    return Err(anyhow::Error::new(e).context(format!(
+                        "the first {acked} data rows of {} were acknowledged (learned, \
+                         rejected or duplicates); running the command again learns them again",
+                        path.display()
+                    )));
+                }
             }
         }
         xs.clear();

@@ -399,7 +399,8 @@ fn a_timed_out_learn_batch_resumed_learns_every_row_exactly_once() {
                 total.duplicates += r.duplicates;
                 break;
             }
-            Err(ClientError::IngestTimeout { report, .. }) => {
+            Err(ClientError::IngestIncomplete { report, cause }) => {
+                assert!(matches!(*cause, ClientError::Timeout(_)), "{cause}");
                 timeouts += 1;
                 total.learned += report.learned;
                 total.duplicates += report.duplicates;

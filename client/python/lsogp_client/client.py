@@ -383,7 +383,8 @@ class Client:
         and later queries see them all. Sends up to 1024 rows per request on ``N/ingest``;
         a request whose answer does not come within the timeout is sent again (the same rows
         and seqs, never learned twice) up to 3 times, then :class:`LsogpIngestTimeout` (whose
-        ``report`` says how far it got: resume from ``report["rows"]``). Set the timeout above
+        ``report`` says how far it got: resume from ``report["rows"]``, on this client; any other
+        error carries the same ``.report``). Set the timeout above
         the time the service takes to learn 1024 rows. Returns
         ``{"rows", "learned", "rejected", "duplicates", "resent", "learned_total"}``."""
         self._open()
@@ -415,24 +416,34 @@ class Client:
             # Spent once acknowledged; without an answer the next call resends these rows
             # (the caller resumes from report["rows"]) with the same seqs.
             self._ingest_seq += m
-            answer = None
-            for attempt in range(3):
-                if attempt:
-                    report["resent"] += 1
-                answer = self._ingest_once(block, first)
-                if answer is not None:
-                    break
-            if answer is None:
+            try:
+                answer = None
+                for attempt in range(3):
+                    if attempt:
+                        report["resent"] += 1
+                    answer = self._ingest_once(block, first)
+                    if answer is not None:
+                        break
+                if answer is None:
+                    raise LsogpIngestTimeout(
+                        f"no answer to a learn_batch request within {self.timeout} s, 3 times; "
+                        f"the first {report['rows']} rows were acknowledged",
+                        report,
+                    )
+                if answer.status == 3:
+                    raise LsogpDimensionError(f"the running model takes {answer.dx} inputs and {answer.dy} outputs")
+                if answer.status != 0:
+                    raise LsogpRejected(answer.status)
+            except BaseException as e:
+                # Not acknowledged: the next call sends these rows with the same seqs. Every
+                # error says how far the call got.
                 self._ingest_seq = first - 1
-                raise LsogpIngestTimeout(
-                    f"no answer to a learn_batch request within {self.timeout} s, 3 times; "
-                    f"the first {report['rows']} rows were acknowledged",
-                    report,
-                )
-            if answer.status == 3:
-                raise LsogpDimensionError(f"the running model takes {answer.dx} inputs and {answer.dy} outputs")
-            if answer.status != 0:
-                raise LsogpRejected(answer.status)
+                if not hasattr(e, "report"):
+                    try:
+                        e.report = report
+                    except AttributeError:
+                        pass
+                raise
             report["rows"] += m
             for k in ("learned", "rejected", "duplicates"):
                 report[k] += int(getattr(answer, k))
