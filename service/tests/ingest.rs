@@ -268,17 +268,7 @@ fn capacity_limits_give_clear_errors_and_ctl_keeps_working() {
         "{text}"
     );
     // `ctl` is a control connection, with slots of its own: it still works.
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
-        .args(["ctl", "--name", &svc.name, "--timeout-ms", "5000", "stats"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(j["input_dim"], 4);
+    assert_eq!(common::ctl_json(&svc.name, &["stats"])["input_dim"], 4);
     // Two control connections at once, and no third.
     let mut k1 = Client::connect_control(&svc.name, Duration::from_secs(5)).unwrap();
     let k2 = Client::connect_control(&svc.name, Duration::from_secs(5)).unwrap();
@@ -333,13 +323,7 @@ fn ctl_learn_reads_a_csv_log_and_learns_every_row() {
             .output()
             .unwrap()
     };
-    let out = ctl(&["learn", "--data", csv.to_str().unwrap()]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let j = common::ctl_json(&svc.name, &["learn", "--data", csv.to_str().unwrap()]);
     assert_eq!(j["rows"], 3000);
     assert_eq!(j["learned"], 3000);
     assert!(j["rows_per_s"].as_f64().unwrap() > 0.0);

@@ -310,16 +310,7 @@ fn config_file_and_ctl_stats() {
     let mut e = Estimate::new(5, 2);
     c.predict(&[0.1, 0.2, 0.3, 0.4, 0.5], Some(seq), &mut e)
         .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
-        .args(["ctl", "--name", &name, "stats"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let j = ctl_json(&name, &["stats"]);
     for k in [
         "received",
         "learned",

@@ -157,3 +157,19 @@ pub fn wait_with_deadline(child: &mut Child, limit: Duration) -> std::process::E
         std::thread::sleep(Duration::from_millis(10));
     }
 }
+
+/// Run `lsogp-service ctl --name NAME ARGS…` and return its JSON output; fails the test with
+/// its stderr if it fails.
+pub fn ctl_json(name: &str, args: &[&str]) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["ctl", "--name", name, "--timeout-ms", "10000"])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "ctl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
