@@ -271,8 +271,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // The batch being predicted.
     let mut batch_job: Option<BatchJob> = None;
     let mut pass = 0u32;
-    // One pass over the ports: at most one sample or ingest row, then held and new requests.
-    // Returns whether anything was done.
+    // One pass over the ports: at most one sample or ingest row, then held and new requests,
+    // then up to four points of a batch. Returns whether anything was done.
     let mut pump = |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant)>| -> bool {
         let mut busy = false;
         if job.is_none() {
@@ -311,8 +311,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let now = Instant::now();
             let req = *deferred[i].0.payload();
             if !deferred[i].0.is_connected() {
-                // Its client gave up or died: nobody waits for the answer.
+                // Its client gave up or died: nobody waits for the answer. Counted as the
+                // timed-out request it is, so every request received is counted once.
                 let _ = deferred.swap_remove(i);
+                st.counters.requests = st.counters.requests.saturating_add(1);
+                st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
             } else if !st.must_wait(&req) {
                 let (a, t0, _) = deferred.swap_remove(i);
                 st.reply(a, &req, t0, now - t0, false);
