@@ -101,54 +101,57 @@ pub enum ParamError {
     },
 }
 
-/// Why a sample was refused by `learn`. The model is untouched when this is returned.
+/// Which value of a sample or query an [`InputError`] is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Which {
+    /// The input `x` (control input).
+    Input,
+    /// The output `y` (observed output).
+    Output,
+}
+
+impl std::fmt::Display for Which {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Which::Input => "input",
+            Which::Output => "output",
+        })
+    }
+}
+
+/// What is wrong with an `x` or `y` given to `learn`, `predict` or `jacobian`: the one input
+/// check ([`crate::check_input`], [`crate::check_sample`]), shared by the model, the in-process learner and
+/// the IPC client, so every transport refuses the same values with the same error.
 #[derive(Debug, Clone, PartialEq, Error)]
 #[non_exhaustive]
-pub enum LearnError {
-    /// `x` has the wrong length.
-    #[error("input has {got} components, the model expects {expected}")]
-    InputDimension {
-        /// The model's input dimension.
+pub enum InputError {
+    /// `x` or `y` has the wrong length.
+    #[error("{which} has {got} components, the model expects {expected}")]
+    Dimension {
+        /// `x` or `y`.
+        which: Which,
+        /// The model's dimension.
         expected: usize,
-        /// Length of the given input.
+        /// The given length.
         got: usize,
     },
-    /// `y` has the wrong length.
-    #[error("output has {got} components, the model expects {expected}")]
-    OutputDimension {
-        /// The model's output dimension.
-        expected: usize,
-        /// Length of the given output.
-        got: usize,
-    },
-    /// A component of `x` is NaN or infinite.
-    #[error("input component {index} is not finite: {value}")]
-    InputNotFinite {
+    /// A component is NaN or infinite.
+    #[error("{which} component {index} is not finite: {value}")]
+    NotFinite {
+        /// `x` or `y`.
+        which: Which,
         /// Index of the component.
         index: usize,
         /// Its value.
         value: f64,
     },
-    /// A component of `y` is NaN or infinite.
-    #[error("output component {index} is not finite: {value}")]
-    OutputNotFinite {
-        /// Index of the component.
-        index: usize,
-        /// Its value.
-        value: f64,
-    },
-    /// A component of `x` exceeds [`crate::params::MAX_ABS_VALUE`], or is so large that its
-    /// metric coordinate `(W x)_d` exceeds 1e150 (where squared distances would overflow).
-    #[error("input component {index} is too large: {value}")]
-    InputTooLarge {
-        /// Index of the component.
-        index: usize,
-        /// Its value.
-        value: f64,
-    },
-    /// A component of `y` exceeds [`crate::params::MAX_ABS_VALUE`] in magnitude.
-    #[error("output component {index} is too large: {value}")]
-    OutputTooLarge {
+    /// A component exceeds [`crate::params::MAX_ABS_VALUE`] in magnitude, or (for `x`) is so
+    /// large that its metric coordinate `(W x)_d` exceeds 1e150, where squared distances would
+    /// overflow.
+    #[error("{which} component {index} is too large: {value}")]
+    TooLarge {
+        /// `x` or `y`.
+        which: Which,
         /// Index of the component.
         index: usize,
         /// Its value.
@@ -156,35 +159,33 @@ pub enum LearnError {
     },
 }
 
+impl InputError {
+    /// Which value the error is about.
+    pub fn which(&self) -> Which {
+        match self {
+            InputError::Dimension { which, .. }
+            | InputError::NotFinite { which, .. }
+            | InputError::TooLarge { which, .. } => *which,
+        }
+    }
+}
+
+/// Why a sample was refused by `learn`. The model is untouched when this is returned.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[non_exhaustive]
+pub enum LearnError {
+    /// `x` or `y` failed the input check.
+    #[error(transparent)]
+    Input(#[from] InputError),
+}
+
 /// Why a prediction or Jacobian query was refused. Nothing is written to the outputs then.
 #[derive(Debug, Clone, PartialEq, Error)]
 #[non_exhaustive]
 pub enum PredictError {
-    /// `x` has the wrong length.
-    #[error("input has {got} components, the model expects {expected}")]
-    InputDimension {
-        /// The model's input dimension.
-        expected: usize,
-        /// Length of the given input.
-        got: usize,
-    },
-    /// A component of `x` is NaN or infinite.
-    #[error("input component {index} is not finite: {value}")]
-    InputNotFinite {
-        /// Index of the component.
-        index: usize,
-        /// Its value.
-        value: f64,
-    },
-    /// A component of `x` exceeds [`crate::params::MAX_ABS_VALUE`], or is so large that its
-    /// metric coordinate `(W x)_d` exceeds 1e150 (where squared distances would overflow).
-    #[error("input component {index} is too large: {value}")]
-    InputTooLarge {
-        /// Index of the component.
-        index: usize,
-        /// Its value.
-        value: f64,
-    },
+    /// `x` failed the input check.
+    #[error(transparent)]
+    Input(#[from] InputError),
     /// An output buffer has the wrong length.
     #[error("output buffer `{name}` has {got} entries, expected {expected}")]
     OutputBuffer {
@@ -203,8 +204,8 @@ pub enum PredictError {
         /// Capacity the workspace has.
         has: usize,
     },
-    /// The caller asked to wait for a sequence number the model has not reached. In process,
-    /// learning is synchronous, so this means the number was never issued.
+    /// The caller asked to wait for a sequence number the learner has not issued. In
+    /// process, learning is synchronous, so this means the number was never issued.
     #[error("sequence number {requested} has not been learned (learned up to {learned})")]
     SequenceAhead {
         /// The requested `min_learned_seq`.

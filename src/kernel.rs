@@ -9,7 +9,22 @@
 
 use crate::error::ParamError;
 use crate::linalg::sqdist;
-use crate::params::Precision;
+
+/// The kernel's precision matrix `P` in `K(x,x') = s² exp(-½ (x-x')ᵀ P (x-x'))` (Eq. 8, where
+/// `P = WᵀW`).
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum Precision {
+    /// `P = I`, the paper's choice (Table I).
+    Identity,
+    /// `P = p·I`.
+    Isotropic(f64),
+    /// `P = diag(p)`: one precision (1 / length-scale²) per input dimension.
+    Diagonal(Vec<f64>),
+    /// A full symmetric positive semi-definite matrix, row-major, `input_dim²` entries.
+    Full(Vec<f64>),
+}
 
 /// A validated RBF kernel with its metric factor `W`.
 #[derive(Debug, Clone, PartialEq)]

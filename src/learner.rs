@@ -2,10 +2,104 @@
 //! the in-process model ([`LocalLearner`]) here and by the IPC client in `lsogp-client`, so
 //! the same loop runs in one process or next to a learner service.
 //!
+//! The trait is the whole seam between a control loop and a transport. Beside the three calls
+//! (`learn`, `predict`, `jacobian`) it carries, as default methods a transport overrides
+//! where it has something to say (the way ripgrep's `Sink` does), what a loop around them
+//! needs: the timing of the last query ([`Learner::last_timing`]), the model's size
+//! ([`Learner::model_size`], [`Learner::fetch_model_size`]), whether a learner is attached
+//! ([`Learner::available`]), a resync after a restart ([`Learner::resync`]) and whether the
+//! process was asked to stop ([`Learner::stop_requested`]). Errors say what they mean the
+//! same way on every transport through [`LearnerError::kind`], so a loop holds its command on
+//! [`ErrorKind::Unavailable`] without knowing the transport's error type.
+//!
 //! There is no `Send` bound: iceoryx2 ports are not `Send`, and a control loop owns its learner.
 
-use crate::error::{LearnError, PredictError};
+use std::time::Duration;
+
+use crate::error::{InputError, LearnError, PredictError};
 use crate::tree::{Lsogp, Workspace};
+
+/// What a learner's error means to a control loop, the same on every transport.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum ErrorKind {
+    /// The caller's `x` or `y` failed the input check ([`LearnerError::input`] says how):
+    /// the loop has a bug or a bad sensor; retrying the same values fails again.
+    Input,
+    /// A query named a `min_learned_seq` this learner never issued.
+    SequenceAhead,
+    /// The model could not be reached or did not answer in time (a learner service that is
+    /// gone, restarting or overloaded): hold the command and go on.
+    Unavailable,
+    /// Anything else: a refused request, a misuse of the learner.
+    Other,
+}
+
+/// The error type of a [`Learner`]: any error, with its [`ErrorKind`].
+pub trait LearnerError: std::error::Error + Send + Sync + 'static {
+    /// What the error means to a control loop.
+    fn kind(&self) -> ErrorKind;
+    /// The input check's error, when [`ErrorKind::Input`].
+    fn input(&self) -> Option<&InputError> {
+        None
+    }
+}
+
+impl LearnerError for LearnError {
+    fn kind(&self) -> ErrorKind {
+        ErrorKind::Input
+    }
+
+    fn input(&self) -> Option<&InputError> {
+        match self {
+            LearnError::Input(e) => Some(e),
+        }
+    }
+}
+
+impl LearnerError for PredictError {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            PredictError::Input(_) => ErrorKind::Input,
+            PredictError::SequenceAhead { .. } => ErrorKind::SequenceAhead,
+            _ => ErrorKind::Other,
+        }
+    }
+
+    fn input(&self) -> Option<&InputError> {
+        match self {
+            PredictError::Input(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+/// Where the time of the last query went, as far as the learner knows (zero in process, where
+/// `learn` returns after learning).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct QueryTiming {
+    /// How long the query was held for its `min_learned_seq` to be learned.
+    pub held: Duration,
+    /// How long learning the sample it waited for took.
+    pub learn: Duration,
+}
+
+impl QueryTiming {
+    /// The part of a query's round trip `rtt` spent waiting for the sample to be learned:
+    /// `min(max(held, learn), rtt)` (client/PROTOCOL.md).
+    pub fn wait_within(&self, rtt: Duration) -> Duration {
+        self.held.max(self.learn).min(rtt)
+    }
+}
+
+/// The size of a model: leaves and basis points.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ModelSize {
+    /// Local models.
+    pub leaves: usize,
+    /// Basis points over all local models.
+    pub basis_points: usize,
+}
 
 /// Caller-owned answer buffers for [`Learner::predict`] and [`Learner::jacobian`], allocated
 /// once (see [`Estimate::new`]) and reused every iteration.
@@ -40,9 +134,9 @@ impl Estimate {
 /// control loop asks for the gradient after its last sample, as in the paper's iteration.
 pub trait Learner {
     /// Error of [`Learner::learn`].
-    type LearnError: std::error::Error + 'static;
-    /// Error of [`Learner::predict`] and [`Learner::jacobian`].
-    type QueryError: std::error::Error + 'static;
+    type LearnError: LearnerError;
+    /// Error of [`Learner::predict`], [`Learner::jacobian`] and the calls that ask the model.
+    type QueryError: LearnerError;
 
     /// Input dimension `d_x`.
     fn input_dim(&self) -> usize;
@@ -64,6 +158,41 @@ pub trait Learner {
         min_learned_seq: Option<u64>,
         out: &mut Estimate,
     ) -> Result<(), Self::QueryError>;
+
+    /// Where the last query's time went (default: nothing known, zeros).
+    fn last_timing(&self) -> QueryTiming {
+        QueryTiming::default()
+    }
+
+    /// The model's size if the learner knows it without asking anyone: in process always,
+    /// over a transport `None` (default: `None`).
+    fn model_size(&self) -> Option<ModelSize> {
+        None
+    }
+
+    /// Ask the model for its size; over a transport a round trip (at least a second's
+    /// timeout), so a real-time loop calls it outside its deadlines (default:
+    /// [`Learner::model_size`]).
+    fn fetch_model_size(&mut self) -> Result<Option<ModelSize>, Self::QueryError> {
+        Ok(self.model_size())
+    }
+
+    /// Whether a model is attached to answer (default: `true`). A transport checks whether
+    /// its learner is there, and may tidy up after one that died (at a bounded rate).
+    fn available(&mut self) -> bool {
+        true
+    }
+
+    /// Pick up the settings of a learner that was restarted (default: nothing to do).
+    fn resync(&mut self) -> Result<(), Self::QueryError> {
+        Ok(())
+    }
+
+    /// Whether this process was asked to stop (SIGINT/SIGTERM) while the learner holds the
+    /// signal handlers, as an iceoryx2 node does (default: `false`).
+    fn stop_requested(&self) -> bool {
+        false
+    }
 }
 
 /// The in-process learner: an [`Lsogp`] with its query [`Workspace`] and a sequence counter.
@@ -138,6 +267,13 @@ impl Learner for LocalLearner {
 
     fn output_dim(&self) -> usize {
         self.model.output_dim()
+    }
+
+    fn model_size(&self) -> Option<ModelSize> {
+        Some(ModelSize {
+            leaves: self.model.leaf_count(),
+            basis_points: self.model.basis_points(),
+        })
     }
 
     fn learn(&mut self, x: &[f64], y: &[f64]) -> Result<u64, LearnError> {

@@ -51,6 +51,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 pub mod error;
+mod input;
 pub mod kernel;
 pub mod learner;
 pub(crate) mod linalg;
@@ -63,9 +64,12 @@ pub mod tree;
 
 #[cfg(feature = "serde")]
 pub use error::RestoreError;
-pub use error::{LearnError, ParamError, PredictError};
+pub use error::{InputError, LearnError, ParamError, PredictError, Which};
+pub use input::{check_input, check_sample};
 pub use kernel::Kernel;
-pub use learner::{Estimate, Learner, LocalLearner};
+pub use learner::{
+    ErrorKind, Estimate, Learner, LearnerError, LocalLearner, ModelSize, QueryTiming,
+};
 pub use params::{
     ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
 };

@@ -419,52 +419,84 @@ pub fn sym_full(m: &[f64], stride: usize, n: usize) -> Vec<f64> {
     out
 }
 
+/// One step of the Cholesky factorisation `A = L Lᵀ` (Cholesky–Crout): column `j` of `L`
+/// (compact `n × n`, row-major, columns `0..j` done), from `a(i) = A[i][j]` for `i ≥ j`.
+/// Returns `false` if the pivot is not positive (`A` is not numerically positive definite).
+/// [`spd_inverse`] runs the three steps over every row at once; the amortised repair
+/// (`src/repair.rs`) runs them a few rows per update, so the two give the same bits.
+pub fn cholesky_column(l: &mut [f64], n: usize, j: usize, a: impl Fn(usize) -> f64) -> bool {
+    let d = a(j) - dot(&l[j * n..j * n + j], &l[j * n..j * n + j]);
+    if d.is_nan() || d <= 0.0 {
+        return false;
+    }
+    let ljj = d.sqrt();
+    l[j * n + j] = ljj;
+    for i in (j + 1)..n {
+        let (head, tail) = l.split_at_mut(i * n);
+        let v = a(i) - dot(&tail[..j], &head[j * n..j * n + j]);
+        tail[j] = v / ljj;
+    }
+    true
+}
+
+/// Row `i` of `X = L⁻¹` for lower-triangular `L` (compact `n × n`), from the rows before it:
+/// `X[i][..=i] = (e_i − Σ_{k<i} L[i][k] X[k][..=k]) / L[i][i]`.
+pub fn invert_lower_row(l: &[f64], x: &mut [f64], n: usize, i: usize) {
+    let (done, rest) = x.split_at_mut(i * n);
+    let row = &mut rest[..n];
+    row[..=i].fill(0.0);
+    row[i] = 1.0;
+    for k in 0..i {
+        let lik = l[i * n + k];
+        let xk = &done[k * n..k * n + k + 1];
+        for (a, &b) in row[..=k].iter_mut().zip(xk) {
+            *a -= lik * b;
+        }
+    }
+    let inv = 1.0 / l[i * n + i];
+    for a in &mut row[..=i] {
+        *a *= inv;
+    }
+}
+
+/// The lower row `i` of `XᵀX` for lower-triangular `X` (compact `n × n`) into `q[..=i]`:
+/// `q[j] = Σ_{k ≥ i} X[k][i] X[k][j]`, `j ≤ i`.
+pub fn gram_lower_row(x: &[f64], n: usize, i: usize, q: &mut [f64]) {
+    let qi = &mut q[..=i];
+    qi.fill(0.0);
+    for k in i..n {
+        let xki = x[k * n + i];
+        for (a, &b) in qi.iter_mut().zip(&x[k * n..k * n + i + 1]) {
+            *a += xki * b;
+        }
+    }
+}
+
 /// Invert the symmetric positive-definite leading `n × n` block of `a` into `out` (same
-/// stride) by Cholesky, using `l` (at least `n²`) as scratch. `O(n³)`. Returns the index of the
-/// first non-positive pivot if `a` is not numerically positive definite.
+/// stride, both triangles) by Cholesky: [`cholesky_column`], [`invert_lower_row`] and
+/// [`gram_lower_row`] over every row, with `l` and `x` (at least `n²` each) as scratch.
+/// `O(n³)`. Returns the index of the first non-positive pivot if `a` is not numerically
+/// positive definite.
 pub fn spd_inverse(
     a: &[f64],
     stride: usize,
     n: usize,
     out: &mut [f64],
     l: &mut [f64],
+    x: &mut [f64],
 ) -> Result<(), usize> {
-    // Cholesky A = L Lᵀ, L lower, row-major n × n in `l`.
     for j in 0..n {
-        let mut d = a[j * stride + j] - dot(&l[j * n..j * n + j], &l[j * n..j * n + j]);
-        if d.is_nan() || d <= 0.0 {
+        if !cholesky_column(l, n, j, |i| a[i * stride + j]) {
             return Err(j);
         }
-        d = d.sqrt();
-        l[j * n + j] = d;
-        for i in (j + 1)..n {
-            let s = a[i * stride + j] - dot(&l[i * n..i * n + j], &l[j * n..j * n + j]);
-            l[i * n + j] = s / d;
-        }
-        for c in (j + 1)..n {
-            l[j * n + c] = 0.0;
-        }
     }
-    // Invert L in place (lower triangular): L⁻¹.
-    for j in 0..n {
-        l[j * n + j] = 1.0 / l[j * n + j];
-        for i in (j + 1)..n {
-            let mut s = 0.0;
-            for k in j..i {
-                s -= l[i * n + k] * l[k * n + j];
-            }
-            l[i * n + j] = s / l[i * n + i];
-        }
-    }
-    // A⁻¹ = L⁻ᵀ L⁻¹: entry (i,j) = Σ_{k ≥ max(i,j)} L⁻¹[k,i] L⁻¹[k,j].
     for i in 0..n {
-        for j in 0..=i {
-            let mut s = 0.0;
-            for k in i..n {
-                s += l[k * n + i] * l[k * n + j];
-            }
-            out[i * stride + j] = s;
-            out[j * stride + i] = s;
+        invert_lower_row(l, x, n, i);
+    }
+    for i in 0..n {
+        gram_lower_row(x, n, i, &mut out[i * stride..]);
+        for j in 0..i {
+            out[j * stride + i] = out[i * stride + j];
         }
     }
     Ok(())
@@ -581,8 +613,8 @@ mod unit {
             a[i * stride + i] += 0.1;
         }
         let mut inv = vec![0.0; stride * stride];
-        let mut l = vec![0.0; n * n];
-        spd_inverse(&a, stride, n, &mut inv, &mut l).unwrap();
+        let (mut l, mut xs) = (vec![0.0; n * n], vec![0.0; n * n]);
+        spd_inverse(&a, stride, n, &mut inv, &mut l, &mut xs).unwrap();
         for i in 0..n {
             for j in 0..n {
                 let s: f64 = (0..n)

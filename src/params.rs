@@ -3,6 +3,7 @@
 
 use crate::error::ParamError;
 use crate::kernel::Kernel;
+pub use crate::kernel::Precision;
 
 /// Largest input dimension the library accepts.
 pub const MAX_INPUT_DIM: usize = 256;
@@ -19,22 +20,6 @@ pub const MAX_LEAF_BYTES: u64 = 2 << 30;
 pub const MAX_ABS_VALUE: f64 = 1e100;
 /// Largest number of experts in [`PredictionMode::Mixture`].
 pub const MAX_MIXTURE_K: usize = 16;
-
-/// The kernel's precision matrix `P` in `K(x,x') = s² exp(-½ (x-x')ᵀ P (x-x'))` (Eq. 8, where
-/// `P = WᵀW`).
-#[derive(Debug, Clone, PartialEq)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
-pub enum Precision {
-    /// `P = I`, the paper's choice (Table I).
-    Identity,
-    /// `P = p·I`.
-    Isotropic(f64),
-    /// `P = diag(p)`: one precision (1 / length-scale²) per input dimension.
-    Diagonal(Vec<f64>),
-    /// A full symmetric positive semi-definite matrix, row-major, `input_dim²` entries.
-    Full(Vec<f64>),
-}
 
 /// How a prediction is formed from the tree's local models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -18,7 +18,7 @@
 //! extra memory is two `r_max²` buffers, grown together with the largest leaf.
 
 use crate::kernel::Kernel;
-use crate::linalg::dot;
+use crate::linalg::{cholesky_column, gram_lower_row, invert_lower_row};
 use crate::sogp::Sogp;
 
 /// Budget doublings are capped at 2³: a job step then costs at most about `16R²`, a few
@@ -144,56 +144,24 @@ impl Repair {
                     let j = job.next;
                     // Column j of L: L[i][j] for i ≥ j.
                     let pj = s.point(j);
-                    let d = kern.eval_metric(pj, pj)
-                        - dot(&self.l[j * r..j * r + j], &self.l[j * r..j * r + j]);
-                    if d.is_nan() || d <= 0.0 {
+                    if !cholesky_column(&mut self.l, r, j, |i| kern.eval_metric(s.point(i), pj)) {
                         self.job = None;
                         self.abandoned += 1;
                         return;
-                    }
-                    let ljj = d.sqrt();
-                    self.l[j * r + j] = ljj;
-                    for i in (j + 1)..r {
-                        let kij = kern.eval_metric(s.point(i), pj);
-                        let (head, tail) = self.l.split_at_mut(i * r);
-                        let v = kij - dot(&tail[..j], &head[j * r..j * r + j]);
-                        tail[j] = v / ljj;
                     }
                     spent += (r - j) * (j + s.dx + 1);
                     job.advance(Phase::Invert);
                 }
                 Phase::Invert => {
-                    // Row i of X = L⁻¹: X[i][..=i] = (e_i − Σ_{k<i} L[i][k] X[k][..=k]) / L[i][i].
                     let i = job.next;
-                    let (done, rest) = self.x.split_at_mut(i * r);
-                    let row = &mut rest[..r];
-                    row[..=i].fill(0.0);
-                    row[i] = 1.0;
-                    for k in 0..i {
-                        let lik = self.l[i * r + k];
-                        let xk = &done[k * r..k * r + k + 1];
-                        for (a, &b) in row[..=k].iter_mut().zip(xk) {
-                            *a -= lik * b;
-                        }
-                    }
-                    let inv = 1.0 / self.l[i * r + i];
-                    for a in &mut row[..=i] {
-                        *a *= inv;
-                    }
+                    invert_lower_row(&self.l, &mut self.x, r, i);
                     spent += i * i / 2 + r;
                     job.advance(Phase::Product);
                 }
                 Phase::Product => {
-                    // Lower row i of Q = XᵀX: Q[i][j] = Σ_{k ≥ i} X[k][i] X[k][j], j ≤ i.
+                    // Lower row i of Q = XᵀX, over L (no longer needed).
                     let i = job.next;
-                    let qi = &mut self.l[i * r..i * r + i + 1];
-                    qi.fill(0.0);
-                    for k in i..r {
-                        let xki = self.x[k * r + i];
-                        for (a, &b) in qi.iter_mut().zip(&self.x[k * r..k * r + i + 1]) {
-                            *a += xki * b;
-                        }
-                    }
+                    gram_lower_row(&self.x, r, i, &mut self.l[i * r..]);
                     spent += (r - i) * (i + 1) + r;
                     job.next += 1;
                     if job.next == r {
@@ -272,7 +240,13 @@ mod unit {
         for i in 0..r {
             for j in 0..=i {
                 let (x, y) = (a.q[i * a.cap + j], b.q[i * b.cap + j]);
-                assert!((x - y).abs() <= 1e-9 * scale, "Q[{i}][{j}] {x} vs {y}");
+                // One Cholesky (crate::linalg), run at once or a few rows per update: the
+                // same bits.
+                assert_eq!(
+                    x.to_bits(),
+                    y.to_bits(),
+                    "Q[{i}][{j}] {x} vs {y} (scale {scale})"
+                );
             }
         }
     }

@@ -541,8 +541,8 @@ impl Sogp {
             }
         }
         let mut out = vec![0.0; r * r];
-        let mut l = vec![0.0; r * r];
-        if spd_inverse(&gram, r, r, &mut out, &mut l).is_err() {
+        let (mut l, mut x) = (vec![0.0; r * r], vec![0.0; r * r]);
+        if spd_inverse(&gram, r, r, &mut out, &mut l, &mut x).is_err() {
             return false;
         }
         for i in 0..r {

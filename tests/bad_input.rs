@@ -3,7 +3,9 @@
 //! refused by `check`.
 
 use crate::common::*;
-use lsogp::{LearnError, Lsogp, ParamError, Params, Precision, PredictError, Workspace};
+use lsogp::{
+    InputError, LearnError, Lsogp, ParamError, Params, Precision, PredictError, Which, Workspace,
+};
 
 #[test]
 fn bad_samples_leave_the_model_bit_identical() {
@@ -28,25 +30,31 @@ fn bad_samples_leave_the_model_bit_identical() {
     }
     assert!(matches!(
         m.learn(&[0.1, f64::NAN, 0.3, 0.4], &good_y),
-        Err(LearnError::InputNotFinite { index: 1, .. })
+        Err(LearnError::Input(InputError::NotFinite {
+            which: Which::Input,
+            index: 1,
+            ..
+        }))
     ));
     assert_eq!(
         m.learn(&[0.1, 0.2], &good_y),
-        Err(LearnError::InputDimension {
+        Err(LearnError::Input(InputError::Dimension {
+            which: Which::Input,
             expected: 4,
             got: 2
-        })
+        }))
     );
     assert_eq!(
         m.learn(&good_x, &[1.0, 2.0]),
-        Err(LearnError::OutputDimension {
+        Err(LearnError::Input(InputError::Dimension {
+            which: Which::Output,
             expected: 3,
             got: 2
-        })
+        }))
     );
     assert!(matches!(
         m.learn(&good_x, &[1.0, f64::INFINITY, 3.0]),
-        Err(LearnError::OutputNotFinite { index: 1, value }) if value == f64::INFINITY
+        Err(LearnError::Input(InputError::NotFinite { which: Which::Output, index: 1, value })) if value == f64::INFINITY
     ));
     assert_eq!(m.to_bytes(), before);
     // Queries: typed errors, nothing written.
@@ -54,14 +62,19 @@ fn bad_samples_leave_the_model_bit_identical() {
     let (mut mean, mut var) = ([7.0; 3], [7.0; 3]);
     assert!(matches!(
         m.predict(&[0.0; 3], &mut ws, &mut mean, &mut var),
-        Err(PredictError::InputDimension {
+        Err(PredictError::Input(InputError::Dimension {
+            which: Which::Input,
             expected: 4,
             got: 3
-        })
+        }))
     ));
     assert!(matches!(
         m.predict(&[0.0, f64::NAN, 0.0, 0.0], &mut ws, &mut mean, &mut var),
-        Err(PredictError::InputNotFinite { index: 1, .. })
+        Err(PredictError::Input(InputError::NotFinite {
+            which: Which::Input,
+            index: 1,
+            ..
+        }))
     ));
     let mut short = [0.0; 2];
     assert!(matches!(
@@ -168,17 +181,29 @@ fn huge_inputs_are_refused_before_they_reach_the_model() {
     let before = m.to_bytes();
     assert!(matches!(
         m.learn(&[1e101, 0.0], &[0.0]),
-        Err(LearnError::InputTooLarge { index: 0, .. })
+        Err(LearnError::Input(InputError::TooLarge {
+            which: Which::Input,
+            index: 0,
+            ..
+        }))
     ));
     assert!(matches!(
         m.learn(&[0.0, 0.0], &[-1e101]),
-        Err(LearnError::OutputTooLarge { index: 0, .. })
+        Err(LearnError::Input(InputError::TooLarge {
+            which: Which::Output,
+            index: 0,
+            ..
+        }))
     ));
     let mut ws = Workspace::new(&m);
     let (mut mean, mut var) = ([0.0], [0.0]);
     assert!(matches!(
         m.predict(&[0.0, 1e200], &mut ws, &mut mean, &mut var),
-        Err(PredictError::InputTooLarge { index: 1, .. })
+        Err(PredictError::Input(InputError::TooLarge {
+            which: Which::Input,
+            index: 1,
+            ..
+        }))
     ));
     // A full precision matrix whose W x overflows although x is within bounds.
     let big = Params {
@@ -188,7 +213,11 @@ fn huge_inputs_are_refused_before_they_reach_the_model() {
     let mut mb = Lsogp::new(big.check().unwrap());
     assert!(matches!(
         mb.learn(&[1e99, 0.0], &[0.0]),
-        Err(LearnError::InputTooLarge { index: 0, .. })
+        Err(LearnError::Input(InputError::TooLarge {
+            which: Which::Input,
+            index: 0,
+            ..
+        }))
     ));
     assert_eq!(mb.learned(), 0);
     assert_eq!(m.to_bytes(), before);

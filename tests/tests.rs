@@ -5,6 +5,7 @@ mod alloc;
 mod autotraits;
 mod bad_input;
 mod common;
+mod conformance;
 mod drift;
 mod exact_gp;
 mod gradients;

@@ -7,7 +7,9 @@
 //! - `rebuild`: a from-scratch `Q = K⁻¹` of a full leaf (O(R³), what the amortised repair
 //!   spreads over many updates);
 //! - `linalg/*`: the hand-written symmetric matrix-vector product and rank-1 update against
-//!   nalgebra's dense `gemv`/`ger` at the same sizes (the justification for hand-written loops).
+//!   nalgebra's symmetric `sygemv`/`syger` and faer (its dense product, having no symmetric
+//!   one, and its lower-triangular rank-1 update) at the same sizes: the hand-written loops
+//!   stay only where they measure faster.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use lsogp::{Lsogp, Params, Topology, Workspace};
@@ -130,15 +132,51 @@ fn linalg(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::new("syr_lower", n), &n, |b, _| {
             b.iter(|| syr(black_box(&mut mm), stride, n, 1e-9, black_box(&v)))
         });
+        // The same lower triangle as a square matrix (the upper half is never read by the
+        // symmetric calls).
         let dm = nalgebra::DMatrix::from_fn(n, n, |i, j| m[i * stride + j.min(i)]);
         let dv = nalgebra::DVector::from_column_slice(&v);
         let mut dout = nalgebra::DVector::zeros(n);
-        g.bench_with_input(BenchmarkId::new("nalgebra_gemv", n), &n, |b, _| {
-            b.iter(|| dout.gemv(1.0, black_box(&dm), black_box(&dv), 0.0))
+        g.bench_with_input(BenchmarkId::new("nalgebra_sygemv", n), &n, |b, _| {
+            b.iter(|| dout.sygemv(1.0, black_box(&dm), black_box(&dv), 0.0))
         });
         let mut dm2 = dm.clone();
-        g.bench_with_input(BenchmarkId::new("nalgebra_ger", n), &n, |b, _| {
-            b.iter(|| dm2.ger(1e-9, black_box(&dv), black_box(&dv), 1.0))
+        g.bench_with_input(BenchmarkId::new("nalgebra_syger", n), &n, |b, _| {
+            b.iter(|| dm2.syger(1e-9, black_box(&dv), black_box(&dv), 1.0))
+        });
+        // faer has no symmetric matrix-vector product: its dense one, and its rank-1 update
+        // of the lower triangle.
+        let fm = faer::Mat::<f64>::from_fn(n, n, |i, j| m[i * stride + j.min(i)]);
+        let fv = faer::Mat::<f64>::from_fn(n, 1, |i, _| v[i]);
+        let mut fout = faer::Mat::<f64>::zeros(n, 1);
+        g.bench_with_input(BenchmarkId::new("faer_gemv", n), &n, |b, _| {
+            b.iter(|| {
+                faer::linalg::matmul::matmul(
+                    fout.as_mut(),
+                    faer::Accum::Replace,
+                    black_box(&fm).as_ref(),
+                    black_box(&fv).as_ref(),
+                    1.0,
+                    faer::Par::Seq,
+                )
+            })
+        });
+        let mut fm2 = fm.clone();
+        g.bench_with_input(BenchmarkId::new("faer_syr", n), &n, |b, _| {
+            b.iter(|| {
+                use faer::linalg::matmul::triangular::{matmul, BlockStructure};
+                matmul(
+                    fm2.as_mut(),
+                    BlockStructure::TriangularLower,
+                    faer::Accum::Add,
+                    black_box(&fv).as_ref(),
+                    BlockStructure::Rectangular,
+                    black_box(&fv).transpose(),
+                    BlockStructure::Rectangular,
+                    1e-9,
+                    faer::Par::Seq,
+                )
+            })
         });
     }
     g.finish();

@@ -1,8 +1,8 @@
 //! The learners LSOGP is compared with, behind one small interface ([`Baseline`]), all with the
 //! learner's kernel (`s² exp(−½‖x − x'‖²)`, `P = I`), noise and a zero prior mean:
 //!
-//! - [`ExactRefit`]: the exact GP refitted on all data at every update (Cholesky of
-//!   `K + σ²I` with faer, `O(T³)` per update, `O(T²)` memory).
+//! - [`ExactRefit`]: the exact GP ([`ExactGp`]) refitted on all data at every update
+//!   (Cholesky of `K + σ²I` with faer, `O(T³)` per update, `O(T²)` memory).
 //! - [`FullOgp`]: the online GP of Section II without sparsification (every sample kept):
 //!   the inverse `C = (K + σ²I)⁻¹` and `α = C y` updated by the block-inverse (Schur
 //!   complement) step, `O(T²)` per update and `O(T²)` memory; it equals the exact GP.
@@ -13,9 +13,11 @@
 //! sample to large `T` takes hours), then take further samples one by one.
 
 use anyhow::{anyhow, Result};
-use faer::linalg::solvers::{DenseSolveCore, Solve};
-use faer::{Mat, Par, Side};
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Mat, Side};
 use lsogp::Kernel;
+
+use crate::exact::ExactGp;
 
 /// A learner under benchmark.
 pub trait Baseline {
@@ -60,28 +62,25 @@ fn faer_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("faer: {e:?}")
 }
 
-/// The exact GP, refitted from scratch at every update.
+/// The exact GP ([`ExactGp`], the one exact GP of the benchmarks), refitted from scratch at
+/// every update.
 pub struct ExactRefit {
     kernel: Kernel,
     noise_var: f64,
-    /// The inputs in metric coordinates.
-    x: Vec<[f64; 7]>,
-    y: Vec<[f64; 3]>,
-    llt: Option<faer::linalg::solvers::Llt<f64>>,
-    alpha: Mat<f64>,
+    x: Vec<Vec<f64>>,
+    y: Vec<Vec<f64>>,
+    gp: Option<ExactGp>,
 }
 
 impl ExactRefit {
     /// Fit on `(x, y)`.
     pub fn fit(kernel: Kernel, noise_var: f64, x: &[[f64; 7]], y: &[[f64; 3]]) -> Result<Self> {
-        let z = x.iter().map(|p| metric(&kernel, p)).collect();
         let mut s = Self {
             kernel,
             noise_var,
-            x: z,
-            y: y.to_vec(),
-            llt: None,
-            alpha: Mat::zeros(0, 3),
+            x: x.iter().map(|p| p.to_vec()).collect(),
+            y: y.iter().map(|p| p.to_vec()).collect(),
+            gp: None,
         };
         s.refit()?;
         Ok(s)
@@ -89,54 +88,39 @@ impl ExactRefit {
 
     fn refit(&mut self) -> Result<()> {
         // The previous factor goes before the new Gram matrix is built (peak 2 n² doubles).
-        self.llt = None;
-        let n = self.x.len();
-        let (x, kern, nv) = (&self.x, &self.kernel, self.noise_var);
-        let k = Mat::<f64>::from_fn(n, n, |i, j| {
-            if j > i {
-                0.0 // only the lower triangle is read
-            } else {
-                kern.eval_metric(&x[i], &x[j]) + if i == j { nv } else { 0.0 }
-            }
-        });
-        let llt = k.llt(Side::Lower).map_err(faer_err)?;
-        let yv = Mat::<f64>::from_fn(n, 3, |i, j| self.y[i][j]);
-        self.alpha = llt.solve(&yv);
-        self.llt = Some(llt);
+        self.gp = None;
+        let nv = [self.noise_var; 3];
+        self.gp = Some(ExactGp::fit(self.kernel.clone(), &self.x, &self.y, &nv)?);
         Ok(())
+    }
+
+    fn gp(&self) -> Result<&ExactGp> {
+        self.gp.as_ref().ok_or_else(|| anyhow!("not fitted"))
     }
 }
 
 impl Baseline for ExactRefit {
     fn update(&mut self, x: &[f64; 7], y: &[f64; 3]) -> Result<()> {
-        self.x.push(metric(&self.kernel, x));
-        self.y.push(*y);
+        self.x.push(x.to_vec());
+        self.y.push(y.to_vec());
         self.refit()
     }
 
     fn predict(&mut self, q: &[f64; 7]) -> Result<([f64; 3], f64)> {
-        let n = self.x.len();
-        let llt = self.llt.as_ref().ok_or_else(|| anyhow!("not fitted"))?;
-        let zq = metric(&self.kernel, q);
-        let mut k = Mat::<f64>::from_fn(n, 1, |i, _| self.kernel.eval_metric(&self.x[i], &zq));
-        let mut mean = [0.0; 3];
-        for (j, m) in mean.iter_mut().enumerate() {
-            *m = (0..n).map(|i| k[(i, 0)] * self.alpha[(i, j)]).sum();
-        }
-        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
-            llt.L(),
-            k.as_mut(),
-            Par::Seq,
-        );
-        let v: f64 = (0..n).map(|i| k[(i, 0)] * k[(i, 0)]).sum();
-        Ok((mean, (self.kernel.signal_var() - v).max(0.0)))
+        let (mut mean, mut var) = ([0.0; 3], [0.0; 3]);
+        self.gp()?.predict(q, &mut mean, &mut var);
+        Ok((mean, var[0]))
     }
 
     fn means(&mut self, xs: &[[f64; 7]]) -> Result<Vec<[f64; 3]>> {
-        let a = &self.alpha;
+        let gp = self.gp()?;
         Ok(xs
             .iter()
-            .map(|q| mean_at(&self.kernel, &self.x, |i, j| a[(i, j)], q))
+            .map(|q| {
+                let mut m = [0.0; 3];
+                gp.mean(q, &mut m);
+                m
+            })
             .collect())
     }
 

@@ -17,6 +17,7 @@ use lsogp::{Estimate, Learner, LocalLearner, Params};
 use lsogp_client::Client;
 
 use crate::stream::Trajectory;
+use lsogp_sim::clock::{Overrun, Scheduler};
 use lsogp_sim::output::LatencyUs;
 use lsogp_sim::runner::{latency_histogram, record};
 
@@ -99,14 +100,13 @@ fn paced(
     mut call: impl FnMut(usize) -> Result<()>,
 ) -> Result<hdrhistogram::Histogram<u64>> {
     let mut h = latency_histogram();
-    let start = Instant::now();
+    let mut sched = rate_hz.map(|hz| {
+        Scheduler::new(Duration::from_secs_f64(1.0 / hz), Duration::ZERO)
+            .with_overrun(Overrun::CatchUp)
+    });
     for i in 0..n {
-        if let Some(hz) = rate_hz {
-            let due = start + Duration::from_secs_f64(i as f64 / hz);
-            let now = Instant::now();
-            if now < due {
-                std::thread::sleep(due - now);
-            }
+        if let Some(s) = sched.as_mut() {
+            s.wait();
         }
         let t = Instant::now();
         call(i)?;
@@ -322,21 +322,17 @@ pub fn run(a: Args) -> Result<String> {
                 std::thread::spawn(move || -> Result<(u64, u64)> {
                     let mut c = Client::connect(&n2, Duration::from_secs(5))?;
                     let mut t = Trajectory::new(9, false);
-                    let start = Instant::now();
-                    let (mut k, mut missed) = (0u64, 0u64);
+                    let mut sched =
+                        Scheduler::new(Duration::from_secs_f64(1.0 / hz), Duration::ZERO)
+                            .with_overrun(Overrun::CatchUp);
+                    let mut k = 0u64;
                     while !s2.load(Ordering::Relaxed) {
-                        let due = start + Duration::from_secs_f64(k as f64 / hz);
-                        let now = Instant::now();
-                        if now < due {
-                            std::thread::sleep(due - now);
-                        } else if now > due + Duration::from_secs_f64(1.0 / hz) {
-                            missed += 1;
-                        }
+                        sched.wait();
                         let (x, y) = t.next_sample();
                         c.learn(&x, &y)?;
                         k += 1;
                     }
-                    Ok((k, missed))
+                    Ok((k, sched.misses()))
                 })
             });
             if streaming {

@@ -26,7 +26,6 @@
 
 mod accuracy;
 mod baselines;
-mod csvio;
 mod data;
 mod exact;
 mod invdyn;

@@ -2,12 +2,11 @@
 
 use anyhow::{bail, Context, Result};
 use lsogp::{Lsogp, Params, Precision, PredictionMode, Topology, Workspace};
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use crate::csvio;
 use crate::exact::ExactGp;
+use lsogp_service::dataset;
 use lsogp_sim::output::LatencyUs;
 use lsogp_sim::runner::{latency_histogram, record};
 
@@ -97,8 +96,8 @@ pub fn nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> Vec<f64> {
 
 /// Run `replay`.
 pub fn run(a: Args) -> Result<()> {
-    let train = csvio::read(&a.train)?;
-    let test = csvio::read(&a.test)?;
+    let train = dataset::read(&a.train)?;
+    let test = dataset::read(&a.test)?;
     if (train.dx, train.dy) != (test.dx, test.dy) {
         bail!(
             "{} has {} inputs and {} outputs but {} has {} and {}",
@@ -188,17 +187,14 @@ pub fn run(a: Args) -> Result<()> {
             heap_bytes: st.heap_bytes,
         }
     };
-    let f = std::fs::File::create(&a.out)
+    let mut w = csv::Writer::from_path(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let mut w = std::io::BufWriter::new(f);
-    let header: Vec<String> = (0..dy)
+    let header = (0..dy)
         .map(|j| format!("mean{j}"))
-        .chain((0..dy).map(|j| format!("var{j}")))
-        .collect();
-    writeln!(w, "{}", header.join(","))?;
+        .chain((0..dy).map(|j| format!("var{j}")));
+    w.write_record(header)?;
     for (mu, v) in means.iter().zip(&vars) {
-        let row: Vec<String> = mu.iter().chain(v).map(|x| format!("{x:e}")).collect();
-        writeln!(w, "{}", row.join(","))?;
+        w.write_record(mu.iter().chain(v).map(|x| format!("{x:e}")))?;
     }
     w.flush()?;
     println!("{}", serde_json::to_string(&summary)?);

@@ -37,6 +37,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use lsogp::{Estimate, Learner};
 use lsogp_client::{Client, ClientError};
+use lsogp_sim::clock::{Overrun, Scheduler};
 use lsogp_sim::runner::{latency_histogram, record};
 
 use crate::stream::Trajectory;
@@ -116,14 +117,11 @@ fn paced(
     t0: Instant,
     mut f: impl FnMut(u64, f64) -> Result<()>,
 ) -> Result<()> {
-    let start = Instant::now();
+    let mut sched = Scheduler::new(Duration::from_secs_f64(1.0 / hz), Duration::ZERO)
+        .with_overrun(Overrun::CatchUp);
     let mut k = 0u64;
     while !sh.stop.load(Ordering::Relaxed) {
-        let due = start + Duration::from_secs_f64(k as f64 / hz);
-        let now = Instant::now();
-        if now < due {
-            std::thread::sleep(due - now);
-        }
+        sched.wait();
         f(k, t0.elapsed().as_secs_f64())?;
         k += 1;
     }

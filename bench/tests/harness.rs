@@ -6,24 +6,15 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lsogp-harness-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use lsogp_testkit::process::{json_file, succeeded, temp_dir};
 
-fn json(p: PathBuf) -> Vec<serde_json::Value> {
-    serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(p).unwrap())
-        .unwrap()
-        .as_array()
-        .unwrap()
-        .clone()
+fn rows(p: PathBuf) -> Vec<serde_json::Value> {
+    json_file(&p).as_array().unwrap().clone()
 }
 
 #[test]
 fn scaling_writes_its_table_and_the_batch_learners_agree() {
-    let d = dir("scaling");
+    let d = temp_dir("harness-scaling");
     let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
         .args([
             "scaling",
@@ -46,15 +37,11 @@ fn scaling_writes_its_table_and_the_batch_learners_agree() {
         .arg(&d)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(out, "lsogp-bench");
     for f in ["scaling.md", "update-arm.png", "nmse-arm.png"] {
         assert!(d.join(f).exists(), "{f}");
     }
-    let rows = json(d.join("scaling.json"));
+    let rows = rows(d.join("scaling.json"));
     let find = |t: u64, l: &str| {
         rows.iter()
             .find(|r| r["t"] == t && r["learner"] == l)
@@ -82,7 +69,7 @@ fn scaling_writes_its_table_and_the_batch_learners_agree() {
 
 #[test]
 fn accuracy_reports_every_r_max_against_the_exact_gp() {
-    let d = dir("accuracy");
+    let d = temp_dir("harness-accuracy");
     let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
         .args([
             "accuracy",
@@ -97,12 +84,8 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
         .arg(&d)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let rows = json(d.join("accuracy.json"));
+    succeeded(out, "lsogp-bench");
+    let rows = rows(d.join("accuracy.json"));
     // Per input stream: the exact GP, and per r_max the tree (nearest, mixture), the split
     // tree (blend, nearest, mixture) and one SOGP.
     assert_eq!(rows.len(), 2 * (1 + 2 * 6));

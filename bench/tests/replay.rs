@@ -4,16 +4,15 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use lsogp_testkit::process::temp_dir;
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
 }
 
-/// A fresh directory under the target dir, unique per test.
+/// A fresh directory, unique per test.
 fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lsogp-replay-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    temp_dir(&format!("replay-{name}"))
 }
 
 fn write(path: &Path, text: &str) {
@@ -128,7 +127,7 @@ fn bad_files_fail_with_file_and_line() {
             "x0,x1,y0\n1,2,3\n1,abc,3\n".into(),
             "nan-text.csv:3",
         ),
-        ("noy", "x0,x1\n1,2\n".into(), "no y columns"),
+        ("noy", "x0,x1\n1,2\n".into(), "noy.csv:1"),
         ("header", "a,b,c\n1,2,3\n".into(), "header.csv:1"),
         ("empty", "".into(), "empty"),
         ("inf", "x0,y0\n1,inf\n".into(), "inf.csv:2"),

@@ -12,8 +12,10 @@ use std::time::Instant;
 
 use iceoryx2::prelude::*;
 
+use crate::client::poll_until;
+use crate::error::{ipc, port_error};
 use crate::wire::{self, IngestHeader, Status, MAX_BATCH, PROTOCOL_VERSION};
-use crate::{ipc, open_ingest, poll_until, port_error, Access, Client, ClientError};
+use crate::{open_ingest, Access, Client, ClientError};
 
 /// How often one request of [`Client::learn_batch`] is sent before the call gives up with
 /// [`ClientError::IngestIncomplete`] (each attempt waits the client's timeout).

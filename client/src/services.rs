@@ -9,8 +9,8 @@
 use iceoryx2::prelude::*;
 use iceoryx2::service::messaging_pattern::MessagingPattern;
 
+use crate::error::{ipc, ClientError};
 use crate::wire::{self, settings::*, BatchHeader, IngestHeader, Request, Response, Sample};
-use crate::ClientError;
 
 /// Whether a participant only opens a service (clients) or may create it (the learner).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,10 +51,6 @@ pub type IngestFactory = iceoryx2::service::port_factory::request_response::Port
 >;
 /// The port factory of `N/wake`.
 pub type WakeFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
-
-pub(crate) fn ipc<E: std::fmt::Debug>(e: E) -> ClientError {
-    ClientError::Ipc(format!("{e:?}"))
-}
 
 fn service_name(name: &str) -> Result<ServiceName, ClientError> {
     ServiceName::new(name).map_err(ipc)

@@ -284,6 +284,65 @@ impl Default for Request {
     }
 }
 
+/// How a service waits for samples and requests (`lsogp-service --wait`; on the wire
+/// [`WireStats::wait_mode`], 0 or 1). The one type for the service, the client, the
+/// simulator and the benchmarks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum WaitMode {
+    /// Busy-poll both ports (exponential backoff, then yielding): the lowest latency, for a
+    /// dedicated core. Wire value 0.
+    Spin,
+    /// Sleep on an iceoryx2 WaitSet until a client notifies `N/wake` (clients do so after
+    /// every sample and request when the service reports this mode): near 0 % CPU when idle,
+    /// at the price of a cross-core wake-up per burst. Wire value 1.
+    Event,
+}
+
+impl WaitMode {
+    /// The value in [`WireStats::wait_mode`].
+    pub fn to_wire(self) -> u64 {
+        match self {
+            WaitMode::Spin => 0,
+            WaitMode::Event => 1,
+        }
+    }
+
+    /// Decode [`WireStats::wait_mode`].
+    pub fn from_wire(v: u64) -> Option<Self> {
+        match v {
+            0 => Some(WaitMode::Spin),
+            1 => Some(WaitMode::Event),
+            _ => None,
+        }
+    }
+
+    /// The name on the command line and in summaries: `spin` or `event`.
+    pub fn name(self) -> &'static str {
+        match self {
+            WaitMode::Spin => "spin",
+            WaitMode::Event => "event",
+        }
+    }
+}
+
+impl std::fmt::Display for WaitMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for WaitMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "spin" => Ok(WaitMode::Spin),
+            "event" => Ok(WaitMode::Event),
+            _ => Err(format!("expected `spin` or `event`, got {s:?}")),
+        }
+    }
+}
+
 /// Response status.
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -317,6 +376,19 @@ impl Status {
             6 => Self::Failed,
             _ => return None,
         })
+    }
+
+    /// The status a query the model refused is answered with: a wrong dimension is
+    /// [`Status::DimensionMismatch`], a NaN, ±Inf or too large component [`Status::BadInput`],
+    /// anything else [`Status::Failed`].
+    pub fn of_predict_error(e: &lsogp::PredictError) -> Self {
+        match e {
+            lsogp::PredictError::Input(lsogp::InputError::Dimension { .. }) => {
+                Self::DimensionMismatch
+            }
+            lsogp::PredictError::Input(_) => Self::BadInput,
+            _ => Self::Failed,
+        }
     }
 }
 

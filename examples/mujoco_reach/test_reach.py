@@ -16,32 +16,21 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-SERVICE = os.environ.get("LSOGP_SERVICE", str(ROOT / "target" / "debug" / "lsogp-service"))
 sys.path.insert(0, str(HERE))
 
 import reach  # noqa: E402
+from lsogp_client import testing  # noqa: E402
+
+SERVICE = testing.service_binary(ROOT)
 
 
 def unique(tag):
-    return f"mjtest-{os.getpid()}-{time.monotonic_ns()}-{tag}"
+    return testing.unique(tag, prefix="mjtest")
 
 
-class Service:
-    def __init__(self, name, preset="arm"):
-        self.proc = subprocess.Popen(
-            [SERVICE, "--name", name, "--preset", preset],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+def Service(name, preset="arm"):
+    """An lsogp-service child (``lsogp_client.testing``), stopped by its ``stop()``."""
+    return testing.ServiceProcess(SERVICE, name, preset=preset)
 
 
 class Reach(unittest.TestCase):

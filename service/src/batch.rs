@@ -10,7 +10,7 @@ use std::time::Instant;
 use iceoryx2::prelude::ipc;
 use lsogp_client::wire::{BatchHeader, Status, MAX_BATCH, PROTOCOL_VERSION};
 
-use crate::state::{predict_status, State};
+use crate::state::State;
 
 /// A request on `N/batch`.
 pub(crate) type ActiveBatch =
@@ -77,7 +77,7 @@ impl BatchJob {
                 .predict(&xs[i * dx..(i + 1) * dx], &mut st.ws, m, v)
             {
                 // The first failing point's status answers the whole batch.
-                self.status = predict_status(&e);
+                self.status = Status::of_predict_error(&e);
                 return true;
             }
         }

@@ -28,6 +28,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 mod batch;
+pub mod dataset;
 mod ingest;
 mod snapshot;
 mod state;
@@ -69,17 +70,8 @@ pub struct Config {
 /// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
 pub const DEFAULT_MAX_STREAMS: usize = 4096;
 
-/// How the service waits for samples and requests.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Wait {
-    /// Busy-poll both ports (exponential backoff, then yielding): the lowest latency, for a
-    /// dedicated core.
-    Spin,
-    /// Sleep on an iceoryx2 WaitSet until a client notifies `N/wake` (clients do so after
-    /// every sample and request when the service reports this mode): near 0 % CPU when idle,
-    /// at the price of a cross-core wake-up per burst.
-    Event,
-}
+/// How the service waits for samples and requests (the wire's [`wire::WaitMode`]).
+pub use lsogp_client::wire::WaitMode as Wait;
 
 /// Why the service could not start or stopped.
 #[derive(Debug, thiserror::Error)]
@@ -252,7 +244,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         writer: None,
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
             .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
-        wait_mode: u64::from(cfg.wait == Wait::Event),
+        wait_mode: cfg.wait.to_wire(),
         gap_log: GapLog::default(),
         max_streams: cap,
     };

@@ -6,6 +6,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use lsogp::{Estimate, Learner, Params};
+use lsogp_client::wire::WaitMode;
 use lsogp_client::Client;
 
 /// The LSOGP learner service: owns the model, learns the samples streamed to `NAME/samples`
@@ -34,8 +35,8 @@ struct ServeArgs {
     config: Option<std::path::PathBuf>,
     /// Waiting strategy: `event` sleeps on an iceoryx2 WaitSet until a client notifies (near
     /// 0 % CPU idle); `spin` busy-polls (lowest latency, takes a core).
-    #[arg(long, value_enum, default_value = "event")]
-    wait: Wait,
+    #[arg(long, default_value = "event")]
+    wait: WaitMode,
     /// Snapshot file: restored at start if it exists (refused if its dimensions differ from
     /// the preset's), written periodically, on `ctl snapshot` and on SIGINT/SIGTERM.
     #[arg(long)]
@@ -60,14 +61,6 @@ struct ServeArgs {
 enum Preset {
     Mecanum,
     Arm,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum Wait {
-    /// Sleep until a client notifies the `N/wake` event service.
-    Event,
-    /// Busy-poll both ports with exponential backoff.
-    Spin,
 }
 
 #[derive(Subcommand)]
@@ -120,32 +113,11 @@ enum CtlOp {
     },
 }
 
-/// The input and output dimensions a bench CSV header names: `x0 … x{d-1}` then
-/// `y0 … y{m-1}`.
-fn csv_dims(path: &std::path::Path, header: &csv::StringRecord) -> Result<(usize, usize)> {
-    let dx = header.iter().take_while(|c| c.starts_with('x')).count();
-    let dy = header.len() - dx;
-    let names = (0..dx)
-        .map(|i| format!("x{i}"))
-        .chain((0..dy).map(|j| format!("y{j}")));
-    if dx == 0 || dy == 0 || !header.iter().zip(names).all(|(c, want)| c == want) {
-        bail!(
-            "{}: the header must be x0,…,x{{d-1}},y0,…,y{{m-1}}, not {:?}",
-            path.display(),
-            header.iter().collect::<Vec<_>>().join(",")
-        );
-    }
-    Ok((dx, dy))
-}
-
 /// `ctl learn`: read the file a block of rows at a time and learn each block acknowledged.
 fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serde_json::Value> {
-    let mut r = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    let header = r.headers()?.clone();
-    let (dx, dy) = csv_dims(path, &header)?;
+    // Non-finite values are passed on: the service refuses and counts them.
+    let mut r = lsogp_service::dataset::SamplesCsv::open(path, false)?;
+    let (dx, dy) = r.dims();
     let (mdx, mdy) = c.dims();
     if (dx, dy) != (mdx, mdy) {
         bail!(
@@ -156,8 +128,6 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
     let (mut xs, mut ys) = (Vec::with_capacity(rows * dx), Vec::with_capacity(rows * dy));
     let mut total = lsogp_client::IngestReport::default();
     let start = std::time::Instant::now();
-    let mut record = csv::StringRecord::new();
-    let mut line = 1u64;
     // Adds a report to the total; returns the rows acknowledged so far.
     let mut add = |rep: &lsogp_client::IngestReport| {
         total.rows += rep.rows;
@@ -202,30 +172,7 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
         ys.clear();
         Ok(())
     };
-    while r.read_record(&mut record)? {
-        line += 1;
-        if record.len() != dx + dy {
-            bail!(
-                "{}:{line}: {} fields, the header has {}",
-                path.display(),
-                record.len(),
-                dx + dy
-            );
-        }
-        for (i, f) in record.iter().enumerate() {
-            let v: f64 = f.parse().with_context(|| {
-                format!(
-                    "{}:{line}: field {} is not a number: {f:?}",
-                    path.display(),
-                    i + 1
-                )
-            })?;
-            if i < dx {
-                xs.push(v);
-            } else {
-                ys.push(v);
-            }
-        }
+    while r.next_row(&mut xs, &mut ys)? {
         if xs.len() == rows * dx {
             flush(c, &mut xs, &mut ys)?;
         }
@@ -338,10 +285,7 @@ fn main() -> Result<()> {
         capacity: lsogp_client::wire::settings::Capacity {
             max_clients: a.max_clients,
         },
-        wait: match a.wait {
-            Wait::Event => lsogp_service::Wait::Event,
-            Wait::Spin => lsogp_service::Wait::Spin,
-        },
+        wait: a.wait,
     };
     let stop = AtomicBool::new(false);
     lsogp_service::run(&cfg, &stop)?;

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use lsogp::{Lsogp, PredictError, Workspace};
+use lsogp::{Lsogp, Workspace};
 use lsogp_client::wire::{Kind, Request, Response, Sample, Status, WireStats, PROTOCOL_VERSION};
 
 use crate::snapshot::{encode_snapshot, write_atomically};
@@ -331,7 +331,7 @@ impl State {
                         &mut resp.var[..dy],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => predict_status(&e),
+                        Err(e) => Status::of_predict_error(&e),
                     }
                 }
                 Some(Kind::Jacobian) => {
@@ -344,7 +344,7 @@ impl State {
                         &mut resp.var_grad[..dx * dy],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => predict_status(&e),
+                        Err(e) => Status::of_predict_error(&e),
                     }
                 }
                 Some(Kind::Stats) => Status::Ok,
@@ -413,16 +413,6 @@ impl State {
             self.request_ns.saturating_record(ns.max(1));
             let _ = slot.send();
         }
-    }
-}
-
-pub(crate) fn predict_status(e: &PredictError) -> Status {
-    match e {
-        PredictError::InputDimension { .. } => Status::DimensionMismatch,
-        PredictError::InputNotFinite { .. } | PredictError::InputTooLarge { .. } => {
-            Status::BadInput
-        }
-        _ => Status::Failed,
     }
 }
 

@@ -16,13 +16,13 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
 
 mod common;
-use common::{watchdog, Service};
+use common::{watchdog, Raw, Service};
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use lsogp::{Lsogp, Params, PredictError, Workspace};
+use lsogp::{Lsogp, Params, Workspace};
 use lsogp_client::wire::{
     BatchHeader, IngestHeader, Kind, Request, Response, Sample, Status, MAX_BATCH, MAX_DX, MAX_DY,
     PROTOCOL_VERSION,
@@ -36,7 +36,6 @@ const DY: usize = 3;
 /// Largest payload a fuzzed batch or ingest request carries, f64s.
 const MAX_PAYLOAD: usize = 64 * (DX + DY);
 
-type ReqPort = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
 type BatchPort =
     iceoryx2::port::client::Client<ipc::Service, [f64], BatchHeader, [f64], BatchHeader>;
 type IngestPort =
@@ -72,16 +71,6 @@ enum Row {
 fn finite_bounded(v: &[f64]) -> bool {
     v.iter()
         .all(|v| v.is_finite() && v.abs() <= lsogp::params::MAX_ABS_VALUE)
-}
-
-fn status_of(e: &PredictError) -> Status {
-    match e {
-        PredictError::InputDimension { .. } => Status::DimensionMismatch,
-        PredictError::InputNotFinite { .. } | PredictError::InputTooLarge { .. } => {
-            Status::BadInput
-        }
-        _ => Status::Failed,
-    }
 }
 
 impl Mirror {
@@ -168,7 +157,7 @@ impl Mirror {
                         &mut out.var[..DY],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => status_of(&e),
+                        Err(e) => Status::of_predict_error(&e),
                     }
                 }
                 Some(Kind::Jacobian) => {
@@ -181,7 +170,7 @@ impl Mirror {
                         &mut out.var_grad[..DX * DY],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => status_of(&e),
+                        Err(e) => Status::of_predict_error(&e),
                     }
                 }
                 Some(Kind::Stats) => Status::Ok,
@@ -212,7 +201,7 @@ impl Mirror {
                     .model
                     .predict(&xs[i * DX..(i + 1) * DX], &mut self.ws, m, v)
                 {
-                    status = status_of(&e);
+                    status = Status::of_predict_error(&e);
                     break;
                 }
             }
@@ -454,16 +443,6 @@ fn wait<T: Copy>(mut poll: impl FnMut() -> Option<T>, what: &str) -> T {
     }
 }
 
-fn send_request(port: &ReqPort, r: &Request) -> Response {
-    let mut req = port.loan().unwrap();
-    *req.payload_mut() = *r;
-    let pending = req.send().unwrap();
-    wait(
-        || pending.receive().unwrap().map(|a| *a.payload()),
-        "a request",
-    )
-}
-
 fn bits(v: &[f64]) -> Vec<u64> {
     v.iter().map(|v| v.to_bits()).collect()
 }
@@ -483,17 +462,8 @@ fn fuzzed_samples_requests_and_headers_are_handled_as_the_protocol_says() {
     let svc = Service::start_with(&name, &["--wait", "spin", "--max-streams", "100000000"]);
     // The Rust client only to wait for the service; everything fuzzed goes through raw ports.
     let _c = svc.client();
+    let raw = Raw::open(&name);
     let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
-    let publisher = lsogp_client::open_samples(&node, &name, Access::Open)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    let query: ReqPort = lsogp_client::open_query(&node, &name, Access::Open)
-        .unwrap()
-        .client_builder()
-        .create()
-        .unwrap();
     let batch: BatchPort = lsogp_client::open_batch(&node, &name, Access::Open)
         .unwrap()
         .client_builder()
@@ -524,16 +494,14 @@ fn fuzzed_samples_requests_and_headers_are_handled_as_the_protocol_says() {
             0 => {
                 tally[0] += 1;
                 let s = g.sample(&m.streams);
-                let mut loan = publisher.loan().unwrap();
-                *loan.payload_mut() = s;
-                loan.send().unwrap();
+                raw.sample(&s);
                 m.sample(&s);
                 // Every sample counts in `received` once: ask until it has been processed
                 // (a request sent after a sample may be answered before it, unless it names
                 // the sample's stream and seq, which a fuzzed sample may not have).
                 let end = Instant::now() + Duration::from_secs(10);
                 let a = loop {
-                    let a = send_request(&query, &stats);
+                    let a = raw.request(&stats);
                     m.count(Status::Ok);
                     if a.stats.received >= m.c.received || Instant::now() > end {
                         break a;
@@ -545,7 +513,7 @@ fn fuzzed_samples_requests_and_headers_are_handled_as_the_protocol_says() {
             1 => {
                 tally[1] += 1;
                 let r = g.request(&m.streams);
-                let a = send_request(&query, &r);
+                let a = raw.request(&r);
                 let (want, values) = m.request(&r);
                 assert_eq!(a.status, want as u32, "case {case}: {r:?}");
                 if let Some(v) = values {
@@ -628,13 +596,13 @@ fn fuzzed_samples_requests_and_headers_are_handled_as_the_protocol_says() {
         },
         ..Request::default()
     };
-    let a = send_request(&query, &probe);
+    let a = raw.request(&probe);
     let (want, values) = m.request(&probe);
     assert_eq!(a.status, want as u32);
     let v = values.unwrap();
     assert_eq!(bits(&a.mean[..DY]), bits(&v.mean[..DY]));
     assert_eq!(bits(&a.jacobian[..DX * DY]), bits(&v.jacobian[..DX * DY]));
-    let s = send_request(&query, &stats).stats;
+    let s = raw.request(&stats).stats;
     m.count(Status::Ok);
     let got = Counters {
         received: s.received,

@@ -6,8 +6,8 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use lsogp::{Estimate, Learner, LocalLearner, Params};
-use lsogp_client::wire::Status;
+use lsogp::{Estimate, InputError, Learner, LocalLearner, Params, Which};
+use lsogp_client::wire::{Kind, Request, Sample, Status, PROTOCOL_VERSION};
 use lsogp_client::{Client, ClientError};
 
 mod common;
@@ -55,10 +55,26 @@ fn equal_to_in_process(svc: &Service) {
     assert_eq!(st.leaves as usize, local.model().leaf_count());
 }
 
+/// A raw request (no client-side checks) for `x` in the arm's 7 inputs.
+fn raw_request(kind: Kind, x: &[f64], stream: u64, seq: u64, wait: Duration) -> Request {
+    let mut r = Request {
+        version: PROTOCOL_VERSION,
+        kind: kind as u32,
+        dx: x.len() as u32,
+        stream_id: stream,
+        min_learned_seq: seq,
+        wait_ns: wait.as_nanos() as u64,
+        ..Request::default()
+    };
+    r.x[..x.len()].copy_from_slice(x);
+    r
+}
+
 #[test]
 fn bad_input_is_refused_and_the_model_is_unchanged() {
     let _w = watchdog(60);
-    let svc = Service::start("bad");
+    let name = format!("lsogp-test-{}-bad", std::process::id());
+    let svc = Service::start_with(&name, &["--wait", "spin"]);
     let mut c = svc.client();
     for (x, y) in samples(100, 2) {
         c.learn(&x, &y).unwrap();
@@ -66,35 +82,82 @@ fn bad_input_is_refused_and_the_model_is_unchanged() {
     let probe = [0.1; 7];
     let mut before = Estimate::new(7, 3);
     c.predict(&probe, Some(100), &mut before).unwrap();
-    // Wrong dimensions are refused by the client before anything is sent …
+    // The client runs the model's input check before anything is sent: the same typed
+    // errors as in process, and a refused sample takes no sequence number …
     let mut e = Estimate::new(7, 3);
-    assert!(matches!(
-        c.predict(&[0.0; 3], None, &mut e),
-        Err(ClientError::DimensionMismatch {
-            expected: 7,
-            got: 3,
-            ..
-        })
-    ));
+    let r = c.predict(&[0.0; 3], None, &mut e);
+    assert!(
+        matches!(
+            r,
+            Err(ClientError::Input(InputError::Dimension {
+                which: Which::Input,
+                expected: 7,
+                got: 3,
+            }))
+        ),
+        "{r:?}"
+    );
     assert!(matches!(
         c.learn(&[0.0; 7], &[0.0; 2]),
-        Err(ClientError::DimensionMismatch { .. })
+        Err(ClientError::Input(InputError::Dimension {
+            which: Which::Output,
+            ..
+        }))
     ));
-    // … non-finite values are refused by the service with a status.
     let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     assert!(matches!(
         c.predict(&nan, None, &mut e),
-        Err(ClientError::Rejected {
-            reason: Status::BadInput
-        })
+        Err(ClientError::Input(InputError::NotFinite { index: 0, .. }))
     ));
-    let seq = c.learn(&nan, &[0.0; 3]).unwrap();
-    let mut after = Estimate::new(7, 3);
-    c.predict(&probe, Some(seq), &mut after).unwrap();
-    assert_eq!(before, after, "a rejected sample must not change the model");
-    let st = c.stats().unwrap();
-    assert_eq!((st.learned, st.rejected), (100, 1));
-    assert!(st.bad_requests >= 1);
+    assert!(matches!(
+        c.learn(&nan, &[0.0; 3]),
+        Err(ClientError::Input(InputError::NotFinite { index: 0, .. }))
+    ));
+    // … and the service refuses them too when a raw client sends them anyway: a query with a
+    // status, a sample counted as rejected and not learned.
+    let raw = Raw::open(&name);
+    let a = raw.request(&raw_request(
+        Kind::Predict,
+        &nan,
+        0,
+        0,
+        Duration::from_secs(1),
+    ));
+    assert_eq!(Status::from_u32(a.status), Some(Status::BadInput));
+    let a = raw.request(&raw_request(
+        Kind::Predict,
+        &[0.0; 3],
+        0,
+        0,
+        Duration::from_secs(1),
+    ));
+    assert_eq!(Status::from_u32(a.status), Some(Status::DimensionMismatch));
+    let mut bad = Sample {
+        version: PROTOCOL_VERSION,
+        dx: 7,
+        dy: 3,
+        stream_id: 77,
+        seq: 1,
+        ..Sample::default()
+    };
+    bad.x[..7].copy_from_slice(&nan);
+    raw.sample(&bad);
+    let mut good = bad;
+    good.seq = 2;
+    good.x[..7].copy_from_slice(&probe);
+    good.y[..3].copy_from_slice(&before.mean);
+    raw.sample(&good);
+    // Held until stream 77's second (valid) sample is learned, so the first has been seen.
+    let a = raw.request(&raw_request(
+        Kind::Stats,
+        &[],
+        77,
+        2,
+        Duration::from_secs(10),
+    ));
+    assert_eq!(Status::from_u32(a.status), Some(Status::Ok));
+    assert_eq!((a.stats.learned, a.stats.rejected), (101, 1));
+    assert!(a.stats.bad_requests >= 2);
 }
 
 #[test]
@@ -528,30 +591,41 @@ fn a_corrupt_snapshot_is_refused_by_name_and_left_as_it_was() {
 #[test]
 fn an_invalid_request_naming_a_stream_is_answered_at_once_not_held() {
     let _w = watchdog(60);
-    let svc = Service::start("invalid-held");
+    let name = format!("lsogp-test-{}-invalid-held", std::process::id());
+    let svc = Service::start_with(&name, &["--wait", "spin"]);
     let mut c = svc.client();
     let mut last = 0;
     for (x, y) in samples(20, 13) {
         last = c.learn(&x, &y).unwrap();
     }
-    // Ask to wait for a sample that never comes, with an input the service must refuse: the
-    // refusal comes at once (before, the request was held for its whole wait and answered
-    // `Timeout`).
-    c.set_timeout(Duration::from_secs(20));
-    let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    // A query naming a sample this client never sent is refused by the client at once …
     let mut e = Estimate::new(7, 3);
-    let r = c.predict(&nan, Some(last + 1_000_000), &mut e);
-    assert!(
-        matches!(
-            r,
-            Err(ClientError::Rejected {
-                reason: Status::BadInput
-            })
-        ),
-        "{r:?}"
-    );
-    // A valid request for the same unreached sample is still held, and times out.
-    c.set_timeout(Duration::from_millis(300));
     let r = c.predict(&[0.1; 7], Some(last + 1_000_000), &mut e);
-    assert!(matches!(r, Err(ClientError::Timeout(_))), "{r:?}");
+    assert!(matches!(r, Err(ClientError::SequenceAhead { .. })), "{r:?}");
+    // … and by the service when a raw client sends it with an input the service must refuse:
+    // the refusal comes at once (before, the request was held for its whole wait and
+    // answered `Timeout`).
+    let raw = Raw::open(&svc.name);
+    let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let stream = c.stream_id();
+    let req = raw_request(
+        Kind::Predict,
+        &nan,
+        stream,
+        last + 1_000_000,
+        Duration::from_secs(20),
+    );
+    let a = raw.request(&req);
+    // Held, it would have been answered `Timeout` after its 20 s.
+    assert_eq!(Status::from_u32(a.status), Some(Status::BadInput));
+    // A valid request for the same unreached sample is still held, and times out.
+    let req = raw_request(
+        Kind::Predict,
+        &[0.1; 7],
+        stream,
+        last + 1_000_000,
+        Duration::from_millis(300),
+    );
+    let a = raw.request(&req);
+    assert_eq!(Status::from_u32(a.status), Some(Status::Timeout));
 }

@@ -20,24 +20,8 @@ use anyhow::{Context, Result};
 
 use crate::Plant;
 
-/// How the service waits for work (its `--wait`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum WaitMode {
-    /// Sleep until a client notifies (default of `lsogp-service`).
-    Event,
-    /// Busy-poll (lowest latency, takes a core).
-    Spin,
-}
-
-impl WaitMode {
-    /// The name used on the command line and in summaries.
-    pub fn name(self) -> &'static str {
-        match self {
-            WaitMode::Event => "event",
-            WaitMode::Spin => "spin",
-        }
-    }
-}
+/// How the service waits for work (its `--wait`): the wire's type.
+pub use lsogp_client::wire::WaitMode;
 
 /// Run the learner service for `plant` (Table I parameters) in this process until SIGINT or
 /// SIGTERM, or, with `stop_on_eof`, until stdin closes.
@@ -64,10 +48,7 @@ pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Res
         snapshot_every: None,
         max_streams: lsogp_service::DEFAULT_MAX_STREAMS,
         capacity: lsogp_client::wire::settings::Capacity::default(),
-        wait: match wait {
-            WaitMode::Event => lsogp_service::Wait::Event,
-            WaitMode::Spin => lsogp_service::Wait::Spin,
-        },
+        wait,
     };
     lsogp_service::run(&cfg, &stop).context("learner service")?;
     Ok(())

@@ -10,19 +10,26 @@
 //!   recursive Newton–Euler algorithm (the inverse-dynamics benchmark of `lsogp-bench`).
 //! - [`control`]: the damped-least-squares step of Eqs. 21–22 with exploration noise
 //!   proportional to the distance to the goal, and the two tasks.
-//! - [`runner`]: the loop, written against [`lsogp::Learner`], so the same code runs with the
-//!   in-process model and over IPC.
-//! - [`stream`]: the simulator as its own process, streaming to `lsogp-service` at a fixed
-//!   rate with absolute deadlines and closing the same loop over iceoryx2 IPC.
+//! - [`runner`]: the loop, written once against [`lsogp::Learner`]: [`runner::Controller::step`]
+//!   (one iteration) and [`runner::drive`] (the loop around it, for any learner and any
+//!   [`clock::Clock`]; errors of kind `Unavailable` hold the command), so the same code runs
+//!   with the in-process model and over any transport.
+//! - [`clock`]: the fixed-rate [`clock::Scheduler`] (absolute deadlines, overrun rule), also
+//!   used by the benchmarks' paced loads.
+//! - [`stream`]: the closed loop at a fixed rate for a plant ([`stream::closed_loop`], over
+//!   iceoryx2 when the learner is `lsogp_client::Client`) and its `summary.json`;
+//!   [`open_loop`]: samples along a random walk, no control, for load tests.
 //! - [`demo`]: the learner service as a child process of the simulator binary (started,
 //!   watched and stopped), used by `lsogp-sim demo`.
 //! - [`output`] and [`plot`]: `iterations.csv`, `summary.json`, `latency.hgrm`, PNG plots.
 //!
 //! [`Plant`] bundles each experiment's settings (Table I and the documented controller gains).
 
+pub mod clock;
 pub mod control;
 pub mod demo;
 pub mod dynamics;
+pub mod open_loop;
 pub mod output;
 pub mod plants;
 pub mod plot;

@@ -18,8 +18,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use glam::DVec3;
 use lsogp::{LocalLearner, PredictionMode, Topology};
+use lsogp_sim::clock::Clock;
 use lsogp_sim::output::{write_run, LatencyUs, Summary};
-use lsogp_sim::runner::{latency_histogram, run};
+use lsogp_sim::runner::{drive, latency_histogram, Plan, Until};
 use lsogp_sim::Plant;
 
 mod cli;
@@ -125,11 +126,15 @@ fn run_one(
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let mut size = |l: &LocalLearner| {
-        pb.inc(1);
-        (l.model().leaf_count(), l.model().basis_points())
+    let plan = Plan {
+        until: Until::Goal {
+            max_iterations: max_it,
+        },
+        clock: Clock::Immediate,
+        next_goal: &mut |g| g,
+        progress: &mut |_| pb.inc(1),
     };
-    let result = run(&mut learner, &mut task, &cfg, &mut size)?;
+    let result = drive(&mut learner, &mut task, &cfg, plan)?.run;
     pb.finish_and_clear();
     let summary = write_run(dir, a.plant.name(), seed, &result, !a.no_plots)?;
     Ok((summary, result.latency))

@@ -159,37 +159,54 @@ pub fn write_hgrm(h: &hdrhistogram::Histogram<u64>, w: &mut impl Write) -> std::
     Ok(())
 }
 
-/// Write `iterations.csv`.
+/// One row of `iterations.csv`: an [`Iteration`](crate::runner::Iteration) with the state
+/// in three columns and the times rounded to nanoseconds.
+#[derive(serde::Serialize)]
+struct CsvRow {
+    iter: usize,
+    time: f64,
+    s0: f64,
+    s1: f64,
+    s2: f64,
+    distance: f64,
+    jacobian_error: f64,
+    learn_us: f64,
+    wait_us: f64,
+    jacobian_us: f64,
+    control_us: f64,
+    total_us: f64,
+    late_us: f64,
+    answered: u8,
+    goal_index: usize,
+    leaves: usize,
+    basis_points: usize,
+}
+
+/// Write `iterations.csv` (the csv crate writes the header from the row type's fields).
 pub fn write_iterations(path: &Path, r: &RunResult) -> Result<()> {
-    let mut csv = std::io::BufWriter::new(
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
-    );
-    writeln!(
-        csv,
-        "iter,time,s0,s1,s2,distance,jacobian_error,learn_us,wait_us,jacobian_us,control_us,total_us,late_us,answered,goal_index,leaves,basis_points"
-    )?;
+    let mut csv = csv::Writer::from_path(path)
+        .with_context(|| format!("cannot create {}", path.display()))?;
+    let ns = |us: f64| (us * 1e3).round() / 1e3;
     for i in &r.iterations {
-        writeln!(
-            csv,
-            "{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
-            i.iter,
-            i.time,
-            i.state[0],
-            i.state[1],
-            i.state[2],
-            i.distance,
-            i.jacobian_error,
-            i.learn_us,
-            i.wait_us,
-            i.jacobian_us,
-            i.control_us,
-            i.total_us,
-            i.late_us,
-            u8::from(i.answered),
-            i.goal_index,
-            i.leaves,
-            i.basis_points
-        )?;
+        csv.serialize(CsvRow {
+            iter: i.iter,
+            time: i.time,
+            s0: i.state[0],
+            s1: i.state[1],
+            s2: i.state[2],
+            distance: i.distance,
+            jacobian_error: i.jacobian_error,
+            learn_us: ns(i.learn_us),
+            wait_us: ns(i.wait_us),
+            jacobian_us: ns(i.jacobian_us),
+            control_us: ns(i.control_us),
+            total_us: ns(i.total_us),
+            late_us: ns(i.late_us),
+            answered: u8::from(i.answered),
+            goal_index: i.goal_index,
+            leaves: i.leaves,
+            basis_points: i.basis_points,
+        })?;
     }
     csv.flush()?;
     Ok(())

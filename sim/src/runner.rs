@@ -6,18 +6,20 @@
 //! number) → `jacobian(x_T)` once that sample is learned → `Δy` from the task →
 //! damped-least-squares step to `x_{T+1}` (the control is *applied*). The iteration time is
 //! from taking the sample to applying the control; the plant's own simulation and the scoring
-//! of the learned Jacobian against the analytic one are outside it. [`run`] repeats the step
-//! in process until the goal is reached; the fixed-rate IPC loop of [`crate::stream`] calls
-//! the same step at each deadline.
+//! of the learned Jacobian against the analytic one are outside it. [`drive`] is the one loop
+//! around the step, for any [`Learner`] and either [`Clock`]: [`run`] drives it in process
+//! until the goal is reached, [`crate::stream::closed_loop`] at a fixed rate over any
+//! transport.
 
 use std::time::{Duration, Instant};
 
 use glam::DVec3;
-use lsogp::{Estimate, Learner};
+use lsogp::{ErrorKind, Estimate, Learner, LearnerError};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use crate::clock::Clock;
 use crate::control::{Dls, Task};
 
 /// Settings of one closed-loop run.
@@ -134,6 +136,8 @@ pub enum RunError {
     Learn {
         /// Iteration number.
         iteration: usize,
+        /// What the error means ([`ErrorKind::Unavailable`]: the loop holds and goes on).
+        kind: ErrorKind,
         /// The learner's error.
         source: Box<dyn std::error::Error + Send + Sync>,
     },
@@ -150,9 +154,32 @@ pub enum RunError {
     Jacobian {
         /// Iteration number.
         iteration: usize,
+        /// What the error means ([`ErrorKind::Unavailable`]: the loop holds and goes on).
+        kind: ErrorKind,
         /// The learner's error.
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// No learner is attached ([`Learner::available`] said so): the sample was sent, no
+    /// query was made.
+    #[error("no learner attached at iteration {iteration}")]
+    Unattached {
+        /// Iteration number.
+        iteration: usize,
+    },
+}
+
+impl RunError {
+    /// Whether the error means the model was unavailable, so the loop holds its command and
+    /// goes on ([`ErrorKind::Unavailable`], or no learner attached).
+    pub fn unavailable(&self) -> bool {
+        match self {
+            RunError::Learn { kind, .. } | RunError::Jacobian { kind, .. } => {
+                *kind == ErrorKind::Unavailable
+            }
+            RunError::Unattached { .. } => true,
+            RunError::Config { .. } => false,
+        }
+    }
 }
 
 /// An iteration whose `learn` or `jacobian` failed: the command was held (the input is
@@ -208,9 +235,8 @@ impl Controller {
 
     /// One iteration (module docs). With `query == false` the sample is still learned
     /// (streamed) but no Jacobian is asked for and the command is held, as after a failed
-    /// query. `wait_of(learner, rtt)` returns the part of the Jacobian call's time `rtt`
-    /// spent waiting for the sample to be learned (zero in process); `model_size` reports
-    /// `(leaves, basis points)` for the record (`(0, 0)` if unknown).
+    /// query. The record's wait comes from [`Learner::last_timing`] and its model size from
+    /// [`Learner::model_size`] (zero when the learner does not know it without asking).
     // The held iteration's record travels by value in the error: no allocation per step.
     #[allow(clippy::result_large_err)]
     pub fn step<L, T>(
@@ -218,13 +244,9 @@ impl Controller {
         learner: &mut L,
         task: &mut T,
         query: bool,
-        wait_of: &mut dyn FnMut(&L, Duration) -> Duration,
-        model_size: &mut dyn FnMut(&L) -> (usize, usize),
     ) -> Result<Iteration, HeldStep>
     where
         L: Learner,
-        L::LearnError: Send + Sync,
-        L::QueryError: Send + Sync,
         T: Task,
     {
         self.iter += 1;
@@ -258,24 +280,22 @@ impl Controller {
         let seq = match learned {
             Ok(seq) => seq,
             Err(e) => {
-                (rec.leaves, rec.basis_points) = model_size(learner);
+                (rec.leaves, rec.basis_points) = size_of(learner);
                 return Err(HeldStep {
                     iteration: rec,
                     error: RunError::Learn {
                         iteration: it,
+                        kind: e.kind(),
                         source: Box::new(e),
                     },
                 });
             }
         };
         if !query {
-            (rec.leaves, rec.basis_points) = model_size(learner);
+            (rec.leaves, rec.basis_points) = size_of(learner);
             return Err(HeldStep {
                 iteration: rec,
-                error: RunError::Jacobian {
-                    iteration: it,
-                    source: "the learner service is not attached".into(),
-                },
+                error: RunError::Unattached { iteration: it },
             });
         }
         let answer = learner.jacobian(&self.x, Some(seq), &mut self.est);
@@ -283,11 +303,12 @@ impl Controller {
         if let Err(e) = answer {
             rec.jacobian_us = us(t2 - t1);
             rec.total_us = us(t2 - t0);
-            (rec.leaves, rec.basis_points) = model_size(learner);
+            (rec.leaves, rec.basis_points) = size_of(learner);
             return Err(HeldStep {
                 iteration: rec,
                 error: RunError::Jacobian {
                     iteration: it,
+                    kind: e.kind(),
                     source: Box::new(e),
                 },
             });
@@ -301,14 +322,14 @@ impl Controller {
                 .step(&mut self.x, &self.est.jacobian, dy, distance, &mut self.rng);
         }
         let t3 = Instant::now();
-        let wait = wait_of(learner, t2 - t1);
+        let wait = learner.last_timing().wait_within(t2 - t1);
         rec.wait_us = us(wait);
         rec.jacobian_us = us((t2 - t1).saturating_sub(wait));
         rec.control_us = us(t3 - t2);
         rec.total_us = us(t3 - t0);
         rec.answered = true;
         // Bookkeeping and scoring, outside the timed part.
-        (rec.leaves, rec.basis_points) = model_size(learner);
+        (rec.leaves, rec.basis_points) = size_of(learner);
         rec.jacobian_error = frobenius_error(&self.est.jacobian, &task.true_jacobian(&self.x_prev));
         Ok(rec)
     }
@@ -332,49 +353,197 @@ fn frobenius_error(est: &[f64], truth: &[f64]) -> f64 {
     (num / den.max(1e-300)).sqrt()
 }
 
-/// Run the closed loop in process until the goal is reached or `max_iterations` pass.
-/// `model_size` reports `(leaves, basis points)` of the learner for the record (return
-/// `(0, 0)` if unknown). A failed `learn` or `jacobian` ends the run with its error.
-pub fn run<L, T>(
+fn size_of<L: Learner>(learner: &L) -> (usize, usize) {
+    learner
+        .model_size()
+        .map_or((0, 0), |s| (s.leaves, s.basis_points))
+}
+
+/// When a closed loop ends.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Until {
+    /// At the first goal, or after this many iterations.
+    Goal {
+        /// Iteration budget.
+        max_iterations: usize,
+    },
+    /// After this much wall-clock time; reached goals are replaced by new ones.
+    Elapsed(Duration),
+}
+
+/// How [`drive`] runs: when it ends, what paces it, where new goals come from.
+pub struct Plan<'a> {
+    /// When to stop.
+    pub until: Until,
+    /// Immediate (in process) or the fixed-rate scheduler.
+    pub clock: Clock,
+    /// The goal after a reached one, from the state reached (only with [`Until::Elapsed`]).
+    pub next_goal: &'a mut dyn FnMut(DVec3) -> DVec3,
+    /// Called after every iteration with the iterations so far.
+    pub progress: &'a mut dyn FnMut(usize),
+}
+
+/// The outcome of [`drive`].
+#[derive(Debug, Clone)]
+pub struct LoopResult {
+    /// Iterations, latency histograms and the first goal's outcome.
+    pub run: RunResult,
+    /// Iterations that started more than a period late.
+    pub deadline_misses: u64,
+    /// Slots in which no iteration ran because an earlier one overran them.
+    pub skipped_slots: u64,
+    /// Iterations without an answer from the model (command held).
+    pub model_unavailable_iterations: u64,
+    /// Goals reached.
+    pub goals_reached: u64,
+    /// How late the iterations started, ns (all zero on [`Clock::Immediate`]).
+    pub start_late: hdrhistogram::Histogram<u64>,
+    /// Wall-clock time of the run.
+    pub elapsed: Duration,
+    /// Stopped because [`Learner::stop_requested`] (SIGINT/SIGTERM).
+    pub interrupted: bool,
+    /// The last error that held an iteration, if any.
+    pub last_model_error: Option<String>,
+}
+
+/// The closed loop, once for every learner and every clock: at each tick one
+/// [`Controller::step`]. An error of kind [`ErrorKind::Unavailable`] (a learner service that
+/// is gone or slow) holds the command, counts the iteration as *model unavailable*, keeps
+/// the samples flowing, and stops the queries until [`Learner::available`] says a learner is
+/// back, which is then [`Learner::resync`]ed; any other error ends the run with it. The
+/// model's size for the last record comes from [`Learner::fetch_model_size`] when the learner
+/// does not know it for free.
+pub fn drive<L, T>(
     learner: &mut L,
     task: &mut T,
     cfg: &RunConfig,
-    model_size: &mut dyn FnMut(&L) -> (usize, usize),
-) -> Result<RunResult, RunError>
+    plan: Plan<'_>,
+) -> Result<LoopResult, RunError>
 where
     L: Learner,
-    L::LearnError: Send + Sync,
-    L::QueryError: Send + Sync,
     T: Task,
 {
+    let Plan {
+        until,
+        mut clock,
+        next_goal,
+        progress,
+    } = plan;
     let mut ctl = Controller::new(task.input_dim(), cfg)?;
     let mut latency = latency_histogram();
     let mut parts = Parts::default();
-    let mut iterations = Vec::with_capacity(cfg.max_iterations);
-    let mut reached = false;
-    let mut no_wait = |_: &L, _: Duration| Duration::ZERO;
-    while ctl.iterations() < cfg.max_iterations {
-        let rec = ctl
-            .step(learner, task, true, &mut no_wait, model_size)
-            .map_err(|h| h.error)?;
+    let mut late_h = latency_histogram();
+    let mut iterations = Vec::with_capacity(cfg.max_iterations.min(1_000_000));
+    let (mut unavailable, mut goals, mut goal_index) = (0u64, 0u64, 0usize);
+    let mut first_goal_iterations = None;
+    let first_goal = task.goal();
+    let mut attached = true;
+    let mut last_error = None;
+    let mut interrupted = false;
+    let started = Instant::now();
+    let end = match until {
+        Until::Elapsed(d) => started.checked_add(d),
+        Until::Goal { .. } => None,
+    };
+    while iterations.len() < cfg.max_iterations {
+        if learner.stop_requested() {
+            interrupted = true;
+            break;
+        }
+        if end.is_some_and(|e| clock.next_at_or_after(e)) {
+            break;
+        }
+        let late = clock.wait();
+        if matches!(clock, Clock::Fixed(_)) {
+            record(&mut late_h, late);
+        }
+        if !attached && learner.available() {
+            // A learner is back (a restart may wait differently): pick up its settings.
+            attached = learner.resync().is_ok();
+        }
+        let mut rec = match ctl.step(learner, task, attached) {
+            Ok(rec) => {
+                parts.record(&rec);
+                rec
+            }
+            Err(held) if held.error.unavailable() => {
+                unavailable += 1;
+                if attached {
+                    attached = learner.available();
+                    last_error = Some(held.error.to_string());
+                }
+                held.iteration
+            }
+            Err(held) => return Err(held.error),
+        };
+        // Every iteration, answered or held, counts in the latency.
         record(
             &mut latency,
             Duration::from_nanos((rec.total_us * 1e3) as u64),
         );
-        parts.record(&rec);
+        rec.late_us = late.as_secs_f64() * 1e6;
+        rec.goal_index = goal_index;
         iterations.push(rec);
+        progress(iterations.len());
         if task.reached() {
-            reached = true;
-            break;
+            goals += 1;
+            if first_goal_iterations.is_none() {
+                first_goal_iterations = Some(iterations.len());
+            }
+            match until {
+                Until::Goal { .. } => break,
+                Until::Elapsed(_) => {
+                    task.set_goal(next_goal(task.state()));
+                    goal_index += 1;
+                }
+            }
         }
     }
-    Ok(RunResult {
-        final_error: task.distance(),
-        goal: task.goal(),
-        first_goal_iterations: iterations.len(),
-        iterations,
-        reached,
-        latency,
-        parts,
+    let elapsed = started.elapsed();
+    if learner.model_size().is_none() {
+        // Outside the timed loop: this one call may take longer than a period.
+        if let (Ok(Some(s)), Some(last)) = (learner.fetch_model_size(), iterations.last_mut()) {
+            last.leaves = s.leaves;
+            last.basis_points = s.basis_points;
+        }
+    }
+    let (deadline_misses, skipped_slots) = clock.misses();
+    Ok(LoopResult {
+        run: RunResult {
+            reached: first_goal_iterations.is_some(),
+            first_goal_iterations: first_goal_iterations.unwrap_or(iterations.len()),
+            final_error: task.distance(),
+            goal: first_goal,
+            iterations,
+            latency,
+            parts,
+        },
+        deadline_misses,
+        skipped_slots,
+        model_unavailable_iterations: unavailable,
+        goals_reached: goals,
+        start_late: late_h,
+        elapsed,
+        interrupted,
+        last_model_error: last_error,
     })
+}
+
+/// Run the closed loop in process ([`drive`] on [`Clock::Immediate`]) until the goal is
+/// reached or `max_iterations` pass. A failed `learn` or `jacobian` ends the run with its
+/// error (an in-process model is never unavailable).
+pub fn run<L, T>(learner: &mut L, task: &mut T, cfg: &RunConfig) -> Result<RunResult, RunError>
+where
+    L: Learner,
+    T: Task,
+{
+    let plan = Plan {
+        until: Until::Goal {
+            max_iterations: cfg.max_iterations,
+        },
+        clock: Clock::Immediate,
+        next_goal: &mut |g| g,
+        progress: &mut |_| {},
+    };
+    Ok(drive(learner, task, cfg, plan)?.run)
 }

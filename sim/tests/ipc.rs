@@ -12,71 +12,16 @@ use lsogp::LocalLearner;
 use lsogp_sim::demo::{ServiceChild, WaitMode};
 use lsogp_sim::runner::run;
 use lsogp_sim::Plant;
+use lsogp_testkit::process::{json_file, temp_dir, unique, wait_with_deadline, watchdog};
 
 const EXE: &str = env!("CARGO_BIN_EXE_lsogp-sim");
 
-fn unique(tag: &str) -> String {
-    let t = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .subsec_nanos();
-    format!("simtest-{}-{t}-{tag}", std::process::id())
-}
-
 fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(unique(tag));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    temp_dir(&unique(tag))
 }
 
-/// One test at a time (a spinning service takes a core of two), and a watchdog that fails the
-/// test run instead of hanging (service children stop by themselves when this process dies:
-/// they watch their stdin).
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-struct Watchdog(
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-    #[allow(dead_code)] std::sync::MutexGuard<'static, ()>,
-);
-
-impl Drop for Watchdog {
-    fn drop(&mut self) {
-        self.0.store(true, std::sync::atomic::Ordering::SeqCst);
-    }
-}
-
-fn watchdog(secs: u64) -> Watchdog {
-    let lock = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let d = done.clone();
-    std::thread::spawn(move || {
-        let end = Instant::now() + Duration::from_secs(secs);
-        while Instant::now() < end {
-            if d.load(std::sync::atomic::Ordering::SeqCst) {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        eprintln!("watchdog: test exceeded {secs} s");
-        std::process::exit(101);
-    });
-    Watchdog(done, lock)
-}
-
-/// Wait for a child with a timeout; kill and reap it (and fail) if it overruns.
 fn wait_for(child: &mut Child, secs: u64, what: &str) -> ExitStatus {
-    let end = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        if Instant::now() >= end {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{what} did not finish within {secs} s");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_with_deadline(child, Duration::from_secs(secs), what)
 }
 
 fn service(name: &str, plant: Plant, wait: WaitMode, dir: &Path) -> ServiceChild {
@@ -100,11 +45,6 @@ fn stream(args: &[&str], dir: &Path) -> Child {
         .stderr(std::fs::File::create(dir.with_extension("stream.log")).unwrap())
         .spawn()
         .unwrap()
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    let s = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&s).unwrap()
 }
 
 fn csv_rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
@@ -198,9 +138,9 @@ fn ipc_stream_gives_the_in_process_trajectory_for_the_same_seed() {
         let mut learner = LocalLearner::new(plant.learner_params().check().unwrap());
         let mut task = plant.task(seed, None);
         let cfg = plant.run_config(seed, plant.default_max_iterations());
-        let local = run(&mut learner, &mut task, &cfg, &mut |_| (0, 0)).unwrap();
+        let local = run(&mut learner, &mut task, &cfg).unwrap();
 
-        let summary = json(&out.join("summary.json"));
+        let summary = json_file(&out.join("summary.json"));
         assert_eq!(summary["model_unavailable_iterations"], 0);
         assert_eq!(summary["reached"], local.reached);
         assert_eq!(summary["iterations"], local.iterations.len());
@@ -275,7 +215,7 @@ fn stream_holds_its_command_while_the_service_is_gone_and_resumes_after_a_restar
     svc2.stop(Duration::from_secs(5)).unwrap();
     assert!(status.success());
 
-    let summary = json(&out.join("summary.json"));
+    let summary = json_file(&out.join("summary.json"));
     let total = summary["total_iterations"].as_u64().unwrap();
     let unavailable = summary["model_unavailable_iterations"].as_u64().unwrap();
     // 6 s at 200 Hz, less what deadline misses skipped; about 1.5 s of it without a model.
@@ -332,7 +272,7 @@ fn open_loop_streams_every_sample_into_the_model() {
     );
     assert!(wait_for(&mut s, 30, "open-loop stream").success());
     svc.stop(Duration::from_secs(5)).unwrap();
-    let summary = json(&out.join("summary.json"));
+    let summary = json_file(&out.join("summary.json"));
     let n = summary["samples"].as_u64().unwrap();
     assert!(n > 100, "{n} samples");
     assert_eq!(summary["service_learned"].as_u64().unwrap(), n);
@@ -390,7 +330,7 @@ fn demo_runs_both_tasks_through_a_child_service_and_leaves_nothing_behind() {
     let mut d = demo(&dir, &["--max-iterations", "30", "--rate-hz", "200"]);
     let pid = d.id();
     assert!(wait_for(&mut d, 90, "demo").success());
-    let rows = json(&dir.join("demo.json"));
+    let rows = json_file(&dir.join("demo.json"));
     let rows = rows.as_array().unwrap();
     assert_eq!(rows.len(), 4);
     for (r, (task, rate)) in rows.iter().zip([

@@ -2,21 +2,18 @@
 //! binary, in temporary folders).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
 
-use std::path::PathBuf;
 use std::process::Command;
 
 use lsogp::LocalLearner;
 use lsogp_sim::runner::{run, RunResult};
 use lsogp_sim::Plant;
+use lsogp_testkit::process::{succeeded, temp_dir};
 
 fn run_seed(plant: Plant, seed: u64) -> RunResult {
     let mut learner = LocalLearner::new(plant.learner_params().check().unwrap());
     let mut task = plant.task(seed, None);
     let cfg = plant.run_config(seed, plant.default_max_iterations());
-    run(&mut learner, &mut task, &cfg, &mut |l: &LocalLearner| {
-        (l.model().leaf_count(), l.model().basis_points())
-    })
-    .unwrap()
+    run(&mut learner, &mut task, &cfg).unwrap()
 }
 
 fn success(plant: Plant, budget: usize) -> (usize, Vec<usize>) {
@@ -80,25 +77,15 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_lsogp-sim"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lsogp-sim-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
 #[test]
 fn run_writes_csv_json_hgrm_and_plots() {
     for plant in ["mecanum", "arm"] {
-        let d = tmp(plant);
+        let d = temp_dir(&format!("sim-{plant}"));
         let out = bin()
             .args(["run", plant, "--seed", "3", "--out", d.to_str().unwrap()])
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        succeeded(out, plant);
         let s: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap())
                 .unwrap();
@@ -131,7 +118,7 @@ fn run_writes_csv_json_hgrm_and_plots() {
 
 #[test]
 fn batch_prints_a_table() {
-    let d = tmp("batch");
+    let d = temp_dir("sim-batch");
     let out = bin()
         .args([
             "run",

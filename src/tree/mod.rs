@@ -42,9 +42,9 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::error::{LearnError, ParamError};
+use crate::error::{InputError, LearnError, ParamError, Which};
 use crate::linalg::sqdist;
-use crate::params::{PredictionMode, Topology, ValidParams, MAX_ABS_VALUE};
+use crate::params::{PredictionMode, Topology, ValidParams};
 
 /// Largest metric coordinate `|(W x)_d|` accepted: squared distances between such points stay
 /// finite for every `d_x ≤ 256`.
@@ -272,31 +272,7 @@ impl Lsogp {
 
     /// Learn one sample `(x, y)` (Algorithm 2, step 2). On error the model is untouched.
     pub fn learn(&mut self, x: &[f64], y: &[f64]) -> Result<LearnOutcome, LearnError> {
-        let (dx, dy) = (self.input_dim(), self.output_dim());
-        if x.len() != dx {
-            return Err(LearnError::InputDimension {
-                expected: dx,
-                got: x.len(),
-            });
-        }
-        if y.len() != dy {
-            return Err(LearnError::OutputDimension {
-                expected: dy,
-                got: y.len(),
-            });
-        }
-        if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(LearnError::InputNotFinite { index, value });
-        }
-        if let Some((index, &value)) = y.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(LearnError::OutputNotFinite { index, value });
-        }
-        if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
-            return Err(LearnError::InputTooLarge { index, value });
-        }
-        if let Some((index, &value)) = y.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
-            return Err(LearnError::OutputTooLarge { index, value });
-        }
+        crate::check_sample(x, y, self.input_dim(), self.output_dim())?;
         let mut zq = std::mem::take(&mut self.zq);
         self.params.kernel.to_metric(x, &mut zq);
         if let Some(index) = zq
@@ -304,10 +280,11 @@ impl Lsogp {
             .position(|v| v.is_nan() || v.abs() > MAX_ABS_METRIC)
         {
             self.zq = zq;
-            return Err(LearnError::InputTooLarge {
+            return Err(LearnError::Input(InputError::TooLarge {
+                which: Which::Input,
                 index,
                 value: x[index],
-            });
+            }));
         }
         let outcome = self.learn_metric(&zq, y);
         self.zq = zq;

@@ -5,24 +5,12 @@ use std::sync::atomic::Ordering;
 
 use super::gate::offset;
 use super::{Lsogp, NodeKind, MAX_ABS_METRIC};
-use crate::error::PredictError;
-use crate::params::{PredictionMode, Topology, MAX_ABS_VALUE};
+use crate::error::{InputError, PredictError, Which};
+use crate::params::{PredictionMode, Topology};
 use crate::sogp::Sogp;
 
 fn check_input(x: &[f64], dx: usize) -> Result<(), PredictError> {
-    if x.len() != dx {
-        return Err(PredictError::InputDimension {
-            expected: dx,
-            got: x.len(),
-        });
-    }
-    if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(PredictError::InputNotFinite { index, value });
-    }
-    if let Some((index, &value)) = x.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_VALUE) {
-        return Err(PredictError::InputTooLarge { index, value });
-    }
-    Ok(())
+    Ok(crate::check_input(x, dx)?)
 }
 
 fn check_buf(name: &'static str, b: &[f64], expected: usize) -> Result<(), PredictError> {
@@ -199,10 +187,11 @@ impl Lsogp {
             .iter()
             .position(|v| v.is_nan() || v.abs() > MAX_ABS_METRIC)
         {
-            return Err(PredictError::InputTooLarge {
+            return Err(PredictError::Input(InputError::TooLarge {
+                which: Which::Input,
                 index,
                 value: x[index],
-            });
+            }));
         }
         let prior = self.params.kernel.signal_var();
         if self.learned == 0 || self.count[0] == 0 {

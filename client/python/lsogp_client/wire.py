@@ -38,7 +38,19 @@ CONTROL_CONNECTIONS = 2
 SAMPLES_BUFFER = 4096
 
 
-class Sample(ctypes.Structure):
+class _Wire(ctypes.Structure):
+    """A wire struct: ``#[repr(C)]`` on the Rust side, with the iceoryx2 type name of the Rust
+    type (``type_name()``, which iceoryx2 compares when a port opens)."""
+
+    _type_name_ = ""
+
+    @classmethod
+    def type_name(cls) -> str:
+        """The iceoryx2 type name (the Rust type's)."""
+        return cls._type_name_
+
+
+class Sample(_Wire):
     """One training sample, published on ``N/samples`` (360 bytes)."""
 
     _fields_ = [
@@ -53,13 +65,10 @@ class Sample(ctypes.Structure):
         ("y", ctypes.c_double * MAX_DY),
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::Sample"
+    _type_name_ = "lsogp::Sample"
 
 
-class Request(ctypes.Structure):
+class Request(_Wire):
     """A query on ``N/query`` (296 bytes)."""
 
     _fields_ = [
@@ -73,13 +82,10 @@ class Request(ctypes.Structure):
         ("x", ctypes.c_double * MAX_DX),
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::Request"
+    _type_name_ = "lsogp::Request"
 
 
-class WireStats(ctypes.Structure):
+class WireStats(_Wire):
     """Service counters (144 bytes)."""
 
     _fields_ = [
@@ -106,13 +112,10 @@ class WireStats(ctypes.Structure):
         )
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::WireStats"
+    _type_name_ = "lsogp::WireStats"
 
 
-class Response(ctypes.Structure):
+class Response(_Wire):
     """The answer to a :class:`Request` (4432 bytes)."""
 
     _fields_ = [
@@ -134,13 +137,10 @@ class Response(ctypes.Structure):
         ("learn_ns", ctypes.c_uint64),
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::Response"
+    _type_name_ = "lsogp::Response"
 
 
-class BatchHeader(ctypes.Structure):
+class BatchHeader(_Wire):
     """User header of ``N/batch`` requests and responses (40 bytes)."""
 
     _fields_ = [
@@ -154,13 +154,10 @@ class BatchHeader(ctypes.Structure):
         ("server_ns", ctypes.c_uint64),
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::BatchHeader"
+    _type_name_ = "lsogp::BatchHeader"
 
 
-class IngestHeader(ctypes.Structure):
+class IngestHeader(_Wire):
     """User header of ``N/ingest`` requests, and the whole response (80 bytes)."""
 
     _fields_ = [
@@ -179,7 +176,4 @@ class IngestHeader(ctypes.Structure):
         ("server_ns", ctypes.c_uint64),
     ]
 
-    @staticmethod
-    def type_name() -> str:
-        """The iceoryx2 type name (the Rust type's)."""
-        return "lsogp::IngestHeader"
+    _type_name_ = "lsogp::IngestHeader"

@@ -7,11 +7,7 @@ The service binary is $LSOGP_SERVICE, or target/debug/lsogp-service of this chec
 """
 
 import ctypes
-import json
 import math
-import os
-import signal
-import subprocess
 import time
 import unittest
 from pathlib import Path
@@ -20,48 +16,15 @@ import numpy as np
 
 import lsogp_client
 from lsogp_client import wire
+from lsogp_client.testing import ServiceProcess, service_binary, unique
 
 ROOT = Path(__file__).resolve().parents[3]
-SERVICE = os.environ.get("LSOGP_SERVICE", str(ROOT / "target" / "debug" / "lsogp-service"))
+SERVICE = service_binary(ROOT)
 
 
-def unique(tag):
-    return f"pytest-{os.getpid()}-{time.monotonic_ns()}-{tag}"
-
-
-class Service:
-    """An lsogp-service child with a watchdog-style bounded stop."""
-
-    def __init__(self, name, wait="event", preset="arm", extra=()):
-        self.name = name
-        self.proc = subprocess.Popen(
-            [SERVICE, "--name", name, "--preset", preset, "--wait", wait, *extra],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-
-    def ctl(self, *args):
-        out = subprocess.run(
-            [SERVICE, "ctl", "--name", self.name, "--timeout-ms", "5000", *args],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
-        if out.returncode != 0:
-            raise RuntimeError(out.stderr)
-        return json.loads(out.stdout)
-
-    def kill(self):
-        self.proc.kill()
-        self.proc.wait(timeout=10)
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.kill()
+def Service(name, wait="event", preset="arm", extra=()):
+    """An lsogp-service child (``lsogp_client.testing``), stopped by its ``stop()``."""
+    return ServiceProcess(SERVICE, name, wait=wait, preset=preset, extra=extra)
 
 
 def arm_like(q):

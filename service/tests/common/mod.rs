@@ -1,5 +1,6 @@
 //! Helpers of the service's integration tests: a service child process under a unique
-//! name, reaped on drop; a watchdog that also serialises the tests; sample streams.
+//! name, reaped on drop; sample streams; `ctl`. The watchdog and the reaping helpers are
+//! lsogp-testkit's, shared with the other crates' tests.
 #![allow(
     dead_code,
     clippy::unwrap_used,
@@ -9,9 +10,13 @@
 )]
 
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use lsogp_client::Client;
+use iceoryx2::prelude::*;
+use lsogp_client::wire::{Request, Response, Sample};
+use lsogp_client::{Access, Client};
+#[allow(unused_imports)]
+pub use lsogp_testkit::process::{self, watchdog};
 use rand::{Rng, SeedableRng};
 
 /// A running service, killed and reaped on drop.
@@ -58,9 +63,7 @@ impl Service {
 
     /// SIGTERM and wait for the process to exit; returns its exit status.
     pub fn terminate(&mut self) -> std::process::ExitStatus {
-        let pid = self.child.id().to_string();
-        let _ = Command::new("kill").args(["-TERM", &pid]).status();
-        let status = self.child.wait().unwrap();
+        let status = process::terminate(&mut self.child);
         self.reaped = true;
         status
     }
@@ -74,52 +77,11 @@ impl Service {
 
 impl Drop for Service {
     fn drop(&mut self) {
-        if self.reaped {
-            return;
-        }
-        // SIGTERM first (clean shutdown), then SIGKILL; always reap.
-        let pid = self.child.id().to_string();
-        let _ = Command::new("kill").args(["-TERM", &pid]).status();
-        let deadline = Instant::now() + Duration::from_secs(3);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        self.kill9();
-    }
-}
-
-/// One spinning service at a time: the machine has two cores, and each service busy-polls.
-pub static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// Fail the test instead of hanging forever; also serialises the tests (see above).
-pub fn watchdog(secs: u64) -> impl Drop {
-    let lock = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    struct Guard(
-        std::sync::Arc<std::sync::atomic::AtomicBool>,
-        #[allow(dead_code)] std::sync::MutexGuard<'static, ()>,
-    );
-    impl Drop for Guard {
-        fn drop(&mut self) {
-            self.0.store(true, std::sync::atomic::Ordering::SeqCst);
+        if !self.reaped {
+            // SIGTERM first (clean shutdown), then SIGKILL; always reaped.
+            process::stop(&mut self.child, Duration::from_secs(3));
         }
     }
-    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let d = done.clone();
-    std::thread::spawn(move || {
-        let end = Instant::now() + Duration::from_secs(secs);
-        while Instant::now() < end {
-            if d.load(std::sync::atomic::Ordering::SeqCst) {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        eprintln!("watchdog: test exceeded {secs} s");
-        std::process::exit(101);
-    });
-    Guard(done, lock)
 }
 
 pub fn arm_like(q: &[f64]) -> [f64; 3] {
@@ -141,20 +103,63 @@ pub fn samples(n: usize, seed: u64) -> Vec<([f64; 7], [f64; 3])> {
         .collect()
 }
 
-/// Wait for `child` to exit; SIGKILL, reap and fail after `limit` (so a regression cannot
-/// leave a process behind or hang until the watchdog).
+/// Wait for `child` to exit; SIGKILL, reap and fail after `limit`.
 pub fn wait_with_deadline(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
-    let deadline = Instant::now() + limit;
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
+    process::wait_with_deadline(child, limit, "the process")
+}
+
+pub type ReqPort = iceoryx2::port::client::Client<ipc::Service, Request, (), Response, ()>;
+pub type SamplePort = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
+
+/// Raw ports on a running service (no client-side checks), for what the service must do
+/// with requests and samples the Rust client would refuse to send. A spin-mode service is
+/// needed (nothing notifies `N/wake`).
+pub struct Raw {
+    pub publisher: SamplePort,
+    pub query: ReqPort,
+    _node: Node<ipc::Service>,
+}
+
+impl Raw {
+    pub fn open(name: &str) -> Self {
+        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let publisher = lsogp_client::open_samples(&node, name, Access::Open)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        let query = lsogp_client::open_query(&node, name, Access::Open)
+            .unwrap()
+            .client_builder()
+            .create()
+            .unwrap();
+        Self {
+            publisher,
+            query,
+            _node: node,
         }
-        if Instant::now() >= deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("process {} did not exit within {limit:?}", child.id());
+    }
+
+    /// Send a request as it is and wait (up to 30 s) for its answer.
+    pub fn request(&self, r: &Request) -> Response {
+        let mut req = self.query.loan().unwrap();
+        *req.payload_mut() = *r;
+        let pending = req.send().unwrap();
+        let end = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            if let Some(a) = pending.receive().unwrap() {
+                return *a.payload();
+            }
+            assert!(std::time::Instant::now() < end, "no answer to {r:?}");
+            std::hint::spin_loop();
         }
-        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    /// Publish a sample as it is.
+    pub fn sample(&self, s: &Sample) {
+        let mut loan = self.publisher.loan().unwrap();
+        *loan.payload_mut() = *s;
+        loan.send().unwrap();
     }
 }
 
@@ -166,10 +171,6 @@ pub fn ctl_json(name: &str, args: &[&str]) -> serde_json::Value {
         .args(args)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "ctl {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = process::succeeded(out, &format!("ctl {args:?}"));
     serde_json::from_slice(&out.stdout).unwrap()
 }

@@ -1,0 +1,193 @@
+//! `lsogp-sim stream`: the closed loop (one seed, or several with a table) or the open loop
+//! against a running learner service.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use glam::DVec3;
+use lsogp_client::Client;
+use lsogp_sim::clock::period_of;
+use lsogp_sim::open_loop::open_loop;
+use lsogp_sim::output::write_hgrm_file;
+use lsogp_sim::runner::Until;
+use lsogp_sim::stream::StreamConfig;
+use lsogp_sim::Plant;
+
+use super::{bar, closed_loop_ipc, describe, secs, tables, timeout_for, wait_name, write_stream};
+
+/// `lsogp-sim stream`.
+#[derive(clap::Args)]
+pub struct StreamArgs {
+    /// Which plant: `mecanum` or `arm` (the service must run the same preset).
+    plant: Plant,
+    /// The learner service's model name (its `--name`).
+    #[arg(long)]
+    service: String,
+    /// Iterations (samples) per second.
+    #[arg(long)]
+    rate_hz: f64,
+    /// Seed of the noise, the exploration and the goals.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run this many seeds one after the other (until the goal each), resetting the model
+    /// before each, and print a table; each run writes to DIR/seed-N.
+    #[arg(long, conflicts_with_all = ["duration", "open_loop"])]
+    seeds: Option<u64>,
+    /// Run for this many seconds; a reached goal is replaced by a new random one.
+    #[arg(long, conflicts_with = "until_goal")]
+    duration: Option<f64>,
+    /// Stop at the first goal (the default without --duration).
+    #[arg(long)]
+    until_goal: bool,
+    /// Iteration budget with --until-goal (default: 250 mecanum, 500 arm, as in process).
+    #[arg(long, conflicts_with = "duration")]
+    max_iterations: Option<usize>,
+    /// First goal: `x,y,θ` for the mecanum robot, `x,y,z` for the arm.
+    #[arg(long, value_parser = crate::parse_goal, conflicts_with = "open_loop")]
+    goal: Option<DVec3>,
+    /// Stream samples along a random walk of the inputs without control (needs --duration).
+    #[arg(long, requires = "duration", conflicts_with_all = ["reset", "timeout_ms", "until_goal"])]
+    open_loop: bool,
+    /// Per-call timeout of the Jacobian query, ms (default: one period, at least 1 ms); a
+    /// later answer counts as model unavailable.
+    #[arg(long)]
+    timeout_ms: Option<f64>,
+    /// Stop sleeping this long before each deadline and yield instead, µs (sleep wake-ups
+    /// are late by 60–100 µs on a VM; yielding costs CPU).
+    #[arg(long, default_value_t = 100)]
+    spin_us: u64,
+    /// How long to wait for the service at start, s.
+    #[arg(long, default_value_t = 10.0)]
+    connect_timeout: f64,
+    /// Reset the model before the run (so it starts empty, as in process).
+    #[arg(long)]
+    reset: bool,
+    /// Output folder (default: out/stream-<plant>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Skip the PNG plots.
+    #[arg(long)]
+    no_plots: bool,
+}
+
+/// `lsogp-sim stream`.
+pub fn stream(a: StreamArgs) -> Result<()> {
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out").join(format!("stream-{}", a.plant.name())));
+    let period = period_of(a.rate_hz)?;
+    let mut client = Client::connect(&a.service, secs("--connect-timeout", a.connect_timeout)?)
+        .with_context(|| format!("connecting to the learner service {:?}", a.service))?;
+    let wait = wait_name(&mut client);
+    if a.open_loop {
+        let d = secs("--duration", a.duration.unwrap_or(0.0))?;
+        let pb = indicatif::ProgressBar::new_spinner();
+        pb.set_message(format!("open loop at {} Hz for {:?}", a.rate_hz, d));
+        pb.enable_steady_tick(Duration::from_millis(200));
+        let spin = Duration::from_micros(a.spin_us);
+        let (s, h) = open_loop(&mut client, a.plant, a.rate_hz, d, a.seed, spin)?;
+        pb.finish_and_clear();
+        std::fs::create_dir_all(&out)?;
+        write_hgrm_file(&out.join("publish.hgrm"), &h)?;
+        std::fs::write(
+            out.join("summary.json"),
+            serde_json::to_string_pretty(&s)? + "\n",
+        )?;
+        println!("{}", serde_json::to_string(&s)?);
+        eprintln!(
+            "{} open loop at {} Hz: {} samples in {:.2} s, publish p50 {:.2} µs p99 {:.2} µs, deadline misses {}, service learned {} dropped {}; outputs in {}",
+            s.task,
+            s.rate_hz,
+            s.samples,
+            s.elapsed_s,
+            s.publish_us.p50,
+            s.publish_us.p99,
+            s.deadline_misses,
+            s.service_learned,
+            s.service_dropped,
+            out.display()
+        );
+        return Ok(());
+    }
+    let until = match a.duration {
+        Some(d) => Until::Elapsed(secs("--duration", d)?),
+        None => Until::Goal {
+            max_iterations: a
+                .max_iterations
+                .unwrap_or_else(|| a.plant.default_max_iterations()),
+        },
+    };
+    let timeout = timeout_for(a.rate_hz, a.timeout_ms)?;
+    let budget = match until {
+        Until::Goal { max_iterations } => max_iterations as u64,
+        Until::Elapsed(d) => (d.as_secs_f64() / period.as_secs_f64()).ceil() as u64,
+    };
+    let Some(n) = a.seeds else {
+        if a.reset {
+            client.reset().context("resetting the model")?;
+        }
+        let cfg = StreamConfig {
+            plant: a.plant,
+            rate_hz: a.rate_hz,
+            until,
+            seed: a.seed,
+            goal: a.goal,
+            timeout,
+            spin: Duration::from_micros(a.spin_us),
+        };
+        let pb = bar(budget, true);
+        let r = closed_loop_ipc(&mut client, &cfg, &mut |_| pb.inc(1))?;
+        pb.finish_and_clear();
+        let s = write_stream(&out, &r, &cfg, &a.service, &wait, !a.no_plots)?;
+        println!("{}", serde_json::to_string(&s)?);
+        eprintln!("{}; outputs in {}", describe(&s), out.display());
+        return Ok(());
+    };
+    if n == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let mut rows = Vec::new();
+    let pb = bar(n, true);
+    let last = a
+        .seed
+        .checked_add(n)
+        .context("--seed + --seeds overflows")?;
+    for seed in a.seed..last {
+        client.reset().context("resetting the model")?;
+        let cfg = StreamConfig {
+            plant: a.plant,
+            rate_hz: a.rate_hz,
+            until,
+            seed,
+            goal: a.goal,
+            timeout,
+            spin: Duration::from_micros(a.spin_us),
+        };
+        let r = closed_loop_ipc(&mut client, &cfg, &mut |_| {})?;
+        let s = write_stream(
+            &out.join(format!("seed-{seed}")),
+            &r,
+            &cfg,
+            &a.service,
+            &wait,
+            !a.no_plots,
+        )?;
+        pb.inc(1);
+        let stop = s.interrupted;
+        rows.push(s);
+        if stop {
+            break;
+        }
+    }
+    pb.finish_and_clear();
+    print!("{}", tables::seeds(a.plant.name(), a.rate_hz, &rows));
+    std::fs::create_dir_all(&out)?;
+    std::fs::write(
+        out.join("batch.json"),
+        serde_json::to_string_pretty(&rows)? + "\n",
+    )?;
+    eprintln!("outputs in {}", out.display());
+    Ok(())
+}
