@@ -37,6 +37,21 @@ fn allocs() -> u64 {
     ALLOCS.with(|c| c.get())
 }
 
+/// Allocations made by `predict` and `jacobian` at every `x` (7 inputs, 3 outputs) into
+/// buffers and a workspace made before counting.
+fn query_allocations(m: &Lsogp, xs: &[Vec<f64>]) -> u64 {
+    let mut ws = Workspace::new(m);
+    let (mut mean, mut var) = (vec![0.0; 3], vec![0.0; 3]);
+    let (mut jac, mut vg) = (vec![0.0; 21], vec![0.0; 21]);
+    let start = allocs();
+    for x in xs {
+        m.predict(x, &mut ws, &mut mean, &mut var).unwrap();
+        m.jacobian(x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
+            .unwrap();
+    }
+    allocs() - start
+}
+
 #[test]
 fn predict_and_jacobian_never_allocate() {
     for mode in [PredictionMode::Nearest, PredictionMode::Mixture { k: 4 }] {
@@ -47,19 +62,10 @@ fn predict_and_jacobian_never_allocate() {
         let mut m = Lsogp::new(p.check().unwrap());
         feed(&mut m, &mut rng(3), 2000, 2.0, 0.01);
         assert!(m.leaf_count() > 4);
-        let mut ws = Workspace::new(&m);
-        let (mut mean, mut var) = (vec![0.0; 3], vec![0.0; 3]);
-        let (mut jac, mut vg) = (vec![0.0; 21], vec![0.0; 21]);
         let xs: Vec<Vec<f64>> = (0..200)
             .map(|i| vec![(i as f64 * 0.1).sin() * 2.0; 7])
             .collect();
-        let start = allocs();
-        for x in &xs {
-            m.predict(x, &mut ws, &mut mean, &mut var).unwrap();
-            m.jacobian(x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
-                .unwrap();
-        }
-        assert_eq!(allocs() - start, 0, "{mode:?}: queries allocated");
+        assert_eq!(query_allocations(&m, &xs), 0, "{mode:?}: queries allocated");
     }
 }
 
@@ -174,15 +180,6 @@ fn split_alloc_free(r_max: usize) {
         PredictionMode::Mixture { k: 4 },
     ] {
         m.set_prediction(mode).unwrap();
-        let mut ws = Workspace::new(&m);
-        let (mut mean, mut var) = (vec![0.0; 3], vec![0.0; 3]);
-        let (mut jac, mut vg) = (vec![0.0; 21], vec![0.0; 21]);
-        let start = allocs();
-        for x in &xs {
-            m.predict(x, &mut ws, &mut mean, &mut var).unwrap();
-            m.jacobian(x, &mut ws, &mut mean, &mut var, &mut jac, &mut vg)
-                .unwrap();
-        }
-        assert_eq!(allocs() - start, 0, "{mode:?}: queries allocated");
+        assert_eq!(query_allocations(&m, &xs), 0, "{mode:?}: queries allocated");
     }
 }

@@ -258,16 +258,7 @@ fn blended_mean_is_continuous_across_every_cut() {
                         .zip(&cut.direction)
                         .map(|(z, v)| z + shift * v)
                         .collect();
-                    let a: Vec<f64> = on
-                        .iter()
-                        .zip(&cut.direction)
-                        .map(|(z, v)| z - 1e-9 * v)
-                        .collect();
-                    let b: Vec<f64> = on
-                        .iter()
-                        .zip(&cut.direction)
-                        .map(|(z, v)| z + 1e-9 * v)
-                        .collect();
+                    let (a, b) = either_side(&on, &cut.direction);
                     let (ma, _) = predict(&m, &mut ws, &a);
                     let (mb, _) = predict(&m, &mut ws, &b);
                     for (p, q) in ma.iter().zip(&mb) {
@@ -284,6 +275,12 @@ fn blended_mean_is_continuous_across_every_cut() {
     }
 }
 
+/// The points 1e-9 before and after `on` along `direction` (on either side of a cut).
+fn either_side(on: &[f64], direction: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let at = |t: f64| on.iter().zip(direction).map(|(z, v)| z + t * v).collect();
+    (at(-1e-9), at(1e-9))
+}
+
 #[test]
 fn nearest_jumps_at_a_cut_where_blend_does_not() {
     // The regression this topology's blend exists for: the routed leaf changes at s = 0.
@@ -294,16 +291,7 @@ fn nearest_jumps_at_a_cut_where_blend_does_not() {
     let mut worst_near = 0.0f64;
     for cut in m.cuts() {
         let on: Vec<f64> = cut.direction.iter().map(|v| v * cut.threshold).collect();
-        let a: Vec<f64> = on
-            .iter()
-            .zip(&cut.direction)
-            .map(|(z, v)| z - 1e-9 * v)
-            .collect();
-        let b: Vec<f64> = on
-            .iter()
-            .zip(&cut.direction)
-            .map(|(z, v)| z + 1e-9 * v)
-            .collect();
+        let (a, b) = either_side(&on, &cut.direction);
         let (na, nb) = (
             predict(&near, &mut wn, &a).0[0],
             predict(&near, &mut wn, &b).0[0],

@@ -11,6 +11,7 @@ use lsogp::{ChildInit, Lsogp, Params, PredictionMode, SplitDirection, Topology, 
 
 use crate::data::{Inputs, Source, Target, NOISE_STD};
 use crate::exact::ExactGp;
+use lsogp_sim::output::write_json;
 use lsogp_sim::runner::{latency_histogram, record};
 
 /// Arguments of `accuracy`.
@@ -196,7 +197,7 @@ impl Stream {
 
 /// nMSE averaged over the outputs.
 fn mean_nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> f64 {
-    let v = crate::replay::nmse(pred, truth);
+    let v = crate::data::nmse(pred, truth);
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
@@ -368,10 +369,7 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
     }
     pb.finish_and_clear();
     std::fs::write(a.out.join("accuracy.md"), table(&rows))?;
-    std::fs::write(
-        a.out.join("accuracy.json"),
-        serde_json::to_string_pretty(&rows)? + "\n",
-    )?;
+    write_json(&a.out.join("accuracy.json"), &rows)?;
     Ok(rows)
 }
 

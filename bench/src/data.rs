@@ -133,22 +133,36 @@ pub struct TestSet {
 
 impl TestSet {
     /// Normalised mean squared error of `pred` (one row per point): per output the MSE over
-    /// the variance of the true output, averaged over the outputs.
+    /// the variance of the true output ([`nmse`]), averaged over the outputs.
     pub fn nmse(&self, pred: &[[f64; 3]]) -> f64 {
-        let n = self.y.len().min(pred.len()).max(1) as f64;
-        let mut total = 0.0;
-        for j in 0..3 {
-            let mean = self.y.iter().map(|y| y[j]).sum::<f64>() / n;
-            let var = self.y.iter().map(|y| (y[j] - mean).powi(2)).sum::<f64>() / n;
-            let mse = self
-                .y
+        nmse(pred, &self.y).iter().sum::<f64>() / 3.0
+    }
+}
+
+/// Normalised mean squared error per output: MSE / Var(truth) over the rows the two share
+/// (the MSE itself for an output whose truth is constant).
+pub fn nmse<P: AsRef<[f64]>, T: AsRef<[f64]>>(pred: &[P], truth: &[T]) -> Vec<f64> {
+    let dy = truth.first().map_or(0, |t| t.as_ref().len());
+    let n = truth.len().min(pred.len()).max(1) as f64;
+    (0..dy)
+        .map(|j| {
+            let mean = truth.iter().map(|t| t.as_ref()[j]).sum::<f64>() / n;
+            let var = truth
                 .iter()
-                .zip(pred)
-                .map(|(y, p)| (y[j] - p[j]).powi(2))
+                .map(|t| (t.as_ref()[j] - mean).powi(2))
                 .sum::<f64>()
                 / n;
-            total += mse / var.max(1e-300);
-        }
-        total / 3.0
-    }
+            let mse = pred
+                .iter()
+                .zip(truth)
+                .map(|(p, t)| (p.as_ref()[j] - t.as_ref()[j]).powi(2))
+                .sum::<f64>()
+                / n;
+            if var > 0.0 {
+                mse / var
+            } else {
+                mse
+            }
+        })
+        .collect()
 }

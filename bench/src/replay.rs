@@ -5,6 +5,7 @@ use lsogp::{Lsogp, Params, Precision, PredictionMode, Topology, Workspace};
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::data::nmse;
 use crate::exact::ExactGp;
 use lsogp_service::dataset;
 use lsogp_sim::output::LatencyUs;
@@ -69,29 +70,6 @@ struct Summary {
     update_us: LatencyUs,
     predict_us: LatencyUs,
     heap_bytes: usize,
-}
-
-/// Normalised mean squared error per output: MSE / Var(y_test).
-pub fn nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> Vec<f64> {
-    let dy = truth[0].len();
-    let n = truth.len() as f64;
-    (0..dy)
-        .map(|j| {
-            let mean = truth.iter().map(|t| t[j]).sum::<f64>() / n;
-            let var = truth.iter().map(|t| (t[j] - mean).powi(2)).sum::<f64>() / n;
-            let mse = pred
-                .iter()
-                .zip(truth)
-                .map(|(p, t)| (p[j] - t[j]).powi(2))
-                .sum::<f64>()
-                / n;
-            if var > 0.0 {
-                mse / var
-            } else {
-                mse
-            }
-        })
-        .collect()
 }
 
 /// Run `replay`.

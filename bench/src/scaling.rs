@@ -20,6 +20,7 @@ use lsogp::{Lsogp, Params, PredictionMode, Topology, Workspace};
 
 use crate::baselines::{state_bytes, Baseline, ExactRefit, Friedrich, FullOgp};
 use crate::data::{Inputs, Source, Target, TestSet, NOISE_STD};
+use lsogp_sim::output::write_json;
 use lsogp_sim::plot;
 use lsogp_sim::runner::{latency_histogram, record};
 
@@ -490,10 +491,7 @@ pub fn table(rows: &[Row]) -> String {
 
 fn write_outputs(a: &Args, rows: &[Row]) -> Result<()> {
     std::fs::write(a.out.join("scaling.md"), table(rows))?;
-    std::fs::write(
-        a.out.join("scaling.json"),
-        serde_json::to_string_pretty(rows)? + "\n",
-    )?;
+    write_json(&a.out.join("scaling.json"), rows)?;
     for &target in &a.targets {
         let mine: Vec<&Row> = rows
             .iter()

@@ -229,7 +229,7 @@ pub fn run(a: Args) -> Result<()> {
                 bytes_per_leaf: st.heap_bytes / st.leaves.max(1),
                 counters: st.leaf_counters,
                 q_residual: st.q_residual,
-                nmse: crate::replay::nmse(&preds, &truth),
+                nmse: crate::data::nmse(&preds, &truth),
             };
             eprintln!(
                 "{:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>7} {:>5} {:>8} {:>10.1}",

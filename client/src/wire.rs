@@ -216,33 +216,42 @@ impl Default for Sample {
     }
 }
 
-/// What a request asks for.
-#[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kind {
-    /// Mean and variance per output.
-    Predict = 1,
-    /// Mean, variance, Jacobian of the mean, gradient of the variance.
-    Jacobian = 2,
-    /// Service statistics.
-    Stats = 3,
-    /// Write a snapshot now.
-    Snapshot = 4,
-    /// Forget everything learned.
-    Reset = 5,
+/// A `#[repr(u32)]` wire enum and its decoder `from_u32`, from one list of variants and
+/// values (so the two cannot disagree).
+macro_rules! wire_enum {
+    ($(#[$meta:meta])* pub enum $name:ident { $($(#[$vmeta:meta])* $variant:ident = $value:literal,)+ }) => {
+        $(#[$meta])*
+        #[repr(u32)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub enum $name {
+            $($(#[$vmeta])* $variant = $value,)+
+        }
+
+        impl $name {
+            /// Decode a wire value.
+            pub fn from_u32(v: u32) -> Option<Self> {
+                match v {
+                    $($value => Some(Self::$variant),)+
+                    _ => None,
+                }
+            }
+        }
+    };
 }
 
-impl Kind {
-    /// Decode a wire value.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            1 => Self::Predict,
-            2 => Self::Jacobian,
-            3 => Self::Stats,
-            4 => Self::Snapshot,
-            5 => Self::Reset,
-            _ => return None,
-        })
+wire_enum! {
+    /// What a request asks for.
+    pub enum Kind {
+        /// Mean and variance per output.
+        Predict = 1,
+        /// Mean, variance, Jacobian of the mean, gradient of the variance.
+        Jacobian = 2,
+        /// Service statistics.
+        Stats = 3,
+        /// Write a snapshot now.
+        Snapshot = 4,
+        /// Forget everything learned.
+        Reset = 5,
     }
 }
 
@@ -343,41 +352,27 @@ impl std::str::FromStr for WaitMode {
     }
 }
 
-/// Response status.
-#[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Status {
-    /// Answered.
-    Ok = 0,
-    /// `version` is not [`PROTOCOL_VERSION`].
-    BadVersion = 1,
-    /// Unknown `kind`.
-    UnknownKind = 2,
-    /// `dx` differs from the model's input dimension.
-    DimensionMismatch = 3,
-    /// `x` has a NaN, ±Inf or too large component.
-    BadInput = 4,
-    /// `min_learned_seq` was not reached within `wait_ns`.
-    Timeout = 5,
-    /// The operation failed in the service (e.g. no snapshot path configured).
-    Failed = 6,
+wire_enum! {
+    /// Response status.
+    pub enum Status {
+        /// Answered.
+        Ok = 0,
+        /// `version` is not [`PROTOCOL_VERSION`].
+        BadVersion = 1,
+        /// Unknown `kind`.
+        UnknownKind = 2,
+        /// `dx` differs from the model's input dimension.
+        DimensionMismatch = 3,
+        /// `x` has a NaN, ±Inf or too large component.
+        BadInput = 4,
+        /// `min_learned_seq` was not reached within `wait_ns`.
+        Timeout = 5,
+        /// The operation failed in the service (e.g. no snapshot path configured).
+        Failed = 6,
+    }
 }
 
 impl Status {
-    /// Decode a wire value.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            0 => Self::Ok,
-            1 => Self::BadVersion,
-            2 => Self::UnknownKind,
-            3 => Self::DimensionMismatch,
-            4 => Self::BadInput,
-            5 => Self::Timeout,
-            6 => Self::Failed,
-            _ => return None,
-        })
-    }
-
     /// The status a query the model refused is answered with: a wrong dimension is
     /// [`Status::DimensionMismatch`], a NaN, ±Inf or too large component [`Status::BadInput`],
     /// anything else [`Status::Failed`].

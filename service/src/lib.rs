@@ -35,6 +35,7 @@ mod state;
 
 pub use snapshot::{
     read_snapshot, read_snapshot_with_streams, remove_stale_temporaries, write_atomically,
+    SnapshotError,
 };
 
 use batch::BatchJob;
@@ -85,21 +86,40 @@ pub enum ServiceError {
         /// Output dimension.
         dy: usize,
     },
-    /// An iceoryx2 operation failed.
+    /// An iceoryx2 operation failed; the source is iceoryx2's own error.
     #[error("iceoryx2: {0}")]
-    Ipc(String),
+    Ipc(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// A service port (`N/samples`, `N/query`, …) could not be opened or created.
+    #[error(
+        "cannot open or create {name}/{part}: {source} (if clients of an earlier service still \
+         hold it, it keeps the limits it was created with: close them, or start with the \
+         earlier --max-clients)"
+    )]
+    Open {
+        /// The model name.
+        name: String,
+        /// Which service.
+        part: &'static str,
+        /// The client library's error (iceoryx2's inside).
+        #[source]
+        source: lsogp_client::ClientError,
+    },
     /// The snapshot file could not be read or does not fit the configured model.
-    #[error("snapshot {path}: {reason}")]
+    #[error("snapshot {}: {source}", path.display())]
     Snapshot {
         /// The file.
         path: PathBuf,
         /// What is wrong.
-        reason: String,
+        #[source]
+        source: SnapshotError,
     },
+    /// The request-time histogram could not be made.
+    #[error("request histogram: {0}")]
+    Histogram(#[from] hdrhistogram::CreationError),
 }
 
-fn ipc<E: std::fmt::Debug>(e: E) -> ServiceError {
-    ServiceError::Ipc(format!("{e:?}"))
+fn ipc<E: std::error::Error + Send + Sync + 'static>(e: E) -> ServiceError {
+    ServiceError::Ipc(Box::new(e))
 }
 
 pub use lsogp_client::cleanup_dead_nodes;
@@ -109,14 +129,12 @@ pub use lsogp_client::cleanup_dead_nodes;
 /// every participant has closed it; a service with lower limits than asked for is refused).
 fn opening<'a>(
     name: &'a str,
-    part: &'a str,
+    part: &'static str,
 ) -> impl Fn(lsogp_client::ClientError) -> ServiceError + 'a {
-    move |e| {
-        ServiceError::Ipc(format!(
-            "cannot open or create {name}/{part}: {e} (if clients of an earlier service still \
-             hold it, it keeps the limits it was created with: close them, or start with the \
-             earlier --max-clients)"
-        ))
+    move |source| ServiceError::Open {
+        name: name.to_string(),
+        part,
+        source,
     }
 }
 
@@ -242,8 +260,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         started: Instant::now(),
         snapshot: cfg.snapshot.clone(),
         writer: None,
-        request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)
-            .map_err(|e| ServiceError::Ipc(format!("histogram: {e}")))?,
+        request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
         wait_mode: cfg.wait.to_wire(),
         gap_log: GapLog::default(),
         max_streams: cap,

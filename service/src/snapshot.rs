@@ -64,85 +64,160 @@ pub fn remove_stale_temporaries(path: &Path) -> usize {
         .count()
 }
 
-/// Magic of the service's snapshot file, version 2 (version 1, `LSOGPSV1`, had no checksum).
-const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV2";
+/// Why a snapshot file was refused.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SnapshotError {
+    /// The file could not be read.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// The file does not start with a snapshot magic (`LSOGPSV1` … `LSOGPSV3`).
+    #[error("not an lsogp-service snapshot")]
+    NotASnapshot,
+    /// The CRC-32 stored in the file is not the CRC-32 of its contents.
+    #[error(
+        "checksum mismatch (stored {stored:#010x}, computed {computed:#010x}): the file is corrupt"
+    )]
+    Checksum {
+        /// The CRC-32 in the header.
+        stored: u32,
+        /// The CRC-32 of the contents.
+        computed: u32,
+    },
+    /// The file ends inside a field.
+    #[error("truncated ({0})")]
+    Truncated(&'static str),
+    /// The contents (version 3) do not decode.
+    #[error("the contents do not decode: {0}")]
+    Framing(#[source] postcard::Error),
+    /// The model inside does not restore (other dimensions, another format version, …).
+    #[error("{0}")]
+    Model(#[source] lsogp::RestoreError),
+}
 
-/// The snapshot file's content: `LSOGPSV2`, the CRC-32 (IEEE) of everything after these 12
-/// bytes (little-endian u32), then the model (binary format) and the per-stream progress, so a
-/// restarted service keeps answering read-your-writes queries of the clients it had.
-pub(crate) fn encode_snapshot(model: &Lsogp, streams: &HashMap<u64, Stream>) -> Vec<u8> {
-    let m = model.to_bytes();
-    let mut out = Vec::with_capacity(20 + m.len() + streams.len() * 16);
-    out.extend_from_slice(SNAPSHOT_MAGIC);
-    out.extend_from_slice(&[0; 4]);
-    out.extend_from_slice(&(m.len() as u64).to_le_bytes());
-    out.extend_from_slice(&m);
-    out.extend_from_slice(&(streams.len() as u64).to_le_bytes());
-    for (id, st) in streams {
-        out.extend_from_slice(&id.to_le_bytes());
-        out.extend_from_slice(&st.seq.to_le_bytes());
-    }
+/// Magic of the service's snapshot file, version 3 (serde framing). Version 2 (`LSOGPSV2`)
+/// had the same checksum over a hand-written layout; version 1 had no checksum.
+const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV3";
+
+/// What a snapshot file holds after its magic and checksum (postcard, through serde).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Contents<'a> {
+    /// The model, in the core's own binary format (`Lsogp::to_bytes`: its magic and
+    /// version inside).
+    #[serde(borrow)]
+    model: std::borrow::Cow<'a, [u8]>,
+    /// `(stream_id, highest seq processed)` per stream.
+    streams: Vec<(u64, u64)>,
+}
+
+/// The snapshot file's content: `LSOGPSV3`, the CRC-32 (IEEE) of everything after these 12
+/// bytes (little-endian u32), then [`Contents`] (the model and the per-stream progress, so a
+/// restarted service keeps answering read-your-writes queries of the clients it had) in
+/// postcard.
+pub(crate) fn encode_snapshot(
+    model: &Lsogp,
+    streams: &HashMap<u64, Stream>,
+) -> Result<Vec<u8>, SnapshotError> {
+    let contents = Contents {
+        model: std::borrow::Cow::Owned(model.to_bytes()),
+        streams: streams.iter().map(|(id, st)| (*id, st.seq)).collect(),
+    };
+    let mut header = SNAPSHOT_MAGIC.to_vec();
+    header.extend_from_slice(&[0; 4]);
+    let mut out = postcard::to_extend(&contents, header).map_err(SnapshotError::Framing)?;
     let crc = crc32fast::hash(&out[12..]);
     out[8..12].copy_from_slice(&crc.to_le_bytes());
-    out
+    Ok(out)
+}
+
+fn stream_table(pairs: impl IntoIterator<Item = (u64, u64)>) -> HashMap<u64, Stream> {
+    pairs
+        .into_iter()
+        .map(|(id, seq)| {
+            (
+                id,
+                Stream {
+                    seq,
+                    learn_ns: 0,
+                    last: 0,
+                },
+            )
+        })
+        .collect()
+}
+
+/// The contents after a verified checksum.
+fn checked(b: &[u8]) -> Result<&[u8], SnapshotError> {
+    let stored = b
+        .get(8..12)
+        .and_then(|s| s.try_into().ok())
+        .map(u32::from_le_bytes)
+        .ok_or(SnapshotError::Truncated("header"))?;
+    let computed = crc32fast::hash(&b[12..]);
+    if stored != computed {
+        return Err(SnapshotError::Checksum { stored, computed });
+    }
+    Ok(&b[12..])
 }
 
 pub(crate) fn decode_snapshot(
     b: &[u8],
     dx: usize,
     dy: usize,
-) -> Result<(Lsogp, HashMap<u64, Stream>), String> {
-    let b = if b.get(..8) == Some(b"LSOGPSV1".as_slice()) {
-        // Written before snapshots carried a checksum: restored unchecked (the next snapshot
-        // is written as version 2).
-        tracing::warn!("restoring a version 1 snapshot, which has no checksum");
-        &b[8..]
-    } else if b.get(..8) == Some(SNAPSHOT_MAGIC.as_slice()) {
-        let stored = b
-            .get(8..12)
-            .and_then(|s| s.try_into().ok())
-            .map(u32::from_le_bytes)
-            .ok_or("truncated header")?;
-        let computed = crc32fast::hash(&b[12..]);
-        if stored != computed {
-            return Err(format!(
-                "checksum mismatch (stored {stored:#010x}, computed {computed:#010x}): the file \
-                 is corrupt"
-            ));
+) -> Result<(Lsogp, HashMap<u64, Stream>), SnapshotError> {
+    let model = |m: &[u8]| Lsogp::from_bytes_expecting(m, dx, dy).map_err(SnapshotError::Model);
+    match b.get(..8) {
+        Some(magic) if magic == SNAPSHOT_MAGIC.as_slice() => {
+            let (c, rest): (Contents<'_>, _) =
+                postcard::take_from_bytes(checked(b)?).map_err(SnapshotError::Framing)?;
+            if !rest.is_empty() {
+                return Err(SnapshotError::Framing(
+                    postcard::Error::DeserializeBadEncoding,
+                ));
+            }
+            Ok((model(&c.model)?, stream_table(c.streams)))
         }
-        &b[12..]
-    } else {
-        return Err("not an lsogp-service snapshot".into());
-    };
-    let u64_at = |o: usize| -> Result<u64, String> {
-        b.get(o..o + 8)
+        Some(b"LSOGPSV2") => legacy(checked(b)?, model),
+        // Written before snapshots carried a checksum: restored unchecked (the next snapshot
+        // is written as version 3).
+        Some(b"LSOGPSV1") => {
+            tracing::warn!("restoring a version 1 snapshot, which has no checksum");
+            legacy(&b[8..], model)
+        }
+        _ => Err(SnapshotError::NotASnapshot),
+    }
+}
+
+/// The layout of versions 1 and 2 (read only): the model's length (u64 LE) and bytes, the
+/// number of streams (u64 LE), then `(stream_id, seq)` as u64 LE pairs.
+fn legacy(
+    b: &[u8],
+    model: impl Fn(&[u8]) -> Result<Lsogp, SnapshotError>,
+) -> Result<(Lsogp, HashMap<u64, Stream>), SnapshotError> {
+    let u64_at = |o: usize, what| -> Result<u64, SnapshotError> {
+        b.get(o..o.saturating_add(8))
             .and_then(|s| s.try_into().ok())
             .map(u64::from_le_bytes)
-            .ok_or_else(|| "truncated".to_string())
+            .ok_or(SnapshotError::Truncated(what))
     };
-    let n = usize::try_from(u64_at(0)?).map_err(|_| "model length")?;
-    let model_bytes = b
-        .get(8..8usize.saturating_add(n))
-        .ok_or("truncated model")?;
-    let model = Lsogp::from_bytes_expecting(model_bytes, dx, dy).map_err(|e| e.to_string())?;
-    let k = usize::try_from(u64_at(8 + n)?).map_err(|_| "stream count")?;
+    let n = usize::try_from(u64_at(0, "model length")?)
+        .map_err(|_| SnapshotError::Truncated("model length"))?;
+    let m = model(
+        b.get(8..8usize.saturating_add(n))
+            .ok_or(SnapshotError::Truncated("model"))?,
+    )?;
+    let k = usize::try_from(u64_at(8 + n, "stream count")?)
+        .map_err(|_| SnapshotError::Truncated("stream count"))?;
     if k > (b.len() - 16 - n) / 16 {
-        return Err("truncated stream table".into());
+        return Err(SnapshotError::Truncated("stream table"));
     }
-    let mut streams = HashMap::with_capacity(k);
-    for i in 0..k {
-        let o = 16 + n + 16 * i;
-        let seq = u64_at(o + 8)?;
-        streams.insert(
-            u64_at(o)?,
-            Stream {
-                seq,
-                learn_ns: 0,
-                last: 0,
-            },
-        );
-    }
-    Ok((model, streams))
+    let pairs = (0..k)
+        .map(|i| {
+            let o = 16 + n + 16 * i;
+            Ok((u64_at(o, "stream table")?, u64_at(o + 8, "stream table")?))
+        })
+        .collect::<Result<Vec<_>, SnapshotError>>()?;
+    Ok((m, stream_table(pairs)))
 }
 
 /// Restore a snapshot for a model of dimensions `(dx, dy)`.
@@ -167,11 +242,11 @@ pub(crate) fn read_with_streams(
     dx: usize,
     dy: usize,
 ) -> Result<(Lsogp, HashMap<u64, Stream>), ServiceError> {
-    let err = |reason: String| ServiceError::Snapshot {
+    let err = |source: SnapshotError| ServiceError::Snapshot {
         path: path.to_path_buf(),
-        reason,
+        source,
     };
-    let b = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    let b = std::fs::read(path).map_err(|e| err(e.into()))?;
     decode_snapshot(&b, dx, dy).map_err(err)
 }
 
@@ -190,26 +265,14 @@ pub(crate) mod tests {
             let x = [(i as f64 * 0.37).sin() * 2.0, (i as f64 * 0.91).cos() * 2.0];
             m.learn(&x, &[x[0] * x[1]]).unwrap();
         }
-        let streams = [(7u64, 30u64), (9, 4)]
-            .into_iter()
-            .map(|(id, seq)| {
-                (
-                    id,
-                    Stream {
-                        seq,
-                        learn_ns: 0,
-                        last: 0,
-                    },
-                )
-            })
-            .collect();
+        let streams = stream_table([(7u64, 30u64), (9, 4)]);
         (m, streams)
     }
 
     #[test]
     fn a_snapshot_round_trips() {
         let (m, s) = small();
-        let (m2, s2) = decode_snapshot(&encode_snapshot(&m, &s), 2, 1).unwrap();
+        let (m2, s2) = decode_snapshot(&encode_snapshot(&m, &s).unwrap(), 2, 1).unwrap();
         assert!(m2 == m);
         assert_eq!(s2.len(), 2);
         assert_eq!(s2[&7].seq, 30);
@@ -219,16 +282,16 @@ pub(crate) mod tests {
     #[test]
     fn a_flipped_bit_or_byte_anywhere_is_refused() {
         let (m, s) = small();
-        let good = encode_snapshot(&m, &s);
+        let good = encode_snapshot(&m, &s).unwrap();
         for i in 0..good.len() {
             for mask in [0x01u8, 0x80, 0xFF] {
                 let mut bad = good.clone();
                 bad[i] ^= mask;
                 let r = decode_snapshot(&bad, 2, 1);
                 assert!(r.is_err(), "byte {i} ^ {mask:#04x} was accepted");
-                if i >= 12 || (8..12).contains(&i) {
+                if i >= 8 {
                     let e = r.err().unwrap();
-                    assert!(e.contains("checksum"), "byte {i}: {e}");
+                    assert!(matches!(e, SnapshotError::Checksum { .. }), "byte {i}: {e}");
                 }
             }
         }
@@ -241,15 +304,42 @@ pub(crate) mod tests {
         }
     }
 
+    /// The layout versions 1 and 2 wrote (a copy of the old encoder, for the tests).
+    fn legacy_body(m: &Lsogp, s: &HashMap<u64, Stream>) -> Vec<u8> {
+        let mb = m.to_bytes();
+        let mut out = (mb.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(&mb);
+        out.extend_from_slice(&(s.len() as u64).to_le_bytes());
+        for (id, st) in s {
+            out.extend_from_slice(&id.to_le_bytes());
+            out.extend_from_slice(&st.seq.to_le_bytes());
+        }
+        out
+    }
+
     #[test]
-    fn a_version_1_snapshot_still_restores() {
+    fn version_1_and_2_snapshots_still_restore() {
         let (m, s) = small();
-        let v2 = encode_snapshot(&m, &s);
+        let body = legacy_body(&m, &s);
         let mut v1 = b"LSOGPSV1".to_vec();
-        v1.extend_from_slice(&v2[12..]);
-        let (m1, s1) = decode_snapshot(&v1, 2, 1).unwrap();
-        assert!(m1 == m);
-        assert_eq!(s1.len(), 2);
+        v1.extend_from_slice(&body);
+        let mut v2 = b"LSOGPSV2".to_vec();
+        v2.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        v2.extend_from_slice(&body);
+        for file in [v1, v2] {
+            let (m1, s1) = decode_snapshot(&file, 2, 1).unwrap();
+            assert!(m1 == m);
+            assert_eq!((s1.len(), s1[&7].seq, s1[&9].seq), (2, 30, 4));
+        }
+        // A version 2 file with a flipped bit is refused by its checksum.
+        let mut bad = b"LSOGPSV2".to_vec();
+        bad.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        bad.extend_from_slice(&body);
+        bad[40] ^= 1;
+        assert!(matches!(
+            decode_snapshot(&bad, 2, 1),
+            Err(SnapshotError::Checksum { .. })
+        ));
     }
 
     #[test]

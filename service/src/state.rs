@@ -140,10 +140,13 @@ impl State {
         let model = self.model.clone();
         let streams = self.streams.clone();
         let handle = std::thread::spawn(move || {
-            let bytes = encode_snapshot(&model, &streams);
-            match write_atomically(&path, &bytes) {
-                Ok(()) => {
-                    tracing::info!(path = %path.display(), bytes = bytes.len(), learned = model.learned(), "snapshot written")
+            let written = encode_snapshot(&model, &streams).and_then(|bytes| {
+                write_atomically(&path, &bytes)?;
+                Ok(bytes.len())
+            });
+            match written {
+                Ok(bytes) => {
+                    tracing::info!(path = %path.display(), bytes, learned = model.learned(), "snapshot written")
                 }
                 Err(e) => tracing::error!(path = %path.display(), error = %e, "snapshot failed"),
             }

@@ -19,7 +19,7 @@ use clap::{Parser, Subcommand};
 use glam::DVec3;
 use lsogp::{LocalLearner, PredictionMode, Topology};
 use lsogp_sim::clock::Clock;
-use lsogp_sim::output::{write_run, LatencyUs, Summary};
+use lsogp_sim::output::{write_json, write_run, LatencyUs, Summary};
 use lsogp_sim::runner::{drive, latency_histogram, Plan, Until};
 use lsogp_sim::Plant;
 
@@ -221,11 +221,7 @@ fn main() -> Result<()> {
                 "latency_us": lat,
                 "summaries": rows,
             });
-            std::fs::create_dir_all(&out)?;
-            std::fs::write(
-                out.join("batch.json"),
-                serde_json::to_string_pretty(&batch)? + "\n",
-            )?;
+            write_json(&out.join("batch.json"), &batch)?;
             eprintln!("outputs in {}", out.display());
         }
     }

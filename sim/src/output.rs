@@ -182,7 +182,16 @@ struct CsvRow {
     basis_points: usize,
 }
 
-/// Write `iterations.csv` (the csv crate writes the header from the row type's fields).
+/// Write `value` as pretty JSON (with a final newline) to `path`, creating its folder.
+pub fn write_json<T: serde::Serialize + ?Sized>(path: &Path, value: &T) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One row of `iterations.csv` (the csv crate writes the header from the row type's fields).
 pub fn write_iterations(path: &Path, r: &RunResult) -> Result<()> {
     let mut csv = csv::Writer::from_path(path)
         .with_context(|| format!("cannot create {}", path.display()))?;
@@ -247,9 +256,6 @@ pub fn write_common(dir: &Path, task: &str, r: &RunResult, plots: bool) -> Resul
 pub fn write_run(dir: &Path, task: &str, seed: u64, r: &RunResult, plots: bool) -> Result<Summary> {
     write_common(dir, task, r, plots)?;
     let summary = Summary::of(task, seed, r);
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_string_pretty(&summary)? + "\n",
-    )?;
+    write_json(&dir.join("summary.json"), &summary)?;
     Ok(summary)
 }

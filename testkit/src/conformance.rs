@@ -444,20 +444,19 @@ pub fn unavailable_model_is_reported_then_picked_up_again<F: Outage>(f: &mut F) 
 #[macro_export]
 macro_rules! conformance_suite {
     ($transport:ident, $make:path) => {
-        mod $transport {
-            $crate::__conformance_cases!($make;
-                answers_are_bit_identical,
-                read_your_writes,
-                sequence_numbers_count_up_from_one,
-                bad_input_is_refused_with_the_models_error,
-                sequence_ahead_is_refused,
-                empty_model_answers_the_prior,
-                model_size_matches,
-                timing_stays_within_the_round_trip,
-            );
-        }
+        $crate::__conformance_module!($transport, $make;);
     };
     ($transport:ident, $make:path, outage) => {
+        $crate::__conformance_module!($transport, $make;
+            unavailable_model_is_reported_then_picked_up_again);
+    };
+}
+
+/// The module of one transport: the cases every learner has, then `$extra`.
+#[doc(hidden)]
+#[macro_export]
+macro_rules! __conformance_module {
+    ($transport:ident, $make:path; $($extra:ident),*) => {
         mod $transport {
             $crate::__conformance_cases!($make;
                 answers_are_bit_identical,
@@ -468,7 +467,7 @@ macro_rules! conformance_suite {
                 empty_model_answers_the_prior,
                 model_size_matches,
                 timing_stays_within_the_round_trip,
-                unavailable_model_is_reported_then_picked_up_again,
+                $($extra,)*
             );
         }
     };

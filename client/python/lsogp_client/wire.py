@@ -140,16 +140,21 @@ class Response(_Wire):
     _type_name_ = "lsogp::Response"
 
 
-class BatchHeader(_Wire):
-    """User header of ``N/batch`` requests and responses (40 bytes)."""
-
-    _fields_ = [
+# The first 24 bytes of both row headers (``N/batch`` and ``N/ingest``).
+_ROWS_HEADER = [
         ("version", ctypes.c_uint32),
         ("status", ctypes.c_uint32),
         ("n", ctypes.c_uint32),
         ("dx", ctypes.c_uint32),
         ("dy", ctypes.c_uint32),
         ("reserved", ctypes.c_uint32),
+]
+
+
+class BatchHeader(_Wire):
+    """User header of ``N/batch`` requests and responses (40 bytes)."""
+
+    _fields_ = _ROWS_HEADER + [
         ("learned_total", ctypes.c_uint64),
         ("server_ns", ctypes.c_uint64),
     ]
@@ -160,13 +165,7 @@ class BatchHeader(_Wire):
 class IngestHeader(_Wire):
     """User header of ``N/ingest`` requests, and the whole response (80 bytes)."""
 
-    _fields_ = [
-        ("version", ctypes.c_uint32),
-        ("status", ctypes.c_uint32),
-        ("n", ctypes.c_uint32),
-        ("dx", ctypes.c_uint32),
-        ("dy", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+    _fields_ = _ROWS_HEADER + [
         ("stream_id", ctypes.c_uint64),
         ("first_seq", ctypes.c_uint64),
         ("learned", ctypes.c_uint64),

@@ -9,6 +9,7 @@ use lsogp_client::wire::WaitMode;
 use lsogp_client::Client;
 use lsogp_sim::clock::SPIN_MARGIN;
 use lsogp_sim::demo::ServiceChild;
+use lsogp_sim::output::write_json;
 use lsogp_sim::runner::Until;
 use lsogp_sim::stream::{StreamConfig, StreamSummary};
 use lsogp_sim::Plant;
@@ -125,10 +126,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         }
     }
     print!("{}", tables::demo(&rows));
-    std::fs::write(
-        out.join("demo.json"),
-        serde_json::to_string_pretty(&rows)? + "\n",
-    )?;
+    write_json(&out.join("demo.json"), &rows)?;
     eprintln!(
         "{}plots and summaries in {}",
         if interrupted { "interrupted; " } else { "" },

@@ -12,7 +12,7 @@ use anyhow::{bail, Result};
 use lsogp_client::wire::WaitMode;
 use lsogp_client::Client;
 use lsogp_sim::clock::{period_of, Scheduler, PAPER_BOUND};
-use lsogp_sim::output::{write_common, write_hgrm_file, LatencyUs};
+use lsogp_sim::output::{write_common, write_hgrm_file, write_json, LatencyUs};
 use lsogp_sim::stream::{closed_loop, StreamConfig, StreamResult, StreamSummary};
 use lsogp_sim::Plant;
 
@@ -59,10 +59,7 @@ pub(crate) fn write_stream(
     write_common(dir, cfg.plant.name(), &r.run, plots)?;
     write_hgrm_file(&dir.join("start-late.hgrm"), &r.start_late)?;
     let s = StreamSummary::of(r, cfg, service, wait);
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_string_pretty(&s)? + "\n",
-    )?;
+    write_json(&dir.join("summary.json"), &s)?;
     Ok(s)
 }
 

@@ -9,7 +9,7 @@ use glam::DVec3;
 use lsogp_client::Client;
 use lsogp_sim::clock::period_of;
 use lsogp_sim::open_loop::open_loop;
-use lsogp_sim::output::write_hgrm_file;
+use lsogp_sim::output::{write_hgrm_file, write_json};
 use lsogp_sim::runner::Until;
 use lsogp_sim::stream::StreamConfig;
 use lsogp_sim::Plant;
@@ -91,10 +91,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
         pb.finish_and_clear();
         std::fs::create_dir_all(&out)?;
         write_hgrm_file(&out.join("publish.hgrm"), &h)?;
-        std::fs::write(
-            out.join("summary.json"),
-            serde_json::to_string_pretty(&s)? + "\n",
-        )?;
+        write_json(&out.join("summary.json"), &s)?;
         println!("{}", serde_json::to_string(&s)?);
         eprintln!(
             "{} open loop at {} Hz: {} samples in {:.2} s, publish p50 {:.2} µs p99 {:.2} µs, deadline misses {}, service learned {} dropped {}; outputs in {}",
@@ -183,11 +180,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
     }
     pb.finish_and_clear();
     print!("{}", tables::seeds(a.plant.name(), a.rate_hz, &rows));
-    std::fs::create_dir_all(&out)?;
-    std::fs::write(
-        out.join("batch.json"),
-        serde_json::to_string_pretty(&rows)? + "\n",
-    )?;
+    write_json(&out.join("batch.json"), &rows)?;
     eprintln!("outputs in {}", out.display());
     Ok(())
 }
