@@ -7,8 +7,9 @@
 //! where it has something to say (the way ripgrep's `Sink` does), what a loop around them
 //! needs: the timing of the last query ([`Learner::last_timing`]), the model's size
 //! ([`Learner::model_size`], [`Learner::fetch_model_size`]), whether a learner is attached
-//! ([`Learner::available`]), a resync after a restart ([`Learner::resync`]) and whether the
-//! process was asked to stop ([`Learner::stop_requested`]). Errors say what they mean the
+//! ([`Learner::available`]), a resync after a restart ([`Learner::resync`]), whether the
+//! process was asked to stop ([`Learner::stop_requested`]) and the per-call timeout
+//! ([`Learner::call_timeout`], [`Learner::set_call_timeout`]). Errors say what they mean the
 //! same way on every transport through [`LearnerError::kind`], so a loop holds its command on
 //! [`ErrorKind::Unavailable`] without knowing the transport's error type.
 //!
@@ -193,6 +194,18 @@ pub trait Learner {
     fn stop_requested(&self) -> bool {
         false
     }
+
+    /// The longest a call waits for the model before it fails with
+    /// [`ErrorKind::Unavailable`], for a transport that has such a timeout (default: `None`,
+    /// in process every call returns at once).
+    fn call_timeout(&self) -> Option<Duration> {
+        None
+    }
+
+    /// Set the per-call timeout of [`Learner::call_timeout`] (default: nothing to set). A
+    /// real-time loop sets it to its period, so a late answer holds the command instead of
+    /// stalling the loop.
+    fn set_call_timeout(&mut self, _timeout: Duration) {}
 }
 
 /// The in-process learner: an [`Lsogp`] with its query [`Workspace`] and a sequence counter.

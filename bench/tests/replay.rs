@@ -127,9 +127,13 @@ fn bad_files_fail_with_file_and_line() {
             "x0,x1,y0\n1,2,3\n1,abc,3\n".into(),
             "nan-text.csv:3",
         ),
-        ("noy", "x0,x1\n1,2\n".into(), "noy.csv:1"),
+        (
+            "noy",
+            "x0,x1\n1,2\n".into(),
+            "noy.csv:1: the header must be",
+        ),
         ("header", "a,b,c\n1,2,3\n".into(), "header.csv:1"),
-        ("empty", "".into(), "empty"),
+        ("empty", "".into(), "empty.csv:1: the header must be"),
         ("inf", "x0,y0\n1,inf\n".into(), "inf.csv:2"),
     ];
     for (name, text, want) in &cases {

@@ -12,7 +12,7 @@ use crate::services::{
 };
 use crate::wire::{
     self, BatchHeader, IngestHeader, Kind, Request, Response, Sample, Status, WaitMode, WireStats,
-    MAX_BATCH, MAX_DX, PROTOCOL_VERSION,
+    MAX_BATCH, MAX_DX, MAX_DY, PROTOCOL_VERSION,
 };
 
 pub(crate) type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
@@ -86,6 +86,19 @@ fn random_stream_id() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64);
     mix(nanos ^ (u64::from(std::process::id()) << 32) ^ (&t as *const _ as u64))
+}
+
+/// The model's dimensions from a `stats` answer, refused beyond the wire's limits (a sample
+/// or request could not carry them).
+fn wire_dims(s: &WireStats) -> Result<(usize, usize), ClientError> {
+    let (dx, dy) = (s.input_dim as usize, s.output_dim as usize);
+    if dx > MAX_DX || dy > MAX_DY {
+        return Err(ClientError::Protocol(format!(
+            "the service reports a model with d_x = {dx}, d_y = {dy}, beyond the wire's \
+             {MAX_DX} and {MAX_DY}"
+        )));
+    }
+    Ok((dx, dy))
 }
 
 /// Poll `receive` until it yields a value, or `Ok(None)` once `deadline` has passed; spins
@@ -233,7 +246,7 @@ impl Client {
         // An event-mode service wakes at least every 10 ms, so this first call is answered
         // even before the client knows it must notify.
         let s = c.stats()?;
-        c.dims = (s.input_dim as usize, s.output_dim as usize);
+        c.dims = wire_dims(&s)?;
         if WaitMode::from_wire(s.wait_mode) == Some(WaitMode::Event) {
             c.wake = Some(c.notifier()?);
         }
@@ -328,7 +341,7 @@ impl Client {
     /// wait differently): creates or drops the `N/wake` notifier to match.
     pub fn resync(&mut self) -> Result<(), ClientError> {
         let s = self.stats()?;
-        self.dims = (s.input_dim as usize, s.output_dim as usize);
+        self.dims = wire_dims(&s)?;
         let event = WaitMode::from_wire(s.wait_mode) == Some(WaitMode::Event);
         if event && self.wake.is_none() {
             self.wake = Some(self.notifier()?);
@@ -370,16 +383,11 @@ impl Client {
         }
         let pending = req.send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
-        match poll_until(start + self.timeout, || pending.receive().map_err(ipc))? {
-            Some(resp) => {
-                self.last = *resp.payload();
-                self.last_answer = Instant::now();
-                self.timed_out = false;
-            }
-            None => {
-                self.timed_out = true;
-                return Err(ClientError::Timeout(self.timeout));
-            }
+        let answer = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?;
+        self.note_answer(answer.is_some());
+        match answer {
+            Some(resp) => self.last = *resp.payload(),
+            None => return Err(ClientError::Timeout(self.timeout)),
         }
         match Status::from_u32(self.last.status) {
             Some(Status::Ok) => Ok(&self.last),
@@ -436,8 +444,9 @@ impl Client {
         };
         let pending = req.write_from_slice(xs).send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
-        let Some(resp) = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?
-        else {
+        let resp = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?;
+        self.note_answer(resp.is_some());
+        let Some(resp) = resp else {
             return Err(ClientError::Timeout(self.timeout));
         };
         let h = *resp.user_header();
@@ -452,20 +461,28 @@ impl Client {
         }
         let p = resp.payload();
         if p.len() != n * 2 * dy {
-            return Err(ClientError::Ipc(
-                format!(
-                    "batch response has {} values, expected {}",
-                    p.len(),
-                    n * 2 * dy
-                )
-                .into(),
-            ));
+            return Err(ClientError::Protocol(format!(
+                "batch response has {} values, expected {}",
+                p.len(),
+                n * 2 * dy
+            )));
         }
         for i in 0..n {
             means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
             vars[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
         }
         Ok(())
+    }
+
+    /// Keep the timeout bookkeeping of [`lsogp::Learner::available`]: when a call was last
+    /// answered, and whether one timed out since.
+    pub(crate) fn note_answer(&mut self, answered: bool) {
+        if answered {
+            self.last_answer = Instant::now();
+            self.timed_out = false;
+        } else {
+            self.timed_out = true;
+        }
     }
 
     pub(crate) fn notify(&self, id: usize) {
@@ -496,13 +513,14 @@ impl Client {
         after: Option<u64>,
         out: &mut Estimate,
     ) -> Result<(), ClientError> {
-        lsogp::check_input(x, self.dims.0)?;
+        // In the in-process learner's order: the sequence number, then the input.
         if let Some(requested) = after.filter(|&s| s > self.seq) {
             return Err(ClientError::SequenceAhead {
                 requested,
                 issued: self.seq,
             });
         }
+        lsogp::check_input(x, self.dims.0)?;
         self.call(kind, x, after)?;
         self.fill(out, kind == Kind::Jacobian);
         Ok(())

@@ -24,7 +24,11 @@ pub enum ClientError {
     /// `x` or `y` fails the model's input check ([`lsogp::check_sample`],
     /// [`lsogp::check_input`]): checked before anything is sent, against the running model's
     /// dimensions, so the client refuses what the in-process model refuses, with the same
-    /// error.
+    /// error. One part of the model's check needs its kernel, which the client does not
+    /// have: an input whose metric coordinates `(W x)_d` would exceed 1e150 (possible only
+    /// with a large precision `P`). The service refuses such a query with
+    /// [`ClientError::Rejected`]` { reason: Status::BadInput }` (also of kind
+    /// [`ErrorKind::Input`]), and such a sample, once published, is counted as `rejected`.
     #[error(transparent)]
     Input(#[from] InputError),
     /// A query named a `min_learned_seq` this client never issued (its samples are numbered
@@ -53,10 +57,14 @@ pub enum ClientError {
         /// The status it answered with.
         reason: Status,
     },
-    /// An iceoryx2 operation failed; the source is iceoryx2's own error (or, for an answer
-    /// that breaks the protocol, a description of it).
+    /// An iceoryx2 operation failed; the source is iceoryx2's own error.
     #[error("iceoryx2: {0}")]
     Ipc(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// The service's answer breaks the protocol (a batch of the wrong length, dimensions
+    /// beyond the wire's limits), or the client is in a state it should never be in: a bug
+    /// on one side, not an outage.
+    #[error("protocol: {0}")]
+    Protocol(String),
     /// SIGINT or SIGTERM arrived while [`crate::Client::connect`] was waiting for the service.
     #[error("interrupted while waiting for the service")]
     Interrupted,
@@ -97,7 +105,10 @@ pub enum ClientError {
 impl LearnerError for ClientError {
     fn kind(&self) -> ErrorKind {
         match self {
-            ClientError::Input(_) => ErrorKind::Input,
+            ClientError::Input(_)
+            | ClientError::Rejected {
+                reason: Status::BadInput | Status::DimensionMismatch,
+            } => ErrorKind::Input,
             ClientError::SequenceAhead { .. } => ErrorKind::SequenceAhead,
             ClientError::ServiceNotFound { .. } | ClientError::Timeout(_) | ClientError::Ipc(_) => {
                 ErrorKind::Unavailable

@@ -172,7 +172,7 @@ impl Client {
         ys: &[f64],
     ) -> Result<Option<IngestHeader>, ClientError> {
         let Some(port) = &self.ingest else {
-            return Err(ClientError::Ipc("the ingest port is not open".into()));
+            return Err(ClientError::Protocol("the ingest port is not open".into()));
         };
         let (dx, dy) = (header.dx as usize, header.dy as usize);
         let row = dx + dy;
@@ -192,6 +192,8 @@ impl Client {
         let pending = req.send().map_err(ipc)?;
         self.notify(wire::EVENT_REQUEST);
         let answer = poll_until(start + self.timeout, || pending.receive().map_err(ipc))?;
-        Ok(answer.map(|r| *r.payload()))
+        let answer = answer.map(|r| *r.payload());
+        self.note_answer(answer.is_some());
+        Ok(answer)
     }
 }

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use lsogp::{Estimate, Learner, ModelSize, QueryTiming};
 
 use crate::error::{ipc, ClientError};
-use crate::wire::{self, Kind, MAX_DY, PROTOCOL_VERSION};
+use crate::wire::{self, Kind, PROTOCOL_VERSION};
 use crate::Client;
 
 impl Learner for Client {
@@ -26,7 +26,8 @@ impl Learner for Client {
         let (dx, dy) = self.dims;
         // The model's own check, so the client refuses what the model would (a refused
         // sample takes no sequence number, as in process).
-        lsogp::check_sample(x, y, dx, dy.min(MAX_DY))?;
+        // (The dimensions are within the wire limits: checked at connect and resync.)
+        lsogp::check_sample(x, y, dx, dy)?;
         let Some(publisher) = &self.publisher else {
             return Err(ClientError::ControlConnection("learn"));
         };
@@ -88,8 +89,9 @@ impl Learner for Client {
     }
 
     /// [`Client::service_available`]; after calls that timed out for 100 ms without an
-    /// answer, first removes dead nodes ([`crate::cleanup_dead_nodes`], at most once a second:
-    /// it scans every node), so that a learner killed with `kill -9` is seen as gone.
+    /// answer, first removes dead nodes ([`crate::cleanup_dead_nodes`], once per episode of
+    /// timeouts and at most once a second: it scans every node), so that a learner killed
+    /// with `kill -9` is seen as gone.
     fn available(&mut self) -> bool {
         let now = Instant::now();
         if self.timed_out
@@ -98,7 +100,10 @@ impl Learner for Client {
                 .last_cleanup
                 .is_none_or(|c| now.duration_since(c) >= Duration::from_secs(1))
         {
+            // Once per episode of timeouts: a loop that waits for a service to come back calls
+            // this every tick, and the next service's start removes dead nodes itself.
             self.last_cleanup = Some(now);
+            self.timed_out = false;
             crate::cleanup_dead_nodes();
         }
         self.service_available()
@@ -110,5 +115,13 @@ impl Learner for Client {
 
     fn stop_requested(&self) -> bool {
         self.termination_requested()
+    }
+
+    fn call_timeout(&self) -> Option<Duration> {
+        Some(self.timeout)
+    }
+
+    fn set_call_timeout(&mut self, timeout: Duration) {
+        self.timeout = timeout;
     }
 }

@@ -111,17 +111,23 @@ impl SamplesCsv {
         (self.dx, self.dy)
     }
 
-    /// Append the next row's inputs to `xs` and outputs to `ys`; `false` at the end.
+    /// Append the next row's inputs to `xs` and outputs to `ys`; `false` at the end. Lines
+    /// that are empty or only whitespace are skipped.
     pub fn next_row(&mut self, xs: &mut Vec<f64>, ys: &mut Vec<f64>) -> Result<bool, DatasetError> {
-        let more = self
-            .reader
-            .read_record(&mut self.record)
-            .map_err(|source| DatasetError::Csv {
-                path: self.path.clone(),
-                source,
-            })?;
-        if !more {
-            return Ok(false);
+        loop {
+            let more = self
+                .reader
+                .read_record(&mut self.record)
+                .map_err(|source| DatasetError::Csv {
+                    path: self.path.clone(),
+                    source,
+                })?;
+            if !more {
+                return Ok(false);
+            }
+            if self.record.iter().any(|f| !f.is_empty()) {
+                break;
+            }
         }
         let line = self.record.position().map_or(0, |p| p.line());
         if self.record.len() != self.dx + self.dy {

@@ -22,7 +22,7 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use lsogp::{Lsogp, Params, Workspace};
+use lsogp::{Lsogp, Params, PredictError, Workspace};
 use lsogp_client::wire::{
     BatchHeader, IngestHeader, Kind, Request, Response, Sample, Status, MAX_BATCH, MAX_DX, MAX_DY,
     PROTOCOL_VERSION,
@@ -71,6 +71,16 @@ enum Row {
 fn finite_bounded(v: &[f64]) -> bool {
     v.iter()
         .all(|v| v.is_finite() && v.abs() <= lsogp::params::MAX_ABS_VALUE)
+}
+
+/// The protocol's status for a query the model refused (PROTOCOL.md), written here again so
+/// the mirror stays an oracle independent of the service's code.
+fn status_of(e: &PredictError) -> Status {
+    match e {
+        PredictError::Input(lsogp::InputError::Dimension { .. }) => Status::DimensionMismatch,
+        PredictError::Input(_) => Status::BadInput,
+        _ => Status::Failed,
+    }
 }
 
 impl Mirror {
@@ -157,7 +167,7 @@ impl Mirror {
                         &mut out.var[..DY],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => Status::of_predict_error(&e),
+                        Err(e) => status_of(&e),
                     }
                 }
                 Some(Kind::Jacobian) => {
@@ -170,7 +180,7 @@ impl Mirror {
                         &mut out.var_grad[..DX * DY],
                     ) {
                         Ok(()) => Status::Ok,
-                        Err(e) => Status::of_predict_error(&e),
+                        Err(e) => status_of(&e),
                     }
                 }
                 Some(Kind::Stats) => Status::Ok,
@@ -201,7 +211,7 @@ impl Mirror {
                     .model
                     .predict(&xs[i * DX..(i + 1) * DX], &mut self.ws, m, v)
                 {
-                    status = Status::of_predict_error(&e);
+                    status = status_of(&e);
                     break;
                 }
             }

@@ -142,21 +142,23 @@ fn bad_input_is_refused_and_the_model_is_unchanged() {
     };
     bad.x[..7].copy_from_slice(&nan);
     raw.sample(&bad);
-    let mut good = bad;
-    good.seq = 2;
-    good.x[..7].copy_from_slice(&probe);
-    good.y[..3].copy_from_slice(&before.mean);
-    raw.sample(&good);
-    // Held until stream 77's second (valid) sample is learned, so the first has been seen.
+    // Held until stream 77's sample is processed (a refused sample is processed too): the
+    // model answers as before it.
     let a = raw.request(&raw_request(
-        Kind::Stats,
-        &[],
+        Kind::Predict,
+        &probe,
         77,
-        2,
+        1,
         Duration::from_secs(10),
     ));
     assert_eq!(Status::from_u32(a.status), Some(Status::Ok));
-    assert_eq!((a.stats.learned, a.stats.rejected), (101, 1));
+    assert_eq!(
+        (a.mean[..3].to_vec(), a.var[..3].to_vec()),
+        (before.mean.clone(), before.var.clone()),
+        "a rejected sample must not change the model"
+    );
+    let a = raw.request(&raw_request(Kind::Stats, &[], 0, 0, Duration::from_secs(1)));
+    assert_eq!((a.stats.learned, a.stats.rejected), (100, 1));
     assert!(a.stats.bad_requests >= 2);
 }
 

@@ -20,7 +20,7 @@ use glam::DVec3;
 use lsogp::{LocalLearner, PredictionMode, Topology};
 use lsogp_sim::clock::Clock;
 use lsogp_sim::output::{write_json, write_run, LatencyUs, Summary};
-use lsogp_sim::runner::{drive, latency_histogram, Plan, Until};
+use lsogp_sim::runner::{drive, latency_histogram, OnError, Plan, Until};
 use lsogp_sim::Plant;
 
 mod cli;
@@ -131,6 +131,7 @@ fn run_one(
             max_iterations: max_it,
         },
         clock: Clock::Immediate,
+        on_error: OnError::Stop,
         next_goal: &mut |g| g,
         progress: &mut |_| pb.inc(1),
     };

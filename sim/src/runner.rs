@@ -371,12 +371,27 @@ pub enum Until {
     Elapsed(Duration),
 }
 
-/// How [`drive`] runs: when it ends, what paces it, where new goals come from.
+/// What [`drive`] does when a step fails with an error not of kind
+/// [`ErrorKind::Unavailable`] (those always hold the command and go on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OnError {
+    /// End the run with the error (in process: a refused sample or query is a bug to see).
+    Stop,
+    /// Hold the command, count the iteration as without an answer, and go on (a real-time
+    /// stream: a service restarted with another model, or refusing a request, must not end
+    /// the robot's loop; the error is kept as `last_model_error`).
+    Hold,
+}
+
+/// How [`drive`] runs: when it ends, what paces it, what an error does, where new goals come
+/// from.
 pub struct Plan<'a> {
     /// When to stop.
     pub until: Until,
     /// Immediate (in process) or the fixed-rate scheduler.
     pub clock: Clock,
+    /// What an error other than [`ErrorKind::Unavailable`] does.
+    pub on_error: OnError,
     /// The goal after a reached one, from the state reached (only with [`Until::Elapsed`]).
     pub next_goal: &'a mut dyn FnMut(DVec3) -> DVec3,
     /// Called after every iteration with the iterations so far.
@@ -410,9 +425,9 @@ pub struct LoopResult {
 /// [`Controller::step`]. An error of kind [`ErrorKind::Unavailable`] (a learner service that
 /// is gone or slow) holds the command, counts the iteration as *model unavailable*, keeps
 /// the samples flowing, and stops the queries until [`Learner::available`] says a learner is
-/// back, which is then [`Learner::resync`]ed; any other error ends the run with it. The
-/// model's size for the last record comes from [`Learner::fetch_model_size`] when the learner
-/// does not know it for free.
+/// back, which is then [`Learner::resync`]ed; any other error ends the run with it or is held
+/// the same way, as [`Plan::on_error`] says. The model's size for the last record comes from
+/// [`Learner::fetch_model_size`] when the learner does not know it for free.
 pub fn drive<L, T>(
     learner: &mut L,
     task: &mut T,
@@ -426,6 +441,7 @@ where
     let Plan {
         until,
         mut clock,
+        on_error,
         next_goal,
         progress,
     } = plan;
@@ -466,10 +482,14 @@ where
                 parts.record(&rec);
                 rec
             }
-            Err(held) if held.error.unavailable() => {
+            Err(held) if held.error.unavailable() || on_error == OnError::Hold => {
                 unavailable += 1;
                 if attached {
-                    attached = learner.available();
+                    if held.error.unavailable() {
+                        // Gone, or only slow? The learner checks (and may tidy up after a
+                        // dead one); queries stop until it is available again.
+                        attached = learner.available();
+                    }
                     last_error = Some(held.error.to_string());
                 }
                 held.iteration
@@ -542,6 +562,7 @@ where
             max_iterations: cfg.max_iterations,
         },
         clock: Clock::Immediate,
+        on_error: OnError::Stop,
         next_goal: &mut |g| g,
         progress: &mut |_| {},
     };

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::clock::{period_of, Clock, Scheduler, PAPER_BOUND};
 use crate::output::{LatencyUs, Summary};
-use crate::runner::{drive, LoopResult, Plan, Until};
+use crate::runner::{drive, LoopResult, OnError, Plan, Until};
 use crate::Plant;
 
 /// Settings of a closed-loop stream.
@@ -125,8 +125,9 @@ pub fn check_dims<L: Learner>(learner: &L, plant: Plant) -> Result<()> {
     Ok(())
 }
 
-/// Run the closed loop at a fixed rate (module docs). The learner's per-call timeout is the
-/// caller's to set (`cfg.timeout` for the IPC client). `progress` is called after every
+/// Run the closed loop at a fixed rate (module docs), every error holding the command
+/// ([`OnError::Hold`]), with the learner's per-call timeout set to `cfg.timeout` for the run
+/// ([`Learner::set_call_timeout`]) and restored after. `progress` is called after every
 /// iteration with the iterations so far.
 pub fn closed_loop<L: Learner>(
     learner: &mut L,
@@ -150,8 +151,15 @@ pub fn closed_loop<L: Learner>(
     let plan = Plan {
         until: cfg.until,
         clock: Clock::Fixed(Scheduler::new(period, cfg.spin)),
+        on_error: OnError::Hold,
         next_goal: &mut |state| plant.next_goal(state, &mut goal_rng),
         progress,
     };
-    Ok(drive(learner, &mut task, &run_cfg, plan)?)
+    let saved = learner.call_timeout();
+    learner.set_call_timeout(cfg.timeout);
+    let r = drive(learner, &mut task, &run_cfg, plan);
+    if let Some(t) = saved {
+        learner.set_call_timeout(t);
+    }
+    Ok(r?)
 }

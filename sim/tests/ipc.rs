@@ -152,7 +152,7 @@ fn ipc_stream_gives_the_in_process_trajectory_for_the_same_seed() {
             col(&head, "jacobian_error"),
         );
         for (r, l) in rows.iter().zip(&local.iterations) {
-            // Written with `{}` (shortest round-trip form): equal strings are equal bits.
+            // Written by the csv crate in the shortest round-trip form: parsed, the same bits.
             for k in 0..3 {
                 assert_eq!(
                     r[s0 + k].parse::<f64>().unwrap().to_bits(),

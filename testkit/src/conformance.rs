@@ -316,6 +316,12 @@ pub fn sequence_ahead_is_refused<F: Fixture>(f: &mut F) {
         assert_eq!(e.kind(), ErrorKind::SequenceAhead, "{e}");
         assert_eq!(out, before, "a refused query wrote its answer");
     }
+    // The sequence number is checked before the input, on every transport.
+    let e = f
+        .learner()
+        .predict(&vec![f64::NAN; dx], Some(last + 1), &mut out)
+        .expect_err("a bad query was accepted");
+    assert_eq!(e.kind(), ErrorKind::SequenceAhead, "{e}");
 }
 
 /// Before any sample, the answer is the prior, as the reference's.
@@ -327,8 +333,8 @@ pub fn empty_model_answers_the_prior<F: Fixture>(f: &mut F) {
     compare(f.learner(), &mut r, &probes, None, "empty model");
 }
 
-/// [`Learner::fetch_model_size`] reports the reference's leaves and basis points (a learner
-/// that cannot tell says `None`).
+/// [`Learner::fetch_model_size`] reports the reference's leaves and basis points, and
+/// [`Learner::model_size`], where the learner knows it without asking, agrees.
 pub fn model_size_matches<F: Fixture>(f: &mut F) {
     let (dx, dy) = dims(f);
     let mut r = reference(f);
@@ -340,17 +346,18 @@ pub fn model_size_matches<F: Fixture>(f: &mut F) {
         .unwrap();
     let want = r.model_size().expect("the in-process model knows its size");
     assert_eq!(want.leaves, r.model().leaf_count());
-    let got = f.learner().fetch_model_size().unwrap();
-    assert!(
-        got.is_none_or(|g: ModelSize| g == want),
-        "model size {got:?}, the reference has {want:?}"
+    let got: Option<ModelSize> = f.learner().fetch_model_size().unwrap();
+    assert_eq!(
+        got,
+        Some(want),
+        "the learner's model size against the reference's"
     );
     if let Some(local) = f.learner().model_size() {
         assert_eq!(local, want);
     }
 }
 
-/// The wait the learner reports for a query is part of the query's own time.
+/// The time a learner reports a query was held is part of the query's own round trip.
 pub fn timing_stays_within_the_round_trip<F: Fixture>(f: &mut F) {
     let (dx, dy) = dims(f);
     let mut data = Data::new(8, dx, dy);
@@ -361,9 +368,14 @@ pub fn timing_stays_within_the_round_trip<F: Fixture>(f: &mut F) {
         let t0 = Instant::now();
         f.learner().jacobian(&x, Some(seq), &mut out).unwrap();
         let rtt = t0.elapsed();
+        // The time the query was held for its sample is part of its round trip. (How long
+        // learning that sample took is not: it may have been learned before the query left.)
         let t = f.learner().last_timing();
-        assert!(t.wait_within(rtt) <= rtt);
-        assert_eq!(t.wait_within(Duration::ZERO), Duration::ZERO);
+        assert!(
+            t.held <= rtt,
+            "held {:?} in a round trip of {rtt:?}",
+            t.held
+        );
     }
 }
 

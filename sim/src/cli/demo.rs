@@ -11,10 +11,10 @@ use lsogp_sim::clock::SPIN_MARGIN;
 use lsogp_sim::demo::ServiceChild;
 use lsogp_sim::output::write_json;
 use lsogp_sim::runner::Until;
-use lsogp_sim::stream::{StreamConfig, StreamSummary};
+use lsogp_sim::stream::{closed_loop, StreamConfig, StreamSummary};
 use lsogp_sim::Plant;
 
-use super::{bar, closed_loop_ipc, describe, tables, timeout_for, write_stream};
+use super::{bar, describe, tables, timeout_for, write_stream};
 
 /// `lsogp-sim demo`.
 #[derive(clap::Args)]
@@ -92,7 +92,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
             };
             let pb = bar(max_iterations as u64, true);
             pb.set_message(format!("{} at {rate} Hz", plant.name()));
-            let r = closed_loop_ipc(&mut client, &cfg, &mut |_| pb.inc(1))?;
+            let r = closed_loop(&mut client, &cfg, &mut |_| pb.inc(1))?;
             pb.finish_and_clear();
             let label = format!("{}-{}hz", plant.name(), rate);
             let s = write_stream(

@@ -13,7 +13,7 @@ use lsogp_client::wire::WaitMode;
 use lsogp_client::Client;
 use lsogp_sim::clock::{period_of, Scheduler, PAPER_BOUND};
 use lsogp_sim::output::{write_common, write_hgrm_file, write_json, LatencyUs};
-use lsogp_sim::stream::{closed_loop, StreamConfig, StreamResult, StreamSummary};
+use lsogp_sim::stream::{StreamConfig, StreamResult, StreamSummary};
 use lsogp_sim::Plant;
 
 pub use demo::{demo, DemoArgs};
@@ -31,20 +31,6 @@ pub(crate) fn wait_name(c: &mut Client) -> String {
         Ok(Some(w)) => w.name().into(),
         _ => "unknown".into(),
     }
-}
-
-/// [`closed_loop`] over the client with the stream's per-call timeout, the client's own
-/// timeout restored after (it is the one its `reset` and `stats` use).
-pub(crate) fn closed_loop_ipc(
-    client: &mut Client,
-    cfg: &StreamConfig,
-    progress: &mut dyn FnMut(usize),
-) -> Result<StreamResult> {
-    let saved = client.timeout();
-    client.set_timeout(cfg.timeout);
-    let r = closed_loop(client, cfg, progress);
-    client.set_timeout(saved);
-    r
 }
 
 /// Write a stream's outputs and return its summary.

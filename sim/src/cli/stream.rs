@@ -11,10 +11,10 @@ use lsogp_sim::clock::period_of;
 use lsogp_sim::open_loop::open_loop;
 use lsogp_sim::output::{write_hgrm_file, write_json};
 use lsogp_sim::runner::Until;
-use lsogp_sim::stream::StreamConfig;
+use lsogp_sim::stream::{closed_loop, StreamConfig};
 use lsogp_sim::Plant;
 
-use super::{bar, closed_loop_ipc, describe, secs, tables, timeout_for, wait_name, write_stream};
+use super::{bar, describe, secs, tables, timeout_for, wait_name, write_stream};
 
 /// `lsogp-sim stream`.
 #[derive(clap::Args)]
@@ -135,7 +135,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             spin: Duration::from_micros(a.spin_us),
         };
         let pb = bar(budget, true);
-        let r = closed_loop_ipc(&mut client, &cfg, &mut |_| pb.inc(1))?;
+        let r = closed_loop(&mut client, &cfg, &mut |_| pb.inc(1))?;
         pb.finish_and_clear();
         let s = write_stream(&out, &r, &cfg, &a.service, &wait, !a.no_plots)?;
         println!("{}", serde_json::to_string(&s)?);
@@ -162,7 +162,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             timeout,
             spin: Duration::from_micros(a.spin_us),
         };
-        let r = closed_loop_ipc(&mut client, &cfg, &mut |_| {})?;
+        let r = closed_loop(&mut client, &cfg, &mut |_| {})?;
         let s = write_stream(
             &out.join(format!("seed-{seed}")),
             &r,
