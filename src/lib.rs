@@ -21,8 +21,14 @@
 //!   in metric coordinates `z = W x` so every kernel entry is `O(d_x)`.
 //! - [`params`] — unchecked [`Params`] → [`Params::check`] → [`ValidParams`]; only valid
 //!   parameters build a model. Table I presets [`Params::mecanum`] and [`Params::arm`].
-//! - [`learner`] — the [`Learner`] trait a control loop is written against; [`LocalLearner`]
-//!   implements it in process, the IPC client (crate `lsogp-client`) remotely.
+//! - [`learner`] — the [`Learner`] trait a control loop is written against, the whole seam
+//!   between a loop and a transport (learn, predict, jacobian, and as default methods the
+//!   query timing, the model size, availability, resync, stop and the per-call timeout);
+//!   errors say what they mean through [`LearnerError::kind`]. [`LocalLearner`] implements
+//!   it in process, the IPC client (crate `lsogp-client`) remotely, and the conformance
+//!   suite (crate `lsogp-testkit`) holds them to the same answers and errors.
+//! - [`check_sample`] / [`check_input`] — the one input check ([`InputError`]), run by the
+//!   model, by `LocalLearner` and by the IPC client before it sends anything.
 //! - `persist` (feature `serde`) — snapshot and restore of the whole tree, compact binary or
 //!   JSON, bit-exact.
 //!

@@ -21,8 +21,12 @@
 //!   client for a long time, kills it with SIGKILL and restarts it from its snapshot every
 //!   minute, and reports drops, probe answers after each restart, RSS and latency.
 //!
-//! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles. Kernel
-//! micro-benchmarks are criterion benches in `benches/kernels.rs`.
+//! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles; paced
+//! loads run on `lsogp_sim::clock::Scheduler` (catching up, not skipping); one exact GP
+//! (`exact.rs`, faer) is the reference of every comparison (`baselines::ExactRefit` refits
+//! it); CSV files are read by `lsogp_service::dataset` and written with the csv crate. Kernel
+//! micro-benchmarks are criterion benches in `benches/kernels.rs` (the hand-written symmetric
+//! kernels against nalgebra's symmetric calls and faer).
 
 mod accuracy;
 mod baselines;

@@ -20,6 +20,13 @@
 //! Waiting: `Spin` (busy poll with exponential backoff, then yielding), for a dedicated core;
 //! `Event` (an iceoryx2 WaitSet on the `N/wake` event service, which clients notify), near
 //! 0 % CPU when idle.
+//!
+//! Modules, one job each: this file opens the ports and runs the loop; `state` holds the
+//! model, the stream table and the counters and answers requests; `batch` and `ingest` the
+//! interleaved batch and ingest jobs; `snapshot` the snapshot file (written atomically,
+//! framed through serde under a CRC-32, [`SnapshotError`] when refused); [`dataset`] the
+//! samples CSV format `ctl learn --data` and `lsogp-bench replay` read. Errors keep their
+//! sources ([`ServiceError`]: iceoryx2's, the client library's, the snapshot's).
 
 use std::collections::HashMap;
 use std::path::PathBuf;

@@ -112,6 +112,16 @@ fn run(learner: &mut Flaky, on_error: OnError) -> Result<lsogp_sim::runner::Loop
     drive(learner, &mut task, &cfg, plan)
 }
 
+/// The iterations without an answer.
+fn held(r: &lsogp_sim::runner::LoopResult) -> Vec<usize> {
+    r.run
+        .iterations
+        .iter()
+        .filter(|i| !i.answered)
+        .map(|i| i.iter)
+        .collect()
+}
+
 #[test]
 fn stop_ends_the_run_at_a_refused_query_and_hold_goes_on() {
     let mut l = Flaky::new(Plant::Mecanum, 5..8, ErrorKind::Other);
@@ -126,13 +136,7 @@ fn stop_ends_the_run_at_a_refused_query_and_hold_goes_on() {
     let mut l = Flaky::new(Plant::Mecanum, 5..8, ErrorKind::Other);
     let r = run(&mut l, OnError::Hold).unwrap();
     assert_eq!(r.model_unavailable_iterations, 3);
-    let held: Vec<usize> = r
-        .run
-        .iterations
-        .iter()
-        .filter(|i| !i.answered)
-        .map(|i| i.iter)
-        .collect();
+    let held = held(&r);
     assert_eq!(held, [5, 6, 7]);
     // A refused request is not an outage: the learner stays attached, nothing to resync.
     assert_eq!((l.availability_checks, l.resyncs), (0, 0));
@@ -144,13 +148,7 @@ fn an_unavailable_learner_holds_the_command_even_under_stop_then_is_resynced() {
     for on_error in [OnError::Stop, OnError::Hold] {
         let mut l = Flaky::new(Plant::Mecanum, 5..9, ErrorKind::Unavailable);
         let r = run(&mut l, on_error).unwrap();
-        let held: Vec<usize> = r
-            .run
-            .iterations
-            .iter()
-            .filter(|i| !i.answered)
-            .map(|i| i.iter)
-            .collect();
+        let held = held(&r);
         // The outage spans queries 5..9, a check of `available` counting as the query it
         // replaces: query 5 fails and the check right after says no (6); ticks 6 and 7 check
         // again (7, 8), hold and query nothing; at tick 8 the learner is back: one resync,
