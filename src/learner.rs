@@ -24,15 +24,18 @@ use crate::tree::{Lsogp, Workspace};
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum ErrorKind {
-    /// The caller's `x` or `y` failed the input check ([`LearnerError::input`] says how):
-    /// the loop has a bug or a bad sensor; retrying the same values fails again.
+    /// The caller's `x` or `y` was refused: it failed the input check
+    /// ([`LearnerError::input`] says how, where the learner ran the check itself) or the
+    /// model refused it: the loop has a bug or a bad sensor; retrying the same values fails
+    /// again.
     Input,
     /// A query named a `min_learned_seq` this learner never issued.
     SequenceAhead,
     /// The model could not be reached or did not answer in time (a learner service that is
     /// gone, restarting or overloaded): hold the command and go on.
     Unavailable,
-    /// Anything else: a refused request, a misuse of the learner.
+    /// Anything else: a request the learner refused for another reason than its input, a
+    /// misuse of the learner, a broken answer.
     Other,
 }
 

@@ -4,6 +4,7 @@
 
 use crate::common::*;
 use lsogp::{LearnOutcome, Lsogp, Params, PredictionMode, Topology, Workspace};
+use rand_chacha::ChaCha8Rng;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -35,6 +36,17 @@ static GLOBAL: Counting = Counting;
 
 fn allocs() -> u64 {
     ALLOCS.with(|c| c.get())
+}
+
+/// `n` samples of the smooth 7 → 3 target at uniform inputs in [-2, 2], made before counting.
+fn fresh_samples(r: &mut ChaCha8Rng, n: usize) -> Vec<(Vec<f64>, Vec<f64>)> {
+    (0..n)
+        .map(|_| {
+            let x = uniform(r, 7, 2.0);
+            let y = smooth(&x, 3);
+            (x, y)
+        })
+        .collect()
 }
 
 /// Allocations made by `predict` and `jacobian` at every `x` (7 inputs, 3 outputs) into
@@ -81,13 +93,7 @@ fn learn_never_allocates_at_working_size() {
     let mut r = rng(4);
     feed(&mut m, &mut r, 3000, 2.0, 0.01);
     assert_eq!(m.basis_points(), 100, "warm-up must fill the leaf");
-    let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..3000)
-        .map(|_| {
-            let x = uniform(&mut r, 7, 2.0);
-            let y = smooth(&x, 3);
-            (x, y)
-        })
-        .collect();
+    let samples = fresh_samples(&mut r, 3000);
     let before = m.stats().leaf_counters;
     let start = allocs();
     for (x, y) in &samples {
@@ -154,13 +160,7 @@ fn split_alloc_free(r_max: usize) {
     let mut r = rng(6);
     feed(&mut m, &mut r, 500, 2.0, 0.01);
     m.reserve_leaves(300);
-    let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..4000)
-        .map(|_| {
-            let x = uniform(&mut r, 7, 2.0);
-            let y = smooth(&x, 3);
-            (x, y)
-        })
-        .collect();
+    let samples = fresh_samples(&mut r, 4000);
     let leaves = m.leaf_count();
     let mut splits = 0;
     let start = allocs();

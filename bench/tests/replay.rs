@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use lsogp_testkit::process::temp_dir;
+use lsogp_testkit::process::{assert_keys, temp_dir};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
@@ -32,6 +32,20 @@ fn data(n: usize, offset: f64) -> String {
 
 fn run(args: &[&str]) -> Output {
     bin().args(args).output().unwrap()
+}
+
+/// `lsogp-bench replay --train TRAIN --test TEST --out OUT`.
+fn replay(train: &Path, test: &Path, out: &Path) -> Output {
+    let p = |x: &Path| x.to_str().unwrap().to_string();
+    run(&[
+        "replay",
+        "--train",
+        &p(train),
+        "--test",
+        &p(test),
+        "--out",
+        &p(out),
+    ])
 }
 
 fn summary(out: &Output) -> serde_json::Value {
@@ -76,17 +90,18 @@ fn replay_learns_predicts_and_reports() {
     ] {
         let args: Vec<&str> = base.iter().copied().chain(extra.iter().copied()).collect();
         let s = summary(&run(&args));
-        for key in [
-            "train",
-            "test",
-            "leaves",
-            "basis_points",
-            "nmse",
-            "update_us",
-            "predict_us",
-        ] {
-            assert!(s.get(key).is_some(), "missing {key} in {s}");
-        }
+        assert_keys(
+            &s,
+            &[
+                "train",
+                "test",
+                "leaves",
+                "basis_points",
+                "nmse",
+                "update_us",
+                "predict_us",
+            ],
+        );
         for key in ["p50", "p99", "max"] {
             assert!(s["update_us"][key].as_f64().unwrap() > 0.0);
             assert!(s["predict_us"][key].as_f64().unwrap() > 0.0);
@@ -139,42 +154,18 @@ fn bad_files_fail_with_file_and_line() {
     for (name, text, want) in &cases {
         let f = d.join(format!("{name}.csv"));
         write(&f, text);
-        let out = run(&[
-            "replay",
-            "--train",
-            f.to_str().unwrap(),
-            "--test",
-            good.to_str().unwrap(),
-            "--out",
-            d.join("o.csv").to_str().unwrap(),
-        ]);
+        let out = replay(&f, &good, &d.join("o.csv"));
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{name} accepted");
         assert!(err.contains(want), "{name}: stderr {err:?} lacks {want:?}");
     }
     // Missing file, and a test file whose dimensions differ from the training file.
-    let out = run(&[
-        "replay",
-        "--train",
-        "/nonexistent/t.csv",
-        "--test",
-        good.to_str().unwrap(),
-        "--out",
-        "/tmp/x",
-    ]);
+    let out = replay(Path::new("/nonexistent/t.csv"), &good, Path::new("/tmp/x"));
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/t.csv"));
     let other = d.join("other.csv");
     write(&other, "x0,x1,x2,y0,y1\n1,2,3,4,5\n");
-    let out = run(&[
-        "replay",
-        "--train",
-        good.to_str().unwrap(),
-        "--test",
-        other.to_str().unwrap(),
-        "--out",
-        d.join("o.csv").to_str().unwrap(),
-    ]);
+    let out = replay(&good, &other, &d.join("o.csv"));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("other.csv"), "{err}");
     let _ = std::fs::remove_dir_all(&d);

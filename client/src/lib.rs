@@ -8,7 +8,7 @@
 //! | module | job |
 //! | --- | --- |
 //! | `client` | [`Client`]: connect, the request/response calls, batches |
-//! | `learner` | `impl Learner for Client`: samples, queries, and the seam's optional parts (timing, model size, attachment and dead-node clean-up, resync) |
+//! | `learner` | `impl Learner for Client`: samples, queries, and the seam's optional parts (timing, model size, attachment and dead-node clean-up, resync, SIGINT/SIGTERM, the per-call timeout) |
 //! | `ingest` | [`Client::learn_batch`], acknowledged and resumable |
 //! | `error` | [`ClientError`] with iceoryx2's errors kept as sources, and its [`lsogp::ErrorKind`] |
 //! | `services` | opening the service's ports, with the capacity limits of [`wire::settings`] |

@@ -373,6 +373,11 @@ wire_enum! {
 }
 
 impl Status {
+    /// The status of a query the model answered (`Ok`) or refused ([`Status::of_predict_error`]).
+    pub fn of_answer(r: Result<(), lsogp::PredictError>) -> Self {
+        r.map_or_else(|e| Self::of_predict_error(&e), |()| Self::Ok)
+    }
+
     /// The status a query the model refused is answered with: a wrong dimension is
     /// [`Status::DimensionMismatch`], a NaN, ±Inf or too large component [`Status::BadInput`],
     /// anything else [`Status::Failed`].

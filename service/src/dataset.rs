@@ -9,7 +9,16 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum DatasetError {
-    /// The file could not be opened or read, or is not valid CSV.
+    /// The file could not be read.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not valid CSV (or not UTF-8).
     #[error("{}: {source}", path.display())]
     Csv {
         /// The file.
@@ -63,8 +72,12 @@ pub enum DatasetError {
 /// A samples CSV being read row by row.
 pub struct SamplesCsv {
     path: PathBuf,
-    reader: csv::Reader<std::fs::File>,
+    reader: csv::Reader<std::io::Cursor<Vec<u8>>>,
     record: csv::StringRecord,
+    /// Newlines before byte `scanned` of the file: the line numbers of errors, counted here
+    /// since the csv crate's record positions point before the empty lines it skips.
+    newlines: u64,
+    scanned: usize,
     dx: usize,
     dy: usize,
     finite: bool,
@@ -78,12 +91,15 @@ impl SamplesCsv {
             path: path.to_path_buf(),
             source,
         };
+        let bytes = std::fs::read(path).map_err(|source| DatasetError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let mut reader = csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
             // Rows of another length are reported by line below, not as a parse error.
             .flexible(true)
-            .from_path(path)
-            .map_err(csv_err)?;
+            .from_reader(std::io::Cursor::new(bytes));
         let header = reader.headers().map_err(csv_err)?.clone();
         let dx = header.iter().take_while(|c| c.starts_with('x')).count();
         let dy = header.len() - dx;
@@ -100,6 +116,8 @@ impl SamplesCsv {
             path: path.to_path_buf(),
             reader,
             record: csv::StringRecord::new(),
+            newlines: 0,
+            scanned: 0,
             dx,
             dy,
             finite,
@@ -125,11 +143,12 @@ impl SamplesCsv {
             if !more {
                 return Ok(false);
             }
-            if self.record.iter().any(|f| !f.is_empty()) {
+            // A line of only spaces is one empty field (the empty lines the csv crate skips).
+            if !(self.record.len() == 1 && self.record[0].is_empty()) {
                 break;
             }
         }
-        let line = self.record.position().map_or(0, |p| p.line());
+        let line = self.line_of_last_record();
         if self.record.len() != self.dx + self.dy {
             return Err(DatasetError::Ragged {
                 path: self.path.clone(),
@@ -157,6 +176,22 @@ impl SamplesCsv {
             }
         }
         Ok(true)
+    }
+}
+
+impl SamplesCsv {
+    /// The line the record just read ends on (from 1).
+    fn line_of_last_record(&mut self) -> u64 {
+        let data = self.reader.get_ref().get_ref();
+        // The reader stands after the record's line end (or at the end of the file).
+        let end = usize::try_from(self.reader.position().byte()).unwrap_or(data.len());
+        let upto = end.min(data.len()).saturating_sub(1).max(self.scanned);
+        self.newlines += data[self.scanned..upto]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count() as u64;
+        self.scanned = upto;
+        self.newlines + 1
     }
 }
 
@@ -189,4 +224,83 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
         });
     }
     Ok(Dataset { dx, dy, x, y })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::panic)]
+    use super::*;
+
+    fn file(text: &str) -> (tempfile::TempDir, PathBuf) {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("s.csv");
+        std::fs::write(&p, text).unwrap();
+        (d, p)
+    }
+
+    #[test]
+    fn empty_and_blank_lines_are_skipped_and_errors_name_the_right_line() {
+        let (_d, p) = file("x0,x1,y0\n1,2,3\n\n   \n4, 5 ,6\n\n1,abc,3\n");
+        let mut r = SamplesCsv::open(&p, true).unwrap();
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        assert!(r.next_row(&mut xs, &mut ys).unwrap());
+        assert!(r.next_row(&mut xs, &mut ys).unwrap());
+        assert_eq!((xs, ys), (vec![1.0, 2.0, 4.0, 5.0], vec![3.0, 6.0]));
+        let e = r.next_row(&mut Vec::new(), &mut Vec::new()).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DatasetError::Field {
+                    line: 7,
+                    field: 2,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // The same at the end of a file without a final newline.
+        let (_d, p) = file("x0,y0\n\n1,2\n3,x");
+        let mut r = SamplesCsv::open(&p, true).unwrap();
+        assert!(r.next_row(&mut Vec::new(), &mut Vec::new()).unwrap());
+        let e = r.next_row(&mut Vec::new(), &mut Vec::new()).unwrap_err();
+        assert!(matches!(e, DatasetError::Field { line: 4, .. }), "{e}");
+    }
+
+    #[test]
+    fn a_row_of_empty_fields_is_an_error_not_a_blank_line() {
+        let (_d, p) = file("x0,x1,y0\n,,\n");
+        let e = read(&p).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DatasetError::Field {
+                    line: 2,
+                    field: 1,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let (_d, p) = file("x0,y0\n1,2\n3\n");
+        let e = read(&p).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DatasetError::Ragged {
+                    line: 3,
+                    expected: 2,
+                    got: 1,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let (_d, p) = file("x0,y0\n");
+        assert!(matches!(read(&p), Err(DatasetError::Empty { .. })));
+        let (_d, p) = file("x0,y0\n1,inf\n");
+        assert!(matches!(
+            read(&p),
+            Err(DatasetError::Field { finite: true, .. })
+        ));
+    }
 }

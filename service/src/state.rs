@@ -326,30 +326,20 @@ impl State {
                 Some(Kind::Predict | Kind::Jacobian) if r.dx as usize != dx => {
                     Status::DimensionMismatch
                 }
-                Some(Kind::Predict) => {
-                    match self.model.predict(
-                        &r.x[..dx],
-                        &mut self.ws,
-                        &mut resp.mean[..dy],
-                        &mut resp.var[..dy],
-                    ) {
-                        Ok(()) => Status::Ok,
-                        Err(e) => Status::of_predict_error(&e),
-                    }
-                }
-                Some(Kind::Jacobian) => {
-                    match self.model.jacobian(
-                        &r.x[..dx],
-                        &mut self.ws,
-                        &mut resp.mean[..dy],
-                        &mut resp.var[..dy],
-                        &mut resp.jacobian[..dx * dy],
-                        &mut resp.var_grad[..dx * dy],
-                    ) {
-                        Ok(()) => Status::Ok,
-                        Err(e) => Status::of_predict_error(&e),
-                    }
-                }
+                Some(Kind::Predict) => Status::of_answer(self.model.predict(
+                    &r.x[..dx],
+                    &mut self.ws,
+                    &mut resp.mean[..dy],
+                    &mut resp.var[..dy],
+                )),
+                Some(Kind::Jacobian) => Status::of_answer(self.model.jacobian(
+                    &r.x[..dx],
+                    &mut self.ws,
+                    &mut resp.mean[..dy],
+                    &mut resp.var[..dy],
+                    &mut resp.jacobian[..dx * dy],
+                    &mut resp.var_grad[..dx * dy],
+                )),
                 Some(Kind::Stats) => Status::Ok,
                 Some(Kind::Reset) => {
                     self.model.reset();

@@ -35,10 +35,11 @@ fn service(name: &str, plant: Plant, wait: WaitMode, dir: &Path) -> ServiceChild
     .unwrap()
 }
 
-fn stream(args: &[&str], dir: &Path) -> Child {
+/// `lsogp-sim stream ARGS --out DIR` (ARGS split at spaces).
+fn stream(args: &str, dir: &Path) -> Child {
     Command::new(EXE)
         .arg("stream")
-        .args(args)
+        .args(args.split_whitespace())
         .arg("--out")
         .arg(dir)
         .stdout(Stdio::null())
@@ -112,26 +113,14 @@ fn ipc_stream_gives_the_in_process_trajectory_for_the_same_seed() {
         let name = unique(plant.name());
         let mut svc = service(&name, plant, WaitMode::Spin, &dir);
         let out = dir.join(plant.name());
-        let seed_s = seed.to_string();
         // A generous timeout, so that a stall of this shared VM cannot turn an answer into a
         // held command (which would rightly change the trajectory).
-        let mut s = stream(
-            &[
-                plant.name(),
-                "--service",
-                &name,
-                "--rate-hz",
-                "400",
-                "--seed",
-                &seed_s,
-                "--until-goal",
-                "--timeout-ms",
-                "5000",
-                "--reset",
-                "--no-plots",
-            ],
-            &out,
+        let args = format!(
+            "{} --service {name} --rate-hz 400 --seed {seed} --until-goal --timeout-ms 5000 \
+             --reset --no-plots",
+            plant.name()
         );
+        let mut s = stream(&args, &out);
         assert!(wait_for(&mut s, 60, "stream").success());
         svc.stop(Duration::from_secs(5)).unwrap();
 
@@ -183,18 +172,7 @@ fn stream_holds_its_command_while_the_service_is_gone_and_resumes_after_a_restar
     let mut svc = service(&name, Plant::Arm, WaitMode::Event, &dir);
     let out = dir.join("run");
     let mut s = stream(
-        &[
-            "arm",
-            "--service",
-            &name,
-            "--rate-hz",
-            "200",
-            "--duration",
-            "6",
-            "--timeout-ms",
-            "50",
-            "--no-plots",
-        ],
+        &format!("arm --service {name} --rate-hz 200 --duration 6 --timeout-ms 50 --no-plots"),
         &out,
     );
     // Wait until the stream is under way (the model has learned its first samples).
@@ -258,16 +236,7 @@ fn open_loop_streams_every_sample_into_the_model() {
     let mut svc = service(&name, Plant::Mecanum, WaitMode::Event, &dir);
     let out = dir.join("run");
     let mut s = stream(
-        &[
-            "mecanum",
-            "--service",
-            &name,
-            "--rate-hz",
-            "500",
-            "--duration",
-            "1",
-            "--open-loop",
-        ],
+        &format!("mecanum --service {name} --rate-hz 500 --duration 1 --open-loop"),
         &out,
     );
     assert!(wait_for(&mut s, 30, "open-loop stream").success());
@@ -287,7 +256,7 @@ fn stream_refuses_a_service_of_the_other_plant() {
     let name = unique("dims");
     let mut svc = service(&name, Plant::Arm, WaitMode::Event, &dir);
     let out = dir.join("run");
-    let mut s = stream(&["mecanum", "--service", &name, "--rate-hz", "100"], &out);
+    let mut s = stream(&format!("mecanum --service {name} --rate-hz 100"), &out);
     let status = wait_for(&mut s, 30, "stream");
     svc.stop(Duration::from_secs(5)).unwrap();
     assert!(!status.success());

@@ -7,7 +7,7 @@ use std::process::Command;
 use lsogp::LocalLearner;
 use lsogp_sim::runner::{run, RunResult};
 use lsogp_sim::Plant;
-use lsogp_testkit::process::{succeeded, temp_dir};
+use lsogp_testkit::process::{assert_keys, succeeded, temp_dir};
 
 fn run_seed(plant: Plant, seed: u64) -> RunResult {
     let mut learner = LocalLearner::new(plant.learner_params().check().unwrap());
@@ -89,16 +89,17 @@ fn run_writes_csv_json_hgrm_and_plots() {
         let s: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap())
                 .unwrap();
-        for k in [
-            "reached",
-            "iterations",
-            "final_error",
-            "latency_us",
-            "leaves",
-            "basis_points",
-        ] {
-            assert!(s.get(k).is_some(), "summary lacks {k}: {s}");
-        }
+        assert_keys(
+            &s,
+            &[
+                "reached",
+                "iterations",
+                "final_error",
+                "latency_us",
+                "leaves",
+                "basis_points",
+            ],
+        );
         for k in ["p50", "p99", "max"] {
             assert!(s["latency_us"][k].as_f64().unwrap() > 0.0);
         }

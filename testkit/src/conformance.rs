@@ -134,9 +134,10 @@ fn feed<L: Learner>(l: &mut L, reference: &mut LocalLearner, data: &mut Data, n:
     last
 }
 
-/// Query both at `probes` (the learner with `min_learned_seq = after`) and compare bits.
-fn compare<L: Learner>(
-    l: &mut L,
+/// Query the fixture's learner (with `min_learned_seq = after`) and the reference at
+/// `probes`, and compare bits.
+fn compare<F: Fixture>(
+    f: &mut F,
     reference: &mut LocalLearner,
     probes: &[Vec<f64>],
     after: Option<u64>,
@@ -144,6 +145,7 @@ fn compare<L: Learner>(
 ) {
     let (dx, dy) = (reference.input_dim(), reference.output_dim());
     let (mut got, mut want) = (Estimate::new(dx, dy), Estimate::new(dx, dy));
+    let l = f.learner();
     for (i, x) in probes.iter().enumerate() {
         l.predict(x, after, &mut got)
             .unwrap_or_else(|e| panic!("{what}: predict at probe {i}: {e}"));
@@ -174,21 +176,9 @@ pub fn answers_are_bit_identical<F: Fixture>(f: &mut F) {
     let mut data = Data::new(1, dx, dy);
     let last = feed(f.learner(), &mut r, &mut data, 400);
     let probes: Vec<Vec<f64>> = (0..40).map(|_| data.x()).collect();
-    compare(
-        f.learner(),
-        &mut r,
-        &probes,
-        Some(last),
-        "after 400 samples",
-    );
+    compare(f, &mut r, &probes, Some(last), "after 400 samples");
     // Everything is learned now: the same without naming the sequence number.
-    compare(
-        f.learner(),
-        &mut r,
-        &probes,
-        None,
-        "after 400 samples, no seq",
-    );
+    compare(f, &mut r, &probes, None, "after 400 samples, no seq");
 }
 
 /// Learn one sample, then ask the Jacobian at it naming its sequence number: the answer is
@@ -202,7 +192,7 @@ pub fn read_your_writes<F: Fixture>(f: &mut F) {
         let seq = f.learner().learn(&x, &y).unwrap();
         r.learn(&x, &y).unwrap();
         compare(
-            f.learner(),
+            f,
             &mut r,
             std::slice::from_ref(&x),
             Some(seq),
@@ -287,13 +277,7 @@ pub fn bad_input_is_refused_with_the_models_error<F: Fixture>(f: &mut F) {
     let next = feed(f.learner(), &mut r, &mut data, 1);
     assert_eq!(next, last + 1, "a refused sample took a sequence number");
     let probes: Vec<Vec<f64>> = (0..10).map(|_| data.x()).collect();
-    compare(
-        f.learner(),
-        &mut r,
-        &probes,
-        Some(next),
-        "after the refused samples",
-    );
+    compare(f, &mut r, &probes, Some(next), "after the refused samples");
 }
 
 /// A `min_learned_seq` that was never issued is refused with
@@ -330,7 +314,7 @@ pub fn empty_model_answers_the_prior<F: Fixture>(f: &mut F) {
     let mut r = reference(f);
     let mut data = Data::new(6, dx, dy);
     let probes: Vec<Vec<f64>> = (0..5).map(|_| data.x()).collect();
-    compare(f.learner(), &mut r, &probes, None, "empty model");
+    compare(f, &mut r, &probes, None, "empty model");
 }
 
 /// [`Learner::fetch_model_size`] reports the reference's leaves and basis points, and
@@ -388,13 +372,7 @@ pub fn unavailable_model_is_reported_then_picked_up_again<F: Outage>(f: &mut F) 
     let mut r = reference(f);
     let mut data = Data::new(9, dx, dy);
     let last = feed(f.learner(), &mut r, &mut data, 50);
-    compare(
-        f.learner(),
-        &mut r,
-        &[data.x()],
-        Some(last),
-        "before the outage",
-    );
+    compare(f, &mut r, &[data.x()], Some(last), "before the outage");
     assert!(f.learner().available());
     f.take_down();
     let mut out = Estimate::new(dx, dy);
@@ -440,13 +418,7 @@ pub fn unavailable_model_is_reported_then_picked_up_again<F: Outage>(f: &mut F) 
     let mut fresh = reference(f);
     let last = feed(f.learner(), &mut fresh, &mut data, 50);
     let probes: Vec<Vec<f64>> = (0..10).map(|_| data.x()).collect();
-    compare(
-        f.learner(),
-        &mut fresh,
-        &probes,
-        Some(last),
-        "after the outage",
-    );
+    compare(f, &mut fresh, &probes, Some(last), "after the outage");
 }
 
 /// Instantiate the suite for one transport: `conformance_suite!(ipc, make)` inside a module

@@ -132,3 +132,10 @@ pub fn json_file(path: &Path) -> serde_json::Value {
     let s = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&s).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
+
+/// Fail the test unless the JSON object `v` has every key of `keys`.
+pub fn assert_keys(v: &serde_json::Value, keys: &[&str]) {
+    for k in keys {
+        assert!(v.get(k).is_some(), "{v} lacks {k:?}");
+    }
+}
