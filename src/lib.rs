@@ -29,6 +29,9 @@
 //!   suite (crate `lsogp-testkit`) holds them to the same answers and errors.
 //! - [`check_sample`] / [`check_input`] — the one input check ([`InputError`]), run by the
 //!   model, by `LocalLearner` and by the IPC client before it sends anything.
+//! - [`fit`] — hyperparameters from data: the precision (ARD or isotropic), signal variance
+//!   and noise that maximise the exact GP's log marginal likelihood on a subset, with the
+//!   analytic gradient, L-BFGS (`argmin`) from several starts and faer's Cholesky.
 //! - `persist` (feature `serde`) — snapshot and restore of the whole tree, compact binary or
 //!   JSON, bit-exact.
 //!
@@ -57,6 +60,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
 pub mod error;
+pub mod fit;
 mod input;
 pub mod kernel;
 pub mod learner;

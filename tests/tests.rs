@@ -8,6 +8,7 @@ mod common;
 mod conformance;
 mod drift;
 mod exact_gp;
+mod fit;
 mod gradients;
 mod learner;
 mod persist;

@@ -4,6 +4,9 @@
 //! - `replay` learns a CSV training file one sample at a time, predicts a CSV test file, writes
 //!   the predictions, and prints a JSON summary (nMSE, update and predict latency) as its last
 //!   line. `--single` runs one SOGP (Algorithm 1), `--exact` the exact batch GP reference.
+//! - `fit` fits the kernel's precision (ARD or isotropic), signal variance and noise to a
+//!   samples CSV by maximum marginal likelihood (`lsogp::fit`) and writes a complete
+//!   parameter TOML that `lsogp-service --config` reads.
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
 //!   learner and reports per-sample learn / predict / jacobian latency at checkpoints, to show
 //!   that the cost per sample stays flat as the stream grows.
@@ -32,6 +35,7 @@ mod accuracy;
 mod baselines;
 mod data;
 mod exact;
+mod fit;
 mod invdyn;
 mod latency;
 mod replay;
@@ -54,6 +58,9 @@ struct Cli {
 enum Cmd {
     /// Learn TRAIN.csv sample by sample, predict TEST.csv, write PRED.csv and a JSON summary.
     Replay(replay::Args),
+    /// Fit the kernel's precision, signal variance and noise to a samples CSV (maximum
+    /// marginal likelihood) and write a parameter TOML for `lsogp-service --config`.
+    Fit(fit::Args),
     /// Stream a long synthetic trajectory and report per-sample cost at checkpoints.
     Stream(stream::Args),
     /// Spawn lsogp-service and measure predict/jacobian round trips over IPC.
@@ -75,6 +82,7 @@ fn main() -> anyhow::Result<()> {
     lsogp_client::quiet_iceoryx2_logs();
     match cli.cmd {
         Cmd::Replay(a) => replay::run(a),
+        Cmd::Fit(a) => fit::run(a),
         Cmd::Stream(a) => stream::run(a),
         Cmd::Latency(a) => latency::run(a).map(|_| ()),
         Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),

@@ -1,0 +1,220 @@
+//! Hyperparameter fitting (`lsogp::fit`): the analytic gradient of the log marginal
+//! likelihood against central finite differences, recovery of known ARD length-scales and
+//! noise from data drawn from a GP, a from-scratch check of the likelihood's value, and bad
+//! input refused with a typed error.
+
+use crate::common::*;
+use lsogp::fit::{fit, FitError, FitSettings, Likelihood, Subset};
+use lsogp::{InputError, Params, Precision};
+use nalgebra::{DMatrix, DVector};
+use rand_distr::{Distribution, StandardNormal};
+
+fn data(n: usize, dx: usize, dy: usize, seed: u64) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let mut r = rng(seed);
+    let x: Vec<Vec<f64>> = (0..n).map(|_| uniform(&mut r, dx, 2.0)).collect();
+    let y = x.iter().map(|xi| smooth(xi, dy)).collect();
+    (x, y)
+}
+
+#[test]
+fn the_gradient_matches_central_finite_differences() {
+    for (seed, dx, dy, ard, per_output) in [
+        (1u64, 3usize, 2usize, true, true),
+        (2, 2, 3, false, false),
+        (3, 4, 1, true, false),
+        (4, 1, 2, false, true),
+    ] {
+        let (x, y) = data(40, dx, dy, seed);
+        let lik = Likelihood::new(x, &y, ard, per_output);
+        let mut r = rng(seed + 100);
+        for _ in 0..3 {
+            let theta: Vec<f64> = (0..lik.dim())
+                .map(|_| rand::Rng::random_range(&mut r, -1.5..1.0))
+                .collect();
+            let (_, g) = lik.value_and_gradient(&theta).unwrap();
+            for k in 0..theta.len() {
+                let h = 1e-5;
+                let (mut a, mut b) = (theta.clone(), theta.clone());
+                a[k] += h;
+                b[k] -= h;
+                let fd = (lik.value_and_gradient(&a).unwrap().0
+                    - lik.value_and_gradient(&b).unwrap().0)
+                    / (2.0 * h);
+                assert!(
+                    close(g[k], fd, 1e-6, 1e-5),
+                    "seed {seed} param {k}: analytic {} fd {fd}",
+                    g[k]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_likelihood_equals_a_from_scratch_computation() {
+    let (x, y) = data(30, 2, 2, 5);
+    let lik = Likelihood::new(x.clone(), &y, true, true);
+    let theta = [0.3f64, -0.4, 0.2, -3.0, -2.0];
+    let (p, s2, noise) = (
+        [theta[0].exp(), theta[1].exp()],
+        theta[2].exp(),
+        [theta[3].exp(), theta[4].exp()],
+    );
+    let n = x.len();
+    let mut want = 0.0;
+    for j in 0..2 {
+        let k = DMatrix::from_fn(n, n, |a, b| {
+            let r: f64 = (0..2).map(|d| p[d] * (x[a][d] - x[b][d]).powi(2)).sum();
+            s2 * (-0.5 * r).exp() + if a == b { noise[j] } else { 0.0 }
+        });
+        let yj = DVector::from_fn(n, |a, _| y[a][j]);
+        let ch = k.cholesky().unwrap();
+        let alpha = ch.solve(&yj);
+        let logdet: f64 = (0..n).map(|i| 2.0 * ch.l()[(i, i)].ln()).sum();
+        want += -0.5 * yj.dot(&alpha)
+            - 0.5 * logdet
+            - 0.5 * n as f64 * (2.0 * std::f64::consts::PI).ln();
+    }
+    let (got, _) = lik.value_and_gradient(&theta).unwrap();
+    assert!(close(got, want, 1e-9, 1e-11), "{got} vs {want}");
+}
+
+/// `n` inputs uniform in [-3, 3]³ and one output drawn from the GP with ARD length-scales
+/// `ls`, signal variance 1 and noise standard deviation `noise`.
+fn gp_draw(n: usize, ls: [f64; 3], noise: f64, seed: u64) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let mut r = rng(seed);
+    let x: Vec<Vec<f64>> = (0..n).map(|_| uniform(&mut r, 3, 3.0)).collect();
+    let k = DMatrix::from_fn(n, n, |a, b| {
+        let q: f64 = (0..3).map(|d| ((x[a][d] - x[b][d]) / ls[d]).powi(2)).sum();
+        (-0.5 * q).exp() + if a == b { 1e-8 } else { 0.0 }
+    });
+    let l = k.cholesky().unwrap().unpack();
+    let z = DVector::from_fn(n, |_, _| StandardNormal.sample(&mut r));
+    let f = l * z;
+    let y = (0..n)
+        .map(|i| {
+            let e: f64 = StandardNormal.sample(&mut r);
+            vec![f[i] + noise * e]
+        })
+        .collect();
+    (x, y)
+}
+
+#[test]
+fn the_fit_recovers_known_length_scales_and_noise_and_switches_off_an_irrelevant_input() {
+    // Input 2 is irrelevant (a length-scale far beyond the data's range).
+    let truth = [0.8, 1.6, 1e4];
+    let noise = 0.1;
+    let (x, y) = gp_draw(400, truth, noise, 11);
+    let settings = FitSettings {
+        max_points: 400,
+        restarts: 2,
+        ..FitSettings::default()
+    };
+    let f = fit(&Params::new(3, 1), &x, &y, &settings).unwrap();
+    let Precision::Diagonal(p) = &f.params.precision else {
+        panic!(
+            "ARD gives a diagonal precision, got {:?}",
+            f.params.precision
+        )
+    };
+    let ls: Vec<f64> = p.iter().map(|p| 1.0 / p.sqrt()).collect();
+    for d in 0..2 {
+        assert!(
+            (ls[d] / truth[d] - 1.0).abs() <= 0.2,
+            "length-scale {d}: fitted {} against {}",
+            ls[d],
+            truth[d]
+        );
+    }
+    assert!(
+        ls[2] > 10.0,
+        "the irrelevant input kept length-scale {}",
+        ls[2]
+    );
+    let sigma = f.params.noise_std[0];
+    eprintln!(
+        "fitted length-scales {ls:?} (truth {truth:?}), noise {sigma} (truth {noise}), log \
+         likelihood {}, {} iterations, {} evaluations",
+        f.log_likelihood, f.iterations, f.evaluations
+    );
+    assert!(
+        (sigma / noise - 1.0).abs() <= 0.2,
+        "noise {sigma} against {noise}"
+    );
+    assert!(f.params.check().is_ok());
+    assert_eq!(f.points, 400);
+    assert!(f.iterations > 0 && f.evaluations > f.iterations);
+    assert!(f.log_likelihood.is_finite());
+}
+
+#[test]
+fn subsets_are_bounded_and_isotropic_fits_give_one_precision() {
+    let (x, y) = data(300, 2, 2, 8);
+    for subset in [Subset::Random { seed: 3 }, Subset::Farthest] {
+        let s = FitSettings {
+            max_points: 60,
+            subset,
+            ard: false,
+            noise_per_output: false,
+            restarts: 1,
+            max_iters: 30,
+            ..FitSettings::default()
+        };
+        let f = fit(&Params::new(2, 2), &x, &y, &s).unwrap();
+        assert_eq!(f.points, 60);
+        assert!(matches!(f.params.precision, Precision::Isotropic(p) if p > 0.0));
+        assert_eq!(f.params.noise_std.len(), 1);
+        assert!(f.params.check().is_ok());
+    }
+    let picked = lsogp::fit::subset_indices(&x, 50, Subset::Farthest);
+    let mut sorted = picked.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    assert_eq!((picked.len(), sorted.len()), (50, 50));
+}
+
+#[test]
+fn bad_data_gets_a_clear_error() {
+    let base = Params::new(2, 1);
+    let s = FitSettings::default();
+    let one = [vec![0.0, 1.0]];
+    assert!(matches!(
+        fit(&base, &one, &[vec![1.0]], &s),
+        Err(FitError::TooFewPoints { got: 1, need: 2 })
+    ));
+    let x = vec![vec![0.0, 1.0], vec![1.0, f64::NAN], vec![2.0, 0.0]];
+    let y = vec![vec![1.0], vec![2.0], vec![3.0]];
+    assert!(matches!(
+        fit(&base, &x, &y, &s),
+        Err(FitError::Input {
+            row: 1,
+            source: InputError::NotFinite { index: 1, .. }
+        })
+    ));
+    let x = vec![vec![0.0, 1.0], vec![1.0], vec![2.0, 0.0]];
+    assert!(matches!(
+        fit(&base, &x, &y, &s),
+        Err(FitError::Input {
+            row: 1,
+            source: InputError::Dimension { got: 1, .. }
+        })
+    ));
+    let x = vec![vec![0.0, 1.0], vec![1.0, 2.0], vec![2.0, 0.0]];
+    let flat = vec![vec![4.0], vec![4.0], vec![4.0]];
+    assert!(matches!(
+        fit(&base, &x, &flat, &s),
+        Err(FitError::ConstantOutput { output: 0, .. })
+    ));
+    let zero = FitSettings {
+        restarts: 0,
+        ..FitSettings::default()
+    };
+    assert!(matches!(
+        fit(&base, &x, &y, &zero),
+        Err(FitError::Setting {
+            name: "restarts",
+            ..
+        })
+    ));
+}
