@@ -23,33 +23,40 @@ pub struct Args {
     /// Output CSV: header `mean0,…,var0,…` (latent variance, without noise), one row per test row.
     #[arg(long)]
     out: PathBuf,
-    /// Kernel precision P: one value (isotropic) or one per input dimension (diagonal).
-    #[arg(long, value_delimiter = ',', default_value = "1")]
-    precision: Vec<f64>,
-    /// Kernel signal variance s².
-    #[arg(long, default_value_t = 1.0)]
-    signal_var: f64,
-    /// Noise standard deviation σ_ε: one value, or one per output.
-    #[arg(long, value_delimiter = ',', default_value = "0.01")]
-    noise: Vec<f64>,
-    /// Significance threshold ν (Eq. 12).
-    #[arg(long, default_value_t = 0.01)]
-    nu: f64,
-    /// Maximum basis points per local model.
-    #[arg(long, default_value_t = 200)]
-    r_max: usize,
+    /// The learner's parameters from a TOML file (as `lsogp-service --config` reads, and
+    /// `lsogp-bench fit` writes); the flags below, where given, override it. Without it the
+    /// flags' defaults apply.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Kernel precision P: one value (isotropic) or one per input dimension (diagonal)
+    /// [default: 1].
+    #[arg(long, value_delimiter = ',')]
+    precision: Option<Vec<f64>>,
+    /// Kernel signal variance s² [default: 1].
+    #[arg(long)]
+    signal_var: Option<f64>,
+    /// Noise standard deviation σ_ε: one value, or one per output [default: 0.01].
+    #[arg(long, value_delimiter = ',')]
+    noise: Option<Vec<f64>>,
+    /// Significance threshold ν (Eq. 12) [default: 0.01].
+    #[arg(long)]
+    nu: Option<f64>,
+    /// Maximum basis points per local model [default: 200].
+    #[arg(long)]
+    r_max: Option<usize>,
     /// Maximum children per tree node (default: r_max).
     #[arg(long)]
     max_children: Option<usize>,
-    /// Prune only while a local model holds more than this many points.
-    #[arg(long, default_value_t = 100)]
-    prune_after: usize,
-    /// Prediction rule: `nearest`, `blend` (split topology) or `mixture:K`.
-    #[arg(long, default_value = "nearest", value_parser = str::parse::<PredictionMode>)]
-    predict: PredictionMode,
-    /// Model topology: `tree` (the paper's Algorithm 2), `split` or `single`.
-    #[arg(long, default_value = "tree", value_parser = str::parse::<Topology>)]
-    topology: Topology,
+    /// Prune only while a local model holds more than this many points [default: 100].
+    #[arg(long)]
+    prune_after: Option<usize>,
+    /// Prediction rule: `nearest`, `blend` (split topology) or `mixture:K` [default:
+    /// nearest].
+    #[arg(long, value_parser = str::parse::<PredictionMode>)]
+    predict: Option<PredictionMode>,
+    /// Model topology: `tree` (the paper's Algorithm 2), `split` or `single` [default: tree].
+    #[arg(long, value_parser = str::parse::<Topology>)]
+    topology: Option<Topology>,
     /// One SOGP capped at r_max (Algorithm 1), no tree: an alias of `--topology single`.
     #[arg(long, conflicts_with = "exact")]
     single: bool,
@@ -72,6 +79,78 @@ struct Summary {
     heap_bytes: usize,
 }
 
+/// The learner's parameters: the `--config` file's (dimensions checked against the data) or
+/// the flags' defaults, then every flag given.
+fn params_of(a: &Args, dx: usize, dy: usize) -> Result<Params> {
+    let mut p = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            let p: Params = toml::from_str(&text).with_context(|| {
+                format!("{}: not a valid learner configuration", path.display())
+            })?;
+            if (p.input_dim, p.output_dim) != (dx, dy) {
+                bail!(
+                    "{} is for {} inputs and {} outputs, the data has {dx} and {dy}",
+                    path.display(),
+                    p.input_dim,
+                    p.output_dim
+                );
+            }
+            p
+        }
+        None => Params {
+            precision: Precision::Isotropic(1.0),
+            signal_var: 1.0,
+            noise_std: vec![0.01],
+            nu: 0.01,
+            r_max: 200,
+            max_children: 200,
+            prune_after: 100,
+            prediction: PredictionMode::Nearest,
+            topology: Topology::Tree,
+            ..Params::new(dx, dy)
+        },
+    };
+    if let Some(v) = &a.precision {
+        p.precision = match v.as_slice() {
+            [x] => Precision::Isotropic(*x),
+            xs => Precision::Diagonal(xs.to_vec()),
+        };
+    }
+    if let Some(v) = a.signal_var {
+        p.signal_var = v;
+    }
+    if let Some(v) = &a.noise {
+        p.noise_std = v.clone();
+    }
+    if let Some(v) = a.nu {
+        p.nu = v;
+    }
+    if let Some(v) = a.r_max {
+        p.r_max = v;
+        if a.max_children.is_none() {
+            p.max_children = v;
+        }
+    }
+    if let Some(v) = a.max_children {
+        p.max_children = v;
+    }
+    if let Some(v) = a.prune_after {
+        p.prune_after = v;
+    }
+    if let Some(v) = a.predict {
+        p.prediction = v;
+    }
+    if let Some(v) = a.topology {
+        p.topology = v;
+    }
+    if a.single {
+        p.topology = Topology::Single;
+    }
+    Ok(p)
+}
+
 /// Run `replay`.
 pub fn run(a: Args) -> Result<()> {
     let train = dataset::read(&a.train)?;
@@ -87,28 +166,9 @@ pub fn run(a: Args) -> Result<()> {
             test.dy
         );
     }
-    let precision = match a.precision.as_slice() {
-        [p] => Precision::Isotropic(*p),
-        ps => Precision::Diagonal(ps.to_vec()),
-    };
-    let params = Params {
-        precision,
-        signal_var: a.signal_var,
-        noise_std: a.noise.clone(),
-        nu: a.nu,
-        r_max: a.r_max,
-        max_children: a.max_children.unwrap_or(a.r_max),
-        prune_after: a.prune_after,
-        prediction: a.predict,
-        topology: if a.single {
-            Topology::Single
-        } else {
-            a.topology
-        },
-        ..Params::new(train.dx, train.dy)
-    }
-    .check()
-    .context("invalid learner parameters")?;
+    let params = params_of(&a, train.dx, train.dy)?
+        .check()
+        .context("invalid learner parameters")?;
     let (dy, n_test) = (train.dy, test.x.len());
     let mut upd = latency_histogram();
     let mut pre = latency_histogram();

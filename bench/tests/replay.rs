@@ -170,3 +170,46 @@ fn bad_files_fail_with_file_and_line() {
     assert!(!out.status.success() && err.contains("other.csv"), "{err}");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn a_config_file_sets_the_parameters_and_flags_beside_it_override_it() {
+    let d = dir("config");
+    let (train, test, pred) = (d.join("train.csv"), d.join("test.csv"), d.join("pred.csv"));
+    write(&train, &data(300, 0.0));
+    write(&test, &data(40, 0.37));
+    let cfg = d.join("p.toml");
+    let p = lsogp::Params {
+        r_max: 30,
+        max_children: 30,
+        topology: lsogp::Topology::Single,
+        ..lsogp::Params::new(2, 2)
+    };
+    write(&cfg, &toml::to_string(&p).unwrap());
+    let s = |x: &Path| x.to_str().unwrap().to_string();
+    let base = [
+        "replay",
+        "--train",
+        &s(&train),
+        "--test",
+        &s(&test),
+        "--out",
+        &s(&pred),
+    ];
+    let with = |extra: &[&str]| {
+        let mut args: Vec<&str> = base.to_vec();
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let cfg_s = s(&cfg);
+    let from_file = summary(&with(&["--config", &cfg_s]));
+    assert_eq!(from_file["leaves"], 1);
+    assert_eq!(from_file["basis_points"], 30, "{from_file}");
+    let overridden = summary(&with(&["--config", &cfg_s, "--r-max", "12"]));
+    assert_eq!(overridden["basis_points"], 12, "{overridden}");
+    // A configuration for other dimensions is refused.
+    write(&cfg, &toml::to_string(&lsogp::Params::new(3, 2)).unwrap());
+    let out = with(&["--config", &cfg_s]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("3 inputs and 2 outputs"));
+    let _ = std::fs::remove_dir_all(&d);
+}
