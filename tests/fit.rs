@@ -31,7 +31,17 @@ fn the_gradient_matches_central_finite_differences() {
             let theta: Vec<f64> = (0..lik.dim())
                 .map(|_| rand::Rng::random_range(&mut r, -1.5..1.0))
                 .collect();
-            let (_, g) = lik.value_and_gradient(&theta).unwrap();
+            let (v, g) = lik.value_and_gradient(&theta).unwrap();
+            // Two threads give the same up to the order of summation.
+            let (v2, g2) = lik
+                .clone()
+                .with_threads(2)
+                .value_and_gradient(&theta)
+                .unwrap();
+            assert!(close(v, v2, 1e-12, 1e-12), "threads: {v} vs {v2}");
+            for (a, b) in g.iter().zip(&g2) {
+                assert!(close(*a, *b, 1e-10, 1e-10), "threads: {a} vs {b}");
+            }
             for k in 0..theta.len() {
                 let h = 1e-5;
                 let (mut a, mut b) = (theta.clone(), theta.clone());
@@ -217,4 +227,90 @@ fn bad_data_gets_a_clear_error() {
             ..
         })
     ));
+    for bad in [1.0, -0.1, f64::NAN] {
+        let s = FitSettings {
+            noise_floor: bad,
+            ..FitSettings::default()
+        };
+        match fit(&base, &x, &y, &s) {
+            Err(FitError::Setting {
+                name: "noise_floor",
+                got,
+                ..
+            }) => assert!(got.to_bits() == bad.to_bits()),
+            other => panic!("noise_floor {bad}: {other:?}"),
+        }
+    }
+    let s = FitSettings {
+        coarse_points: 1,
+        ..FitSettings::default()
+    };
+    assert!(matches!(
+        fit(&base, &x, &y, &s),
+        Err(FitError::Setting { name: "coarse_points", got, .. }) if got == 1.0
+    ));
+}
+
+#[test]
+fn a_cancelled_fit_stops_and_mismatched_lengths_are_refused() {
+    let (x, y) = data(80, 2, 1, 31);
+    let cancel = std::sync::atomic::AtomicBool::new(true);
+    assert!(matches!(
+        lsogp::fit::fit_cancellable(&Params::new(2, 1), &x, &y, &FitSettings::default(), &cancel),
+        Err(FitError::Cancelled)
+    ));
+    assert!(matches!(
+        fit(&Params::new(2, 1), &x, &y[..79], &FitSettings::default()),
+        Err(FitError::LengthMismatch {
+            inputs: 80,
+            outputs: 79
+        })
+    ));
+    // Fewer samples than the subset's size: still a draw, not the arrival order (the coarse
+    // stage takes its prefix).
+    let all = lsogp::fit::subset_indices(&x, 1000, Subset::Random { seed: 4 });
+    let mut sorted = all.clone();
+    sorted.sort_unstable();
+    assert_eq!(sorted, (0..80).collect::<Vec<_>>());
+    assert_ne!(all, sorted);
+    let far = lsogp::fit::subset_indices(&x, 1000, Subset::Farthest);
+    assert_ne!(far, sorted);
+    let mut far_sorted = far.clone();
+    far_sorted.sort_unstable();
+    assert_eq!(far_sorted, sorted, "farthest-point order is a permutation");
+    // Repeated inputs are each taken once.
+    let twice: Vec<Vec<f64>> = x[..10].iter().chain(&x[..10]).cloned().collect();
+    let mut t = lsogp::fit::subset_indices(&twice, 20, Subset::Farthest);
+    t.sort_unstable();
+    assert_eq!(t, (0..20).collect::<Vec<_>>());
+}
+
+#[test]
+fn the_noise_floor_holds_on_noise_free_data() {
+    // Noise-free outputs: the likelihood alone would drive the noise to its absolute bound.
+    let (x, y) = data(120, 2, 2, 21);
+    for floor in [0.0, 0.01, 0.05] {
+        let s = FitSettings {
+            noise_floor: floor,
+            restarts: 1,
+            ..FitSettings::default()
+        };
+        let f = fit(&Params::new(2, 2), &x, &y, &s).unwrap();
+        for (j, sigma) in f.params.noise_std.iter().enumerate() {
+            let col: Vec<f64> = y.iter().map(|r| r[j]).collect();
+            let m = col.iter().sum::<f64>() / col.len() as f64;
+            let sd = (col.iter().map(|v| (v - m).powi(2)).sum::<f64>() / col.len() as f64).sqrt();
+            assert!(
+                *sigma >= floor * sd * (1.0 - 1e-9) && *sigma >= 1e-5 * (1.0 - 1e-9),
+                "floor {floor}: output {j} noise {sigma} below {} ",
+                floor * sd
+            );
+            if floor > 0.0 {
+                assert!(
+                    *sigma < 1.5 * floor * sd,
+                    "floor {floor}: noise {sigma} not at the floor ({sd})"
+                );
+            }
+        }
+    }
 }

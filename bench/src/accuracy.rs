@@ -64,10 +64,24 @@ pub struct Args {
     /// Held-out points.
     #[arg(long, default_value_t = 1000)]
     pub test_points: usize,
+    /// Also fit the kernel and noise (`lsogp::fit`: ARD, one noise per output, default
+    /// settings) on this many of each stream's training samples, drawn at random, and run the
+    /// exact GP and every learner with the fitted parameters beside the preset ones.
+    #[arg(long)]
+    pub fit_points: Option<usize>,
+    /// With `--fit-points`: threads of the fit (default: every core).
+    #[arg(long)]
+    pub fit_threads: Option<usize>,
+    /// With `--fit-points`: only fit (fit.json), no learners and no exact GP.
+    #[arg(long, requires = "fit_points")]
+    pub fit_only: bool,
+    /// With `--fit-points`: how the fit's subset is chosen, `random` or `farthest`.
+    #[arg(long, default_value = "random")]
+    pub fit_subset: String,
     /// Seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Output folder (accuracy.md, accuracy.json).
+    /// Output folder (accuracy.md, accuracy.json, and with `--fit-points` fit.json).
     #[arg(long, default_value = "bench/results/accuracy")]
     pub out: PathBuf,
 }
@@ -125,6 +139,8 @@ impl Args {
 pub struct Row {
     /// Stream and test set.
     pub stream: String,
+    /// `preset` (the stream's kernel and noise) or `fitted` (`--fit-points`).
+    pub params: String,
     /// Learner.
     pub learner: String,
     /// Its `r_max` (none for the exact GP).
@@ -231,11 +247,37 @@ fn learners(a: &Args, base: &Params) -> Result<Vec<Learner>> {
     Ok(out)
 }
 
-/// Run the learners of `a` on one stream; the rows, per test set the exact GP first.
-pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<Vec<Row>> {
+/// What one fit on a stream gave (`fit.json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FitRow {
+    /// The stream (its first test set's name).
+    pub stream: String,
+    /// Samples the fit used.
+    pub points: usize,
+    /// Wall time, s.
+    pub seconds: f64,
+    /// L-BFGS iterations and likelihood evaluations (all stages).
+    pub iterations: u64,
+    /// See `iterations`.
+    pub evaluations: u64,
+    /// Of those, the refinement's on the whole subset.
+    pub refine_iterations: u64,
+    /// See `refine_iterations`.
+    pub refine_evaluations: u64,
+    /// Log marginal likelihood on the subset.
+    pub log_likelihood: f64,
+    /// Fitted length-scales `1/√p_d`.
+    pub length_scales: Vec<f64>,
+    /// Fitted signal variance.
+    pub signal_var: f64,
+    /// Fitted noise per output.
+    pub noise_std: Vec<f64>,
+}
+
+/// The stream's preset parameters (its noise and isotropic precision, the flags' knobs).
+fn preset(a: &Args, s: &Stream) -> Params {
     let (dx, dy) = s.dims();
-    let nv = s.noise_std * s.noise_std;
-    let base = a.apply_split(Params {
+    a.apply_split(Params {
         noise_std: vec![s.noise_std],
         precision: s
             .precision
@@ -247,12 +289,64 @@ pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<V
         nu: a.nu.unwrap_or(Params::new(dx, dy).nu),
         prune_after: a.prune_after.unwrap_or(Params::new(dx, dy).prune_after),
         ..Params::new(dx, dy)
-    });
+    })
+}
+
+/// Fit the kernel and noise on `points` of the stream's training samples.
+fn fit_stream(a: &Args, s: &Stream, points: usize) -> Result<(Params, FitRow)> {
+    let x: Vec<&[f64]> = s.train.iter().map(|d| d.0.as_slice()).collect();
+    let y: Vec<&[f64]> = s.train.iter().map(|d| d.1.as_slice()).collect();
+    let subset = match a.fit_subset.as_str() {
+        "random" => lsogp::fit::Subset::Random { seed: a.seed },
+        "farthest" => lsogp::fit::Subset::Farthest,
+        o => anyhow::bail!("--fit-subset: expected `random` or `farthest`, got {o:?}"),
+    };
+    let settings = lsogp::fit::FitSettings {
+        max_points: points,
+        subset,
+        threads: a.fit_threads.unwrap_or_else(crate::cores),
+        ..Default::default()
+    };
+    let f = lsogp::fit::fit(&preset(a, s), &x, &y, &settings).context("fitting")?;
+    let length_scales = match &f.params.precision {
+        lsogp::Precision::Diagonal(p) => p.iter().map(|p| 1.0 / p.sqrt()).collect(),
+        lsogp::Precision::Isotropic(p) => vec![1.0 / p.sqrt()],
+        _ => Vec::new(),
+    };
+    let row = FitRow {
+        stream: s.tests[0].0.clone(),
+        points: f.points,
+        seconds: f.elapsed.as_secs_f64(),
+        iterations: f.iterations,
+        evaluations: f.evaluations,
+        refine_iterations: f.refine_iterations,
+        refine_evaluations: f.refine_evaluations,
+        log_likelihood: f.log_likelihood,
+        length_scales,
+        signal_var: f.params.signal_var,
+        noise_std: f.params.noise_std.clone(),
+    };
+    Ok((f.params, row))
+}
+
+/// Run the learners of `a` on one stream with `base`'s kernel and noise (`label` names them);
+/// the rows, per test set the exact GP first.
+pub fn run_stream(
+    a: &Args,
+    s: &Stream,
+    base: &Params,
+    label: &str,
+    pb: &indicatif::ProgressBar,
+) -> Result<Vec<Row>> {
+    let dy = s.dims().1;
+    let noise_var: Vec<f64> = (0..dy)
+        .map(|j| base.noise_std[j.min(base.noise_std.len() - 1)].powi(2))
+        .collect();
     let kernel = base.check()?.kernel().clone();
     let x: Vec<Vec<f64>> = s.train.iter().map(|d| d.0.clone()).collect();
     let y: Vec<Vec<f64>> = s.train.iter().map(|d| d.1.clone()).collect();
     let t0 = Instant::now();
-    let exact = ExactGp::fit(kernel, &x, &y, &vec![nv; dy]).context("exact GP")?;
+    let exact = ExactGp::fit(kernel, &x, &y, &noise_var).context("exact GP")?;
     let fit_us = t0.elapsed().as_secs_f64() * 1e6;
     let exact_nmse: Vec<f64> = s
         .tests
@@ -268,6 +362,7 @@ pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<V
         .map(|((name, _, _), &nmse)| {
             vec![Row {
                 stream: name.clone(),
+                params: label.into(),
                 learner: "exact GP (one fit on all samples)".into(),
                 r_max: None,
                 nmse,
@@ -319,6 +414,7 @@ pub fn run_stream(a: &Args, s: &Stream, pb: &indicatif::ProgressBar) -> Result<V
                     let st = model.stats();
                     rows[t].push(Row {
                         stream: set.clone(),
+                        params: label.into(),
                         learner: name.clone(),
                         r_max: Some(r),
                         nmse,
@@ -351,37 +447,64 @@ pub fn run(a: &Args) -> Result<Vec<Row>> {
             a.inputs.len()
         };
     }
-    let pb = indicatif::ProgressBar::new((streams * (1 + a.r_max.len())) as u64);
+    let runs = if a.fit_points.is_some() { 2 } else { 1 };
+    let pb = indicatif::ProgressBar::new((runs * streams * (1 + a.r_max.len())) as u64);
+    let mut fits = Vec::new();
+    let mut each = |s: Stream, rows: &mut Vec<Row>| -> Result<()> {
+        if a.fit_only {
+            if let Some(points) = a.fit_points {
+                fits.push(fit_stream(a, &s, points)?.1);
+            }
+            return Ok(());
+        }
+        rows.extend(run_stream(a, &s, &preset(a, &s), "preset", &pb)?);
+        if let Some(points) = a.fit_points {
+            let (params, row) = fit_stream(a, &s, points)?;
+            fits.push(row);
+            rows.extend(run_stream(a, &s, &params, "fitted", &pb)?);
+        }
+        Ok(())
+    };
     for &target in &a.target {
         let fwd = match target {
             AccuracyTarget::Arm => Target::Arm,
             AccuracyTarget::Smooth => Target::Smooth,
             AccuracyTarget::InverseDynamics => {
-                let s = crate::invdyn::stream(a.seed, a.samples, a.test_points);
-                rows.extend(run_stream(a, &s, &pb)?);
+                each(
+                    crate::invdyn::stream(a.seed, a.samples, a.test_points),
+                    &mut rows,
+                )?;
                 continue;
             }
         };
         for &inputs in &a.inputs {
-            let s = Stream::forward(fwd, inputs, a.seed, a.samples, a.test_points);
-            rows.extend(run_stream(a, &s, &pb)?);
+            each(
+                Stream::forward(fwd, inputs, a.seed, a.samples, a.test_points),
+                &mut rows,
+            )?;
         }
     }
     pb.finish_and_clear();
-    std::fs::write(a.out.join("accuracy.md"), table(&rows))?;
-    write_json(&a.out.join("accuracy.json"), &rows)?;
+    if !a.fit_only {
+        std::fs::write(a.out.join("accuracy.md"), table(&rows))?;
+        write_json(&a.out.join("accuracy.json"), &rows)?;
+    }
+    if a.fit_points.is_some() {
+        write_json(&a.out.join("fit.json"), &fits)?;
+    }
     Ok(rows)
 }
 
 /// The markdown table of rows.
 pub fn table(rows: &[Row]) -> String {
     let mut s = String::from(
-        "| stream | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | update max µs | predict p50 µs | predict p99 µs | leaves | memory MB |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| stream | params | learner | r_max | nMSE | ÷ exact GP | update p50 µs | update p99 µs | update max µs | predict p50 µs | predict p99 µs | leaves | memory MB |\n| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} |\n",
+            "| {} | {} | {} | {} | {:.3e} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} |\n",
             r.stream,
+            r.params,
             r.learner,
             r.r_max.map_or("—".into(), |v| v.to_string()),
             r.nmse,

@@ -3,7 +3,6 @@
 //! `lsogp-service --config` reads. Nothing is written when the data or the fit fails.
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use lsogp::fit::{fit, FitSettings, Subset};
@@ -37,6 +36,15 @@ pub struct Args {
     /// L-BFGS iterations per start.
     #[arg(long, default_value_t = 100)]
     max_iters: u64,
+    /// The starts run on this many samples of the subset; the best is refined on all of it.
+    #[arg(long, default_value_t = FitSettings::default().coarse_points)]
+    coarse_points: usize,
+    /// Lower bound of each fitted noise level, as a share of its outputs' standard deviation.
+    #[arg(long, default_value_t = FitSettings::default().noise_floor)]
+    noise_floor: f64,
+    /// Threads the fit's noise groups are computed on (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Seed of the subset and the starts.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -82,10 +90,12 @@ pub fn run(a: Args) -> Result<()> {
         restarts: a.restarts,
         max_iters: a.max_iters,
         seed: a.seed,
+        coarse_points: a.coarse_points,
+        noise_floor: a.noise_floor,
+        threads: a.threads.unwrap_or_else(crate::cores),
     };
-    let t0 = Instant::now();
     let f = fit(&base, &data.x, &data.y, &settings).context("fitting the hyperparameters")?;
-    let seconds = t0.elapsed().as_secs_f64();
+    let seconds = f.elapsed.as_secs_f64();
     f.params.check().context("the fitted parameters")?;
     let text = toml::to_string(&f.params).context("writing the parameters as TOML")?;
     std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
@@ -99,6 +109,7 @@ pub fn run(a: Args) -> Result<()> {
         serde_json::json!({
             "points": f.points, "log_likelihood": f.log_likelihood,
             "iterations": f.iterations, "evaluations": f.evaluations, "seconds": seconds,
+            "refine_iterations": f.refine_iterations, "refine_evaluations": f.refine_evaluations,
             "length_scales": length_scales, "signal_var": f.params.signal_var,
             "noise_std": f.params.noise_std, "out": a.out,
         })

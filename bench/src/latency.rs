@@ -62,7 +62,8 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
     Some((utime + stime) / 100.0)
 }
 
-struct Child9(Child);
+/// A child process sent SIGTERM, then SIGKILL after 3 s, and reaped on drop.
+pub(crate) struct Child9(pub(crate) Child);
 
 impl Drop for Child9 {
     fn drop(&mut self) {

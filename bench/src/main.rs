@@ -7,6 +7,11 @@
 //! - `fit` fits the kernel's precision (ARD or isotropic), signal variance and noise to a
 //!   samples CSV by maximum marginal likelihood (`lsogp::fit`) and writes a complete
 //!   parameter TOML that `lsogp-service --config` reads.
+//! - `refit` starts `lsogp-service` with a poor kernel and `--fit-after N` under a fixed-rate
+//!   stream and a fixed-rate predict client: the predict round trips before, during and after
+//!   the fit and the swap (`.hgrm`, a plot), and the nMSE with the fit against without it.
+//! - `per-leaf` compares one global fit with a fit per leaf region of the split tree (exact
+//!   local GPs on the same partition and samples), the paper's per-leaf suggestion.
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
 //!   learner and reports per-sample learn / predict / jacobian latency at checkpoints, to show
 //!   that the cost per sample stays flat as the stream grows.
@@ -14,7 +19,8 @@
 //!   built in batch at 10³ … 10⁴, the exact GP refit, the full online GP and `friedrich`:
 //!   update and predict time, nMSE and memory against T, a table and log-log plots.
 //! - `accuracy`: nMSE over the exact GP's for r_max ∈ {100, 200, 400, 800}, exploration and
-//!   trajectory streams, with the update time beside it.
+//!   trajectory streams, with the update time beside it; with `--fit-points N` also with the
+//!   hyperparameters fitted on each stream (`--fit-only`: the fits alone, their cost).
 //! - `report` runs the three at a size that fits 15 minutes and writes bench/RESULTS.md.
 //! - `latency` spawns `lsogp-service` (spin and event) and measures predict, jacobian and
 //!   1000-point batch round trips over iceoryx2 at fixed request rates (100 Hz, 1 kHz, 10 kHz,
@@ -38,6 +44,8 @@ mod exact;
 mod fit;
 mod invdyn;
 mod latency;
+mod perleaf;
+mod refit;
 mod replay;
 mod report;
 mod scaling;
@@ -61,6 +69,11 @@ enum Cmd {
     /// Fit the kernel's precision, signal variance and noise to a samples CSV (maximum
     /// marginal likelihood) and write a parameter TOML for `lsogp-service --config`.
     Fit(fit::Args),
+    /// A service with a poor kernel and `--fit-after N` under a fixed-rate stream: predict
+    /// round trips before, during and after the fit and swap, and the nMSE it ends with.
+    Refit(refit::Args),
+    /// Per-leaf hyperparameters against one global fit, on the split tree's partition.
+    PerLeaf(perleaf::Args),
     /// Stream a long synthetic trajectory and report per-sample cost at checkpoints.
     Stream(stream::Args),
     /// Spawn lsogp-service and measure predict/jacobian round trips over IPC.
@@ -77,12 +90,19 @@ enum Cmd {
     Soak(soak::Args),
 }
 
+/// The machine's cores (what an offline fit uses by default).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     lsogp_client::quiet_iceoryx2_logs();
     match cli.cmd {
         Cmd::Replay(a) => replay::run(a),
         Cmd::Fit(a) => fit::run(a),
+        Cmd::Refit(a) => refit::run(a),
+        Cmd::PerLeaf(a) => perleaf::run(a),
         Cmd::Stream(a) => stream::run(a),
         Cmd::Latency(a) => latency::run(a).map(|_| ()),
         Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),

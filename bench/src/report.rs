@@ -107,6 +107,10 @@ pub fn run(a: &Args) -> Result<()> {
         prune_after: None,
         mixture_k: 4,
         test_points: 1000,
+        fit_points: None,
+        fit_only: false,
+        fit_threads: None,
+        fit_subset: "random".into(),
         seed: 1,
         out: a.out.join("accuracy"),
     };

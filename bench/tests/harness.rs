@@ -95,6 +95,69 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
     }
     assert!(std::fs::read_to_string(d.join("accuracy.md"))
         .unwrap()
-        .contains("| Exploration | LSOGP mixture | 50 |"));
+        .contains("| Exploration | preset | LSOGP mixture | 50 |"));
     assert!(rows.iter().any(|r| r["learner"] == "Split blend"));
+}
+
+#[test]
+fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
+    let d = temp_dir("harness-accuracy-fit");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args([
+            "accuracy",
+            "--samples",
+            "300",
+            "--r-max",
+            "30",
+            "--test-points",
+            "50",
+        ])
+        .args([
+            "--inputs",
+            "exploration",
+            "--topology",
+            "split",
+            "--fit-points",
+            "120",
+        ])
+        .arg("--out")
+        .arg(&d)
+        .output()
+        .unwrap();
+    succeeded(out, "lsogp-bench");
+    let table = rows(d.join("accuracy.json"));
+    // The exact GP and the three split-tree rules, once with each parameter set.
+    assert_eq!(table.len(), 2 * 4);
+    for label in ["preset", "fitted"] {
+        assert_eq!(table.iter().filter(|r| r["params"] == label).count(), 4);
+    }
+    for r in &table {
+        assert!(r["nmse"].as_f64().unwrap().is_finite(), "{r}");
+    }
+    let fits = rows(d.join("fit.json"));
+    assert_eq!(fits.len(), 1);
+    assert_eq!(fits[0]["points"], 120);
+    assert_eq!(fits[0]["length_scales"].as_array().unwrap().len(), 7);
+    assert_eq!(fits[0]["noise_std"].as_array().unwrap().len(), 3);
+    assert!(fits[0]["log_likelihood"].as_f64().unwrap().is_finite());
+    // --fit-only: the fits alone.
+    let only = temp_dir("harness-accuracy-fit-only");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args([
+            "accuracy",
+            "--samples",
+            "300",
+            "--inputs",
+            "exploration",
+            "--fit-points",
+            "100",
+        ])
+        .arg("--fit-only")
+        .arg("--out")
+        .arg(&only)
+        .output()
+        .unwrap();
+    succeeded(out, "lsogp-bench");
+    assert!(!only.join("accuracy.json").exists());
+    assert_eq!(rows(only.join("fit.json"))[0]["points"], 100);
 }

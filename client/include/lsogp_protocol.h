@@ -60,6 +60,10 @@ extern "C" {
 #define LSOGP_KIND_STATS 3u
 #define LSOGP_KIND_SNAPSHOT 4u
 #define LSOGP_KIND_RESET 5u
+#define LSOGP_KIND_FIT 6u    /* refit the hyperparameters on the service's reservoir */
+#define LSOGP_KIND_PARAMS 7u /* the parameters in force as JSON, a page from byte x[0] */
+/* Bytes of JSON one LSOGP_KIND_PARAMS answer carries: jacobian then var_grad, as bytes. */
+#define LSOGP_PARAMS_PAGE (2 * LSOGP_MAX_DX * LSOGP_MAX_DY * 8)
 
 /* Response statuses. */
 #define LSOGP_STATUS_OK 0u
@@ -124,7 +128,7 @@ typedef struct lsogp_Response {
     uint32_t kind;   /* the request's kind */
     uint32_t dx;     /* model input dimension */
     uint32_t dy;     /* model output dimension */
-    uint32_t reserved;
+    uint32_t text_len; /* LSOGP_KIND_PARAMS: bytes of the whole JSON text; else 0 */
     uint64_t learned_total;
     uint64_t stream_seq; /* processed seq of the request's stream_id */
     uint64_t server_ns;  /* receive to answer */

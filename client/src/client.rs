@@ -12,7 +12,7 @@ use crate::services::{
 };
 use crate::wire::{
     self, BatchHeader, IngestHeader, Kind, Request, Response, Sample, Status, WaitMode, WireStats,
-    MAX_BATCH, MAX_DX, MAX_DY, PROTOCOL_VERSION,
+    MAX_BATCH, MAX_DX, MAX_DY, PARAMS_PAGE, PROTOCOL_VERSION,
 };
 
 pub(crate) type Pub = iceoryx2::port::publisher::Publisher<ipc::Service, Sample, ()>;
@@ -335,6 +335,57 @@ impl Client {
         let seq = self.seq;
         self.call(Kind::Reset, &[], (seq > 0).then_some(seq))
             .map(|_| ())
+    }
+
+    /// Ask the service to refit its hyperparameters on its reservoir of samples, once every
+    /// sample this client sent has been processed. `Ok` means the fit started on the
+    /// service's helper thread; [`Client::params_json`] says when the fitted parameters are
+    /// in force (`"fitted": true`). A refit already running, or a reservoir of fewer than 2
+    /// samples, is [`ClientError::Rejected`] with [`Status::Failed`] (the service logs why).
+    pub fn fit(&mut self) -> Result<(), ClientError> {
+        let seq = self.seq;
+        self.call(Kind::Fit, &[], (seq > 0).then_some(seq))
+            .map(|_| ())
+    }
+
+    /// The parameters in force as JSON text: every key of the learner's TOML (kebab-case,
+    /// as `lsogp::Params` serialises), plus `"fitted": true|false`. Read page by page
+    /// ([`crate::wire::PARAMS_PAGE`] bytes each; a text that changes length between pages, a
+    /// swap, is read again; a fit never turns a one-page text into a longer one of the same
+    /// length, since fitted precisions are diagonal); parse it with `serde_json` into
+    /// `lsogp::Params` (the extra key is ignored) if you need the values.
+    pub fn params_json(&mut self) -> Result<String, ClientError> {
+        let mut text: Vec<u8> = Vec::new();
+        // The length of the text being read: a swap between two pages changes it, and the
+        // read starts again (a few times at most).
+        let (mut total_seen, mut restarts) = (None, 0);
+        loop {
+            let offset = text.len();
+            let r = self.call(Kind::Params, &[offset as f64], None)?;
+            let total = r.text_len as usize;
+            if total_seen.is_some_and(|t| t != total) {
+                if restarts == 3 {
+                    return Err(ClientError::Protocol(
+                        "the parameters changed while they were read, three times".into(),
+                    ));
+                }
+                (text, total_seen, restarts) = (Vec::new(), None, restarts + 1);
+                continue;
+            }
+            total_seen = Some(total);
+            let page = (total.saturating_sub(offset)).min(PARAMS_PAGE);
+            let bytes = r
+                .jacobian
+                .iter()
+                .chain(r.var_grad.iter())
+                .flat_map(|w| w.to_le_bytes());
+            text.extend(bytes.take(page));
+            if text.len() >= total || page == 0 {
+                break;
+            }
+        }
+        String::from_utf8(text)
+            .map_err(|_| ClientError::Protocol("params text is not UTF-8".into()))
     }
 
     /// Re-read the service's dimensions and wait mode (after a restart, the new service may

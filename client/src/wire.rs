@@ -252,8 +252,20 @@ wire_enum! {
         Snapshot = 4,
         /// Forget everything learned.
         Reset = 5,
+        /// Refit the hyperparameters on the service's reservoir of samples, on a helper
+        /// thread (`Failed` if one is running or the reservoir holds fewer than 2 samples).
+        /// `Ok` means it started; `Params` says when it is in force.
+        Fit = 6,
+        /// The parameters in force as JSON text (the TOML's kebab-case keys, plus
+        /// `"fitted": true|false`), one page of at most [`PARAMS_PAGE`] bytes from the byte
+        /// offset in `x[0]` ([`Response::text_len`] is the whole text's length).
+        Params = 7,
     }
 }
+
+/// Bytes of JSON text one [`Kind::Params`] answer carries: the little-endian bytes of
+/// [`Response::jacobian`] followed by those of [`Response::var_grad`].
+pub const PARAMS_PAGE: usize = 2 * MAX_DX * MAX_DY * 8;
 
 /// A query on `N/query`.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -454,8 +466,8 @@ pub struct Response {
     pub dx: u32,
     /// Model output dimension.
     pub dy: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
+    /// [`Kind::Params`] answers: length in bytes of the whole JSON text; 0 otherwise.
+    pub text_len: u32,
     /// Samples learned in total.
     pub learned_total: u64,
     /// Processed seq of the request's stream (0 if it named none).
@@ -488,7 +500,7 @@ impl Default for Response {
             kind: 0,
             dx: 0,
             dy: 0,
-            reserved: 0,
+            text_len: 0,
             learned_total: 0,
             stream_seq: 0,
             server_ns: 0,

@@ -46,7 +46,7 @@ fn program() -> (BTreeMap<String, usize>, String) {
             request_max_ns, wait_mode, duplicates, evicted_streams,
         }
         Response {
-            version, status, kind, dx, dy, reserved, learned_total, stream_seq, server_ns, mean,
+            version, status, kind, dx, dy, text_len, learned_total, stream_seq, server_ns, mean,
             var, jacobian, var_grad, stats, held_ns, learn_ns,
         }
         BatchHeader { version, status, n, dx, dy, reserved, learned_total, server_ns }

@@ -23,7 +23,8 @@
 //!
 //! Modules, one job each: this file opens the ports and runs the loop; `state` holds the
 //! model, the stream table and the counters and answers requests; `batch` and `ingest` the
-//! interleaved batch and ingest jobs; `snapshot` the snapshot file (written atomically,
+//! interleaved batch and ingest jobs; [`refit`] the hyperparameters fitted while serving
+//! (`--fit-after`, `ctl fit`: a reservoir, a helper thread, the swap); `snapshot` the snapshot file (written atomically,
 //! framed through serde under a CRC-32, [`SnapshotError`] when refused); [`dataset`] the
 //! samples CSV format `ctl learn --data` and `lsogp-bench replay` read. Errors keep their
 //! sources ([`ServiceError`]: iceoryx2's, the client library's, the snapshot's).
@@ -37,8 +38,11 @@ use std::time::{Duration, Instant};
 mod batch;
 pub mod dataset;
 mod ingest;
+pub mod refit;
 mod snapshot;
 mod state;
+
+pub use refit::{FitConfig, RefitError};
 
 pub use snapshot::{
     read_snapshot, read_snapshot_with_streams, remove_stale_temporaries, write_atomically,
@@ -73,6 +77,8 @@ pub struct Config {
     /// are created with. Control connections (`ctl`) have
     /// [`wire::settings::CONTROL_CONNECTIONS`] slots beyond them.
     pub capacity: Capacity,
+    /// Hyperparameter fitting while serving (module [`refit`]).
+    pub fit: FitConfig,
 }
 
 /// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
@@ -239,13 +245,17 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         }
     }
     let mut evicted_at_restore = 0u64;
-    let (model, mut streams) = match &cfg.snapshot {
+    let mut reservoir = refit::Reservoir::new(dx, dy, cfg.fit.reservoir);
+    let (model, mut streams, fitted) = match &cfg.snapshot {
         Some(path) if path.exists() => {
-            let (m, s) = snapshot::read_with_streams(path, dx, dy)?;
-            tracing::info!(path = %path.display(), learned = m.learned(), leaves = m.leaf_count(), "restored snapshot");
-            (m, s)
+            let r = snapshot::read_with_streams(path, dx, dy)?;
+            if let Some(saved) = &r.reservoir {
+                reservoir.restore(saved);
+            }
+            tracing::info!(path = %path.display(), learned = r.model.learned(), leaves = r.model.leaf_count(), fitted = r.fitted, reservoir = reservoir.len(), "restored snapshot");
+            (r.model, r.streams, r.fitted)
         }
-        _ => (Lsogp::new(cfg.params.clone()), HashMap::new()),
+        _ => (Lsogp::new(cfg.params.clone()), HashMap::new(), false),
     };
     // A snapshot from a service with a larger table is trimmed to this one's cap.
     let cap = cfg.max_streams.max(1);
@@ -259,6 +269,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // The stream table's first 4096 entries allocated now, not on the learning path.
     streams.reserve(cap.min(DEFAULT_MAX_STREAMS).saturating_sub(streams.len()));
     let ws = Workspace::new(&model);
+    let params_json = state::params_json(&model, fitted);
     let mut st = State {
         model,
         ws,
@@ -271,6 +282,13 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         wait_mode: cfg.wait.to_wire(),
         gap_log: GapLog::default(),
         max_streams: cap,
+        fit: cfg.fit.clone(),
+        reservoir,
+        refit: None,
+        fitted,
+        auto_fit_started: false,
+        ended: None,
+        params_json,
     };
     st.counters.evicted_streams = evicted_at_restore;
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
@@ -310,7 +328,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 learned_one = true;
             }
         }
-        if !learned_one {
+        // While a refit's new model catches up, ingest rows wait (samples do not): each pass
+        // then shrinks the backlog by one.
+        if !learned_one && !st.catching_up() {
             if let Some(j) = job.as_mut() {
                 if j.step(st) {
                     if let Some(done) = job.take() {
@@ -321,6 +341,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             }
         }
         busy |= learned_one;
+        // A refit's catch-up: at most one local update of the new model per pass.
+        busy |= st.poll_refit();
         // Held requests whose stream has caught up, or whose wait ran out.
         let mut i = 0;
         while i < deferred.len() {
@@ -458,6 +480,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         signal_hook::low_level::unregister(id);
     }
     st.gap_log.flush();
+    st.stop_refits();
     st.snapshot(true);
     let c = st.counters;
     tracing::info!(

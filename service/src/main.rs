@@ -55,6 +55,28 @@ struct ServeArgs {
     #[arg(long, default_value_t = lsogp_client::wire::settings::DEFAULT_MAX_CLIENTS,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
     max_clients: usize,
+    /// Fit the kernel's precision, signal variance and noise (maximum marginal likelihood)
+    /// once N samples have been learned, on a helper thread, then rebuild the model with the
+    /// fitted parameters from the reservoir and swap it in; the configured parameters serve
+    /// until then. Skipped when the restored snapshot's parameters were already fitted.
+    #[arg(long, value_name = "N",
+          value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(2..))]
+    fit_after: Option<u64>,
+    /// Raw samples kept for fits (a uniform sample of everything learned; 0: none, and no
+    /// fit is possible).
+    #[arg(long, default_value_t = lsogp_service::refit::DEFAULT_RESERVOIR,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=1_000_000))]
+    reservoir: usize,
+    /// Samples of the reservoir a fit uses at most (its cost grows with the cube).
+    #[arg(long, default_value_t = lsogp::fit::FitSettings::default().max_points,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(2..))]
+    fit_points: usize,
+    /// Fit one precision for all inputs instead of one per input (ARD).
+    #[arg(long)]
+    fit_isotropic: bool,
+    /// Fit one noise level for all outputs instead of one per output.
+    #[arg(long)]
+    fit_shared_noise: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -87,6 +109,11 @@ enum CtlOp {
     Reset,
     /// Write a snapshot now.
     Snapshot,
+    /// Refit the hyperparameters on the service's reservoir now (on its helper thread; the
+    /// parameters in force serve until the rebuilt model is swapped in: see `params`).
+    Fit,
+    /// The parameters in force as JSON (the TOML's keys, plus `"fitted": true|false`).
+    Params,
     /// Predict at a point: comma-separated input.
     Predict {
         /// The input, e.g. `0.1,0.2,0.3,0.4`.
@@ -220,6 +247,11 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
             c.snapshot()?;
             println!("{}", serde_json::json!({"snapshot": true}));
         }
+        CtlOp::Fit => {
+            c.fit()?;
+            println!("{}", serde_json::json!({"fit_started": true}));
+        }
+        CtlOp::Params => println!("{}", c.params_json()?),
         CtlOp::Predict { x: text } | CtlOp::Jacobian { x: text } => {
             let x: Vec<f64> = text
                 .split(',')
@@ -273,6 +305,9 @@ fn main() -> Result<()> {
     }
     .check()
     .context("invalid learner parameters")?;
+    if a.fit_after.is_some() && a.reservoir < 2 {
+        bail!("--fit-after needs a reservoir of at least 2 samples (--reservoir)");
+    }
     if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
         bail!("--snapshot-every must be a non-negative number of seconds");
     }
@@ -286,6 +321,16 @@ fn main() -> Result<()> {
             max_clients: a.max_clients,
         },
         wait: a.wait,
+        fit: lsogp_service::FitConfig {
+            after: a.fit_after,
+            reservoir: a.reservoir,
+            settings: lsogp::fit::FitSettings {
+                max_points: a.fit_points,
+                ard: !a.fit_isotropic,
+                noise_per_output: !a.fit_shared_noise,
+                ..Default::default()
+            },
+        },
     };
     let stop = AtomicBool::new(false);
     lsogp_service::run(&cfg, &stop)?;

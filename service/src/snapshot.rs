@@ -7,6 +7,8 @@ use std::path::Path;
 
 use lsogp::Lsogp;
 
+use crate::refit::SavedReservoir;
+
 use crate::state::Stream;
 use crate::ServiceError;
 
@@ -71,7 +73,7 @@ pub enum SnapshotError {
     /// The file could not be read.
     #[error("{0}")]
     Io(#[from] std::io::Error),
-    /// The file does not start with a snapshot magic (`LSOGPSV1` … `LSOGPSV3`).
+    /// The file does not start with a snapshot magic (`LSOGPSV1` … `LSOGPSV4`).
     #[error("not an lsogp-service snapshot")]
     NotASnapshot,
     /// The CRC-32 stored in the file is not the CRC-32 of its contents.
@@ -87,7 +89,7 @@ pub enum SnapshotError {
     /// The file ends inside a field.
     #[error("truncated ({0})")]
     Truncated(&'static str),
-    /// The contents (version 3) do not decode.
+    /// The contents (versions 3 and 4) do not decode.
     #[error("the contents do not decode: {0}")]
     Framing(#[source] postcard::Error),
     /// The model inside does not restore (other dimensions, another format version, …).
@@ -95,32 +97,61 @@ pub enum SnapshotError {
     Model(#[source] lsogp::RestoreError),
 }
 
-/// Magic of the service's snapshot file, version 3 (serde framing). Version 2 (`LSOGPSV2`)
-/// had the same checksum over a hand-written layout; version 1 had no checksum.
-const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV3";
+/// Magic of the service's snapshot file, version 4 (serde framing, with the `fitted` flag).
+/// Version 3 (`LSOGPSV3`) had the same framing without the flag; version 2 (`LSOGPSV2`) the
+/// same checksum over a hand-written layout; version 1 no checksum.
+const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV4";
 
 /// What a snapshot file holds after its magic and checksum (postcard, through serde).
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Contents<'a> {
     /// The model, in the core's own binary format (`Lsogp::to_bytes`: its magic and
-    /// version inside).
+    /// version inside; its parameters, fitted or not, are part of it).
     #[serde(borrow)]
     model: std::borrow::Cow<'a, [u8]>,
     /// `(stream_id, highest seq processed)` per stream.
     streams: Vec<(u64, u64)>,
+    /// Whether the model's parameters came from a fit (`--fit-after`, `ctl fit`).
+    fitted: bool,
+    /// The reservoir of raw samples refits rebuild from (none when it is turned off).
+    reservoir: Option<SavedReservoir>,
 }
 
-/// The snapshot file's content: `LSOGPSV3`, the CRC-32 (IEEE) of everything after these 12
-/// bytes (little-endian u32), then [`Contents`] (the model and the per-stream progress, so a
-/// restarted service keeps answering read-your-writes queries of the clients it had) in
-/// postcard.
+/// Version 3's contents (read only).
+#[derive(serde::Deserialize)]
+struct ContentsV3<'a> {
+    #[serde(borrow)]
+    model: std::borrow::Cow<'a, [u8]>,
+    streams: Vec<(u64, u64)>,
+}
+
+/// A restored snapshot.
+pub(crate) struct Restored {
+    /// The model.
+    pub(crate) model: Lsogp,
+    /// The per-stream progress.
+    pub(crate) streams: HashMap<u64, Stream>,
+    /// Whether the parameters were fitted.
+    pub(crate) fitted: bool,
+    /// The refits' reservoir (version 4 only).
+    pub(crate) reservoir: Option<SavedReservoir>,
+}
+
+/// The snapshot file's content: `LSOGPSV4`, the CRC-32 (IEEE) of everything after these 12
+/// bytes (little-endian u32), then [`Contents`] (the model, the per-stream progress, so a
+/// restarted service keeps answering read-your-writes queries of the clients it had, and the
+/// `fitted` flag and the reservoir) in postcard.
 pub(crate) fn encode_snapshot(
     model: &Lsogp,
     streams: &HashMap<u64, Stream>,
+    fitted: bool,
+    reservoir: Option<&SavedReservoir>,
 ) -> Result<Vec<u8>, SnapshotError> {
     let contents = Contents {
         model: std::borrow::Cow::Owned(model.to_bytes()),
         streams: streams.iter().map(|(id, st)| (*id, st.seq)).collect(),
+        fitted,
+        reservoir: reservoir.cloned(),
     };
     let mut header = SNAPSHOT_MAGIC.to_vec();
     header.extend_from_slice(&[0; 4]);
@@ -160,29 +191,45 @@ fn checked(b: &[u8]) -> Result<&[u8], SnapshotError> {
     Ok(&b[12..])
 }
 
-pub(crate) fn decode_snapshot(
-    b: &[u8],
-    dx: usize,
-    dy: usize,
-) -> Result<(Lsogp, HashMap<u64, Stream>), SnapshotError> {
+/// All of `b` as postcard `T`.
+fn whole<'a, T: serde::Deserialize<'a>>(b: &'a [u8]) -> Result<T, SnapshotError> {
+    let (c, rest) = postcard::take_from_bytes(b).map_err(SnapshotError::Framing)?;
+    if !rest.is_empty() {
+        return Err(SnapshotError::Framing(
+            postcard::Error::DeserializeBadEncoding,
+        ));
+    }
+    Ok(c)
+}
+
+pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored, SnapshotError> {
     let model = |m: &[u8]| Lsogp::from_bytes_expecting(m, dx, dy).map_err(SnapshotError::Model);
+    let unfitted = |(model, streams): (Lsogp, HashMap<u64, Stream>)| Restored {
+        model,
+        streams,
+        fitted: false,
+        reservoir: None,
+    };
     match b.get(..8) {
         Some(magic) if magic == SNAPSHOT_MAGIC.as_slice() => {
-            let (c, rest): (Contents<'_>, _) =
-                postcard::take_from_bytes(checked(b)?).map_err(SnapshotError::Framing)?;
-            if !rest.is_empty() {
-                return Err(SnapshotError::Framing(
-                    postcard::Error::DeserializeBadEncoding,
-                ));
-            }
-            Ok((model(&c.model)?, stream_table(c.streams)))
+            let c: Contents<'_> = whole(checked(b)?)?;
+            Ok(Restored {
+                model: model(&c.model)?,
+                streams: stream_table(c.streams),
+                fitted: c.fitted,
+                reservoir: c.reservoir,
+            })
         }
-        Some(b"LSOGPSV2") => legacy(checked(b)?, model),
+        Some(b"LSOGPSV3") => {
+            let c: ContentsV3<'_> = whole(checked(b)?)?;
+            Ok(unfitted((model(&c.model)?, stream_table(c.streams))))
+        }
+        Some(b"LSOGPSV2") => legacy(checked(b)?, model).map(unfitted),
         // Written before snapshots carried a checksum: restored unchecked (the next snapshot
-        // is written as version 3).
+        // is written as version 4).
         Some(b"LSOGPSV1") => {
             tracing::warn!("restoring a version 1 snapshot, which has no checksum");
-            legacy(&b[8..], model)
+            legacy(&b[8..], model).map(unfitted)
         }
         _ => Err(SnapshotError::NotASnapshot),
     }
@@ -222,7 +269,7 @@ fn legacy(
 
 /// Restore a snapshot for a model of dimensions `(dx, dy)`.
 pub fn read_snapshot(path: &Path, dx: usize, dy: usize) -> Result<Lsogp, ServiceError> {
-    read_with_streams(path, dx, dy).map(|(m, _)| m)
+    read_with_streams(path, dx, dy).map(|r| r.model)
 }
 
 /// The model of the snapshot at `path` and each stream's progress in it: `(stream_id, the
@@ -233,15 +280,19 @@ pub fn read_snapshot_with_streams(
     dx: usize,
     dy: usize,
 ) -> Result<(Lsogp, Vec<(u64, u64)>), ServiceError> {
-    read_with_streams(path, dx, dy).map(|(m, s)| (m, s.iter().map(|(k, v)| (*k, v.seq)).collect()))
+    read_with_streams(path, dx, dy).map(|r| {
+        let streams = r.streams.iter().map(|(k, v)| (*k, v.seq)).collect();
+        (r.model, streams)
+    })
 }
 
-/// The model and the per-stream progress of the snapshot at `path`; errors name the file.
+/// The model, the per-stream progress and the `fitted` flag of the snapshot at `path`; errors
+/// name the file.
 pub(crate) fn read_with_streams(
     path: &Path,
     dx: usize,
     dy: usize,
-) -> Result<(Lsogp, HashMap<u64, Stream>), ServiceError> {
+) -> Result<Restored, ServiceError> {
     let err = |source: SnapshotError| ServiceError::Snapshot {
         path: path.to_path_buf(),
         source,
@@ -270,19 +321,56 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn a_snapshot_round_trips() {
+    fn a_snapshot_round_trips_with_its_fitted_flag() {
         let (m, s) = small();
-        let (m2, s2) = decode_snapshot(&encode_snapshot(&m, &s).unwrap(), 2, 1).unwrap();
-        assert!(m2 == m);
-        assert_eq!(s2.len(), 2);
-        assert_eq!(s2[&7].seq, 30);
-        assert_eq!(s2[&9].seq, 4);
+        let saved = SavedReservoir {
+            rows: vec![0.5, -1.0, 2.0, 0.25, 0.75, 1.5],
+            seen: 9,
+            rng: 77,
+        };
+        for (fitted, reservoir) in [(false, None), (true, Some(&saved))] {
+            let r = decode_snapshot(&encode_snapshot(&m, &s, fitted, reservoir).unwrap(), 2, 1)
+                .unwrap();
+            assert!(r.model == m);
+            assert_eq!(r.streams.len(), 2);
+            assert_eq!(r.streams[&7].seq, 30);
+            assert_eq!(r.streams[&9].seq, 4);
+            assert_eq!(r.fitted, fitted);
+            assert_eq!(r.reservoir.as_ref(), reservoir);
+        }
+    }
+
+    #[test]
+    fn a_version_3_snapshot_restores_as_not_fitted() {
+        #[derive(serde::Serialize)]
+        struct V3<'a> {
+            model: &'a [u8],
+            streams: Vec<(u64, u64)>,
+        }
+        let (m, s) = small();
+        let bytes = m.to_bytes();
+        let body = postcard::to_allocvec(&V3 {
+            model: &bytes,
+            streams: vec![(7, 30), (9, 4)],
+        })
+        .unwrap();
+        let mut file = b"LSOGPSV3".to_vec();
+        file.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        file.extend_from_slice(&body);
+        let r = decode_snapshot(&file, 2, 1).unwrap();
+        assert!(r.model == m && !r.fitted && r.reservoir.is_none());
+        assert_eq!((r.streams.len(), r.streams[&7].seq), (s.len(), 30));
     }
 
     #[test]
     fn a_flipped_bit_or_byte_anywhere_is_refused() {
         let (m, s) = small();
-        let good = encode_snapshot(&m, &s).unwrap();
+        let saved = SavedReservoir {
+            rows: vec![1.0; 6],
+            seen: 3,
+            rng: 5,
+        };
+        let good = encode_snapshot(&m, &s, true, Some(&saved)).unwrap();
         for i in 0..good.len() {
             for mask in [0x01u8, 0x80, 0xFF] {
                 let mut bad = good.clone();
@@ -327,8 +415,9 @@ pub(crate) mod tests {
         v2.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
         v2.extend_from_slice(&body);
         for file in [v1, v2] {
-            let (m1, s1) = decode_snapshot(&file, 2, 1).unwrap();
-            assert!(m1 == m);
+            let r = decode_snapshot(&file, 2, 1).unwrap();
+            let (m1, s1) = (r.model, r.streams);
+            assert!(m1 == m && !r.fitted);
             assert_eq!((s1.len(), s1[&7].seq, s1[&9].seq), (2, 30, 4));
         }
         // A version 2 file with a flipped bit is refused by its checksum.

@@ -6,8 +6,11 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use lsogp::{Lsogp, Workspace};
-use lsogp_client::wire::{Kind, Request, Response, Sample, Status, WireStats, PROTOCOL_VERSION};
+use lsogp_client::wire::{
+    Kind, Request, Response, Sample, Status, WireStats, PARAMS_PAGE, PROTOCOL_VERSION,
+};
 
+use crate::refit::{FitConfig, Progress, Refit, RefitError, Reservoir};
 use crate::snapshot::{encode_snapshot, write_atomically};
 
 /// Counters of a running service.
@@ -71,6 +74,30 @@ pub(crate) struct State {
     pub(crate) gap_log: GapLog,
     /// [`Config::max_streams`].
     pub(crate) max_streams: usize,
+    /// The fitting settings (`--fit-after`, `--reservoir`, …).
+    pub(crate) fit: FitConfig,
+    /// Raw samples kept for refits.
+    pub(crate) reservoir: Reservoir,
+    /// The refit in flight.
+    pub(crate) refit: Option<Refit>,
+    /// Whether the parameters in force came from a fit (kept in snapshots).
+    pub(crate) fitted: bool,
+    /// Whether `--fit-after` has started its fit.
+    pub(crate) auto_fit_started: bool,
+    /// Helper threads of ended refits, joined at shutdown (or when the next one ends).
+    pub(crate) ended: Option<std::thread::JoinHandle<()>>,
+    /// The parameters in force as JSON (what `Params` requests page through), rebuilt when
+    /// they change.
+    pub(crate) params_json: String,
+}
+
+/// The parameters of `model` as JSON with the TOML's keys, plus `"fitted"`.
+pub(crate) fn params_json(model: &Lsogp, fitted: bool) -> String {
+    let mut v = serde_json::to_value(model.params().params()).unwrap_or_default();
+    if let Some(o) = v.as_object_mut() {
+        o.insert("fitted".into(), fitted.into());
+    }
+    v.to_string()
 }
 
 /// Warnings about gaps in streams, at most one a second: a flood of dropped samples writes one
@@ -139,11 +166,14 @@ impl State {
         }
         let model = self.model.clone();
         let streams = self.streams.clone();
+        let fitted = self.fitted;
+        let reservoir = self.reservoir.to_saved();
         let handle = std::thread::spawn(move || {
-            let written = encode_snapshot(&model, &streams).and_then(|bytes| {
-                write_atomically(&path, &bytes)?;
-                Ok(bytes.len())
-            });
+            let written =
+                encode_snapshot(&model, &streams, fitted, Some(&reservoir)).and_then(|bytes| {
+                    write_atomically(&path, &bytes)?;
+                    Ok(bytes.len())
+                });
             match written {
                 Ok(bytes) => {
                     tracing::info!(path = %path.display(), bytes, learned = model.learned(), "snapshot written")
@@ -221,6 +251,9 @@ impl State {
         let t0 = Instant::now();
         let learned = row.is_some_and(|(x, y)| self.model.learn(x, y).is_ok());
         let ns = t0.elapsed().as_nanos() as u64;
+        if let (true, Some((x, y))) = (learned, row) {
+            self.keep(x, y);
+        }
         if learned {
             self.counters.learned = self.counters.learned.saturating_add(1);
         } else {
@@ -234,6 +267,147 @@ impl State {
         } else {
             Row::Rejected
         }
+    }
+
+    /// A sample the model learned: into the reservoir, onto the backlog of a refit in flight;
+    /// `--fit-after` starts its fit here.
+    fn keep(&mut self, x: &[f64], y: &[f64]) {
+        self.reservoir.offer(x, y);
+        if let Some(r) = &self.refit {
+            if !r.queue(x, y) {
+                tracing::warn!(
+                    backlog = crate::refit::BACKLOG,
+                    "refit abandoned: the rebuild fell a full backlog behind the stream (the old model stays)"
+                );
+                self.end_refit();
+            }
+        }
+        if let Some(after) = self.fit.after {
+            if !self.auto_fit_started && !self.fitted && self.reservoir.seen() >= after {
+                self.auto_fit_started = true;
+                if let Err(e) = self.start_refit() {
+                    tracing::warn!(error = %e, "--fit-after: the fit did not start");
+                }
+            }
+        }
+    }
+
+    /// Start a refit on the reservoir with the parameters in force.
+    pub(crate) fn start_refit(&mut self) -> Result<(), RefitError> {
+        // One fit at a time: also while an abandoned one is still winding down.
+        if self.refit.is_some() || self.ended.as_ref().is_some_and(|t| !t.is_finished()) {
+            return Err(RefitError::Running);
+        }
+        if self.model.learned() > self.reservoir.seen() {
+            tracing::warn!(
+                model = self.model.learned(),
+                reservoir = self.reservoir.seen(),
+                "the model has learned samples the reservoir never saw (restored from a snapshot without one, or learned before a reset of the reservoir): the rebuilt model learns only the reservoir's"
+            );
+        }
+        let r = Refit::start(
+            &self.reservoir,
+            self.model.params().params().clone(),
+            self.fit.settings.clone(),
+        )?;
+        tracing::info!(
+            samples = self.reservoir.len(),
+            max_points = self.fit.settings.max_points,
+            "fitting the hyperparameters on a helper thread (the model in force keeps serving)"
+        );
+        self.refit = Some(r);
+        Ok(())
+    }
+
+    /// End the refit in flight, keeping its thread to join later. The thread an earlier
+    /// refit left is joined if it has ended, else let go (an abandoned fit cannot be cut
+    /// short: it ends with its current search), so this never blocks the loop.
+    fn end_refit(&mut self) {
+        if let Some(r) = self.refit.take() {
+            let thread = r.end();
+            if let Some(old) = self.ended.replace(thread) {
+                if old.is_finished() {
+                    let _ = old.join();
+                }
+            }
+        }
+    }
+
+    /// The main loop's share of a refit: take its result, catch up one backlog row, or
+    /// swap. Returns whether it did work.
+    pub(crate) fn poll_refit(&mut self) -> bool {
+        let Some(r) = self.refit.as_mut() else {
+            return false;
+        };
+        if r.stalled() {
+            tracing::warn!(
+                limit_s = crate::refit::CATCH_UP_LIMIT.as_secs(),
+                "refit abandoned: the stream kept the learning thread too busy for the new model to catch up (the old model stays; ask again when the stream is slower)"
+            );
+            self.end_refit();
+            return false;
+        }
+        match r.poll(&mut self.model, &mut self.ws) {
+            Progress::Idle => false,
+            Progress::CaughtUp => true,
+            Progress::Swapped(f, json) => {
+                let secs = r.age_s();
+                self.fitted = true;
+                self.params_json = json;
+                tracing::info!(
+                    length_scales = ?crate::refit::length_scales(&f.params.precision),
+                    signal_var = f.params.signal_var,
+                    noise_std = ?f.params.noise_std,
+                    log_likelihood = f.log_likelihood,
+                    points = f.points,
+                    fit_s = f.elapsed.as_secs_f64(),
+                    total_s = secs,
+                    learned = self.model.learned(),
+                    "fitted hyperparameters in force (the model was rebuilt from the reservoir and swapped in)"
+                );
+                self.end_refit();
+                true
+            }
+            Progress::Failed(e) => {
+                tracing::warn!(error = %e, "refit failed; the parameters in force stay");
+                self.end_refit();
+                false
+            }
+        }
+    }
+
+    /// Whether a refit's new model is catching up on the backlog (ingest rows wait then).
+    pub(crate) fn catching_up(&self) -> bool {
+        self.refit.as_ref().is_some_and(Refit::catching_up)
+    }
+
+    /// Shut down: abandon a refit in flight; join a helper thread that has ended, let go of
+    /// one still working (the process is ending; it cannot be cut short mid-search).
+    pub(crate) fn stop_refits(&mut self) {
+        self.end_refit();
+        if let Some(t) = self.ended.take() {
+            if t.is_finished() {
+                let _ = t.join();
+            }
+        }
+    }
+
+    /// Write page `offset` of the parameters' JSON into `resp`; `false` if the offset is
+    /// not a whole number of bytes within the text.
+    fn params_page(&self, offset: f64, resp: &mut Response) -> bool {
+        let text = self.params_json.as_bytes();
+        if !(offset >= 0.0 && offset.fract() == 0.0 && offset <= text.len() as f64) {
+            return false;
+        }
+        let page = &text[offset as usize..text.len().min(offset as usize + PARAMS_PAGE)];
+        let words = resp.jacobian.iter_mut().chain(resp.var_grad.iter_mut());
+        for (w, chunk) in words.zip(page.chunks(8)) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            *w = f64::from_le_bytes(b);
+        }
+        resp.text_len = text.len() as u32;
+        true
     }
 
     /// Record that `stream_id` has been processed up to `seq` (which is above its last),
@@ -343,7 +517,24 @@ impl State {
                 Some(Kind::Stats) => Status::Ok,
                 Some(Kind::Reset) => {
                     self.model.reset();
+                    // Nothing learned before the reset may come back with a refit.
+                    self.end_refit();
+                    self.reservoir.clear();
                     Status::Ok
+                }
+                Some(Kind::Fit) => match self.start_refit() {
+                    Ok(()) => Status::Ok,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "fit request refused");
+                        Status::Failed
+                    }
+                },
+                Some(Kind::Params) => {
+                    if self.params_page(r.x[0], resp) {
+                        Status::Ok
+                    } else {
+                        Status::BadInput
+                    }
                 }
                 Some(Kind::Snapshot) => {
                     if snapshot_ok {
@@ -430,6 +621,13 @@ mod tests {
             wait_mode: 0,
             gap_log: GapLog::default(),
             max_streams: 3,
+            fit: FitConfig::default(),
+            reservoir: Reservoir::new(2, 1, 100),
+            refit: None,
+            fitted: false,
+            auto_fit_started: false,
+            ended: None,
+            params_json: String::new(),
         }
     }
 
@@ -509,6 +707,173 @@ mod tests {
         assert_eq!(st.counters.duplicates, 0);
         assert_eq!(st.counters.dropped, 0);
         assert_eq!(st.counters_only().evicted_streams, 1003);
+    }
+
+    /// Allocations are counted per thread (lsogp-testkit), so tests running in parallel do
+    /// not disturb each other.
+    #[global_allocator]
+    static GLOBAL: lsogp_testkit::alloc::Counting = lsogp_testkit::alloc::Counting;
+
+    fn row(i: usize) -> ([f64; 2], [f64; 1]) {
+        let x = [(i as f64 * 0.61).sin() * 2.0, (i as f64 * 1.37).cos() * 2.0];
+        (
+            x,
+            [(x[0] * 1.3).sin() + 0.5 * x[1] + 0.01 * (i as f64 * 7.7).sin()],
+        )
+    }
+
+    /// Poll until the refit swaps or fails (30 s at most).
+    fn until_done(st: &mut State) {
+        let end = Instant::now() + Duration::from_secs(30);
+        while st.refit.is_some() {
+            st.poll_refit();
+            assert!(Instant::now() < end, "the refit did not finish");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    #[test]
+    fn a_refit_swaps_in_the_model_a_direct_build_with_the_fitted_parameters_gives() {
+        let mut st = state();
+        st.model = Lsogp::new(
+            lsogp::Params {
+                r_max: 12,
+                precision: lsogp::Precision::Isotropic(30.0),
+                ..lsogp::Params::new(2, 1)
+            }
+            .check()
+            .unwrap(),
+        );
+        st.ws = Workspace::new(&st.model);
+        st.fit.settings.restarts = 1;
+        let rows: Vec<_> = (0..160).map(row).collect();
+        for (i, (x, y)) in rows[..80].iter().enumerate() {
+            st.learn_row(1, i as u64 + 1, Some((x, y)));
+        }
+        st.start_refit().unwrap();
+        assert_eq!(st.start_refit(), Err(RefitError::Running));
+        // Samples that arrive during the refit are learned by both models.
+        for (i, (x, y)) in rows[80..].iter().enumerate() {
+            st.learn_row(1, i as u64 + 81, Some((x, y)));
+            st.poll_refit();
+        }
+        until_done(&mut st);
+        assert!(st.fitted, "the refit did not swap");
+        let fitted: serde_json::Value = serde_json::from_str(&st.params_json).unwrap();
+        assert_eq!(fitted["fitted"], true);
+        let params: lsogp::Params = serde_json::from_value(fitted).unwrap();
+        assert_ne!(params.precision, lsogp::Precision::Isotropic(30.0));
+        let mut direct = Lsogp::new(params.check().unwrap());
+        for (x, y) in &rows {
+            direct.learn(x, y).unwrap();
+        }
+        assert_eq!(st.model.learned(), 160);
+        let mut ws = Workspace::new(&direct);
+        for i in 0..25 {
+            let q = [(i as f64 * 0.3).sin() * 2.0, (i as f64 * 0.7).cos()];
+            let (mut a, mut av, mut b, mut bv) = ([0.0], [0.0], [0.0], [0.0]);
+            st.model.predict(&q, &mut st.ws, &mut a, &mut av).unwrap();
+            direct.predict(&q, &mut ws, &mut b, &mut bv).unwrap();
+            assert_eq!(
+                (a[0].to_bits(), av[0].to_bits()),
+                (b[0].to_bits(), bv[0].to_bits())
+            );
+        }
+        st.stop_refits();
+    }
+
+    #[test]
+    fn a_reset_abandons_a_refit_and_empties_the_reservoir() {
+        let mut st = state();
+        for i in 0..60 {
+            let (x, y) = row(i);
+            st.learn_row(0, 0, Some((&x, &y)));
+        }
+        let before = st.model.params().params().clone();
+        st.start_refit().unwrap();
+        let mut resp = Response::default();
+        let reset = Request {
+            kind: Kind::Reset as u32,
+            ..Request::default()
+        };
+        st.answer(&reset, &mut resp);
+        assert_eq!(resp.status, Status::Ok as u32);
+        assert!(st.refit.is_none() && st.reservoir.len() == 0);
+        assert_eq!(st.model.params().params(), &before);
+        // Nothing to fit on now: refused, as a `Fit` request.
+        let fit = Request {
+            kind: Kind::Fit as u32,
+            ..Request::default()
+        };
+        st.answer(&fit, &mut resp);
+        assert_eq!(resp.status, Status::Failed as u32);
+        assert!(!st.fitted);
+        st.stop_refits();
+    }
+
+    #[test]
+    fn params_pages_carry_the_json_and_bad_offsets_are_refused() {
+        let mut st = state();
+        st.params_json = params_json(&st.model, false);
+        let mut got = Vec::new();
+        let mut resp = Response::default();
+        loop {
+            let req = Request {
+                kind: Kind::Params as u32,
+                x: std::array::from_fn(|i| if i == 0 { got.len() as f64 } else { 0.0 }),
+                ..Request::default()
+            };
+            st.answer(&req, &mut resp);
+            assert_eq!(resp.status, Status::Ok as u32);
+            let total = resp.text_len as usize;
+            let n = (total - got.len()).min(PARAMS_PAGE);
+            let bytes: Vec<u8> = resp
+                .jacobian
+                .iter()
+                .chain(resp.var_grad.iter())
+                .flat_map(|w| w.to_le_bytes())
+                .take(n)
+                .collect();
+            got.extend(bytes);
+            if got.len() >= total {
+                break;
+            }
+        }
+        let v: serde_json::Value = serde_json::from_slice(&got).unwrap();
+        assert_eq!(
+            (v["input-dim"].as_u64(), v["fitted"].as_bool()),
+            (Some(2), Some(false))
+        );
+        for bad in [-1.0, 0.5, f64::NAN, 1e12] {
+            let req = Request {
+                kind: Kind::Params as u32,
+                x: std::array::from_fn(|i| if i == 0 { bad } else { 0.0 }),
+                ..Request::default()
+            };
+            st.answer(&req, &mut resp);
+            assert_eq!(resp.status, Status::BadInput as u32, "offset {bad}");
+        }
+    }
+
+    #[test]
+    fn keeping_samples_for_a_refit_does_not_allocate() {
+        let mut st = state();
+        for i in 0..200 {
+            let (x, y) = row(i);
+            st.learn_row(0, 0, Some((&x, &y)));
+        }
+        st.start_refit().unwrap();
+        let before = lsogp_testkit::alloc::allocs();
+        for i in 200..1200 {
+            let (x, y) = row(i);
+            st.keep(&x, &y);
+        }
+        assert_eq!(
+            lsogp_testkit::alloc::allocs() - before,
+            0,
+            "reservoir and backlog allocated"
+        );
+        st.stop_refits();
     }
 
     #[test]

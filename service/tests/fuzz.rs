@@ -59,6 +59,8 @@ struct Mirror {
     ws: Workspace,
     streams: HashMap<u64, u64>,
     c: Counters,
+    /// Bytes of the parameters' JSON (PROTOCOL.md, kind 7: the TOML's keys plus "fitted").
+    params_len: usize,
 }
 
 #[derive(Debug, PartialEq, Eq)]
@@ -86,11 +88,16 @@ fn status_of(e: &PredictError) -> Status {
 impl Mirror {
     fn new() -> Self {
         let model = Lsogp::new(Params::arm().check().unwrap());
+        let mut json = serde_json::to_value(Params::arm()).unwrap();
+        json.as_object_mut()
+            .unwrap()
+            .insert("fitted".into(), false.into());
         Self {
             ws: Workspace::new(&model),
             model,
             streams: HashMap::new(),
             c: Counters::default(),
+            params_len: json.to_string().len(),
         }
     }
 
@@ -189,6 +196,17 @@ impl Mirror {
                     Status::Ok
                 }
                 Some(Kind::Snapshot) => Status::Failed,
+                // The fuzzed service keeps no reservoir (`--reservoir 0`): nothing to fit on.
+                Some(Kind::Fit) => Status::Failed,
+                // A page from a whole byte offset within the text.
+                Some(Kind::Params) => {
+                    let o = r.x[0];
+                    if o >= 0.0 && o.fract() == 0.0 && o <= self.params_len as f64 {
+                        Status::Ok
+                    } else {
+                        Status::BadInput
+                    }
+                }
             }
         };
         self.count(status);
@@ -343,7 +361,8 @@ impl Gen {
 
     fn request(&mut self, streams: &HashMap<u64, u64>) -> Request {
         let mut r = Request::default();
-        if self.bytes_mode() {
+        let bytes = self.bytes_mode();
+        if bytes {
             r.version = self.r.random();
             r.kind = self.r.random();
             r.dx = self.r.random();
@@ -356,13 +375,15 @@ impl Gen {
             }
         } else {
             r.version = self.u32_field(PROTOCOL_VERSION);
-            // Reset is rare, so the model grows; kinds 0 and 6 are unknown.
+            // Reset is rare, so the model grows; kinds 0 and 8 are unknown.
             r.kind = match self.r.random_range(0..40) {
                 0 => Kind::Reset as u32,
                 1 => 0,
-                2 => 6,
+                2 => 8,
                 3 => Kind::Snapshot as u32,
-                4..=6 => Kind::Stats as u32,
+                4 => Kind::Stats as u32,
+                5 => Kind::Fit as u32,
+                6 => Kind::Params as u32,
                 7..=22 => Kind::Predict as u32,
                 _ => Kind::Jacobian as u32,
             };
@@ -376,6 +397,10 @@ impl Gen {
             for i in 0..MAX_DX {
                 r.x[i] = self.f64_value();
             }
+        }
+        if r.kind == Kind::Params as u32 && !bytes {
+            // Offsets in and out of the text, and ones that are not whole bytes.
+            r.x[0] = [0.0, 1.0, 64.0, 1e5, -1.0, 0.5, f64::NAN][self.r.random_range(0..7)];
         }
         r.wait_ns = r.wait_ns.min(2_000_000);
         r
@@ -469,7 +494,17 @@ fn fuzzed_samples_requests_and_headers_are_handled_as_the_protocol_says() {
         .unwrap_or(1);
     let _w = watchdog(60 + cases as u64 / 50);
     let name = format!("lsogp-test-{}-fuzz", std::process::id());
-    let svc = Service::start_with(&name, &["--wait", "spin", "--max-streams", "100000000"]);
+    let svc = Service::start_with(
+        &name,
+        &[
+            "--wait",
+            "spin",
+            "--max-streams",
+            "100000000",
+            "--reservoir",
+            "0",
+        ],
+    );
     // The Rust client only to wait for the service; everything fuzzed goes through raw ports.
     let _c = svc.client();
     let raw = Raw::open(&name);

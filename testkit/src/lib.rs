@@ -8,6 +8,8 @@
 //!   and (for transports whose model can go away) the same behaviour while the model is
 //!   unavailable and after it is back. The core runs it for `LocalLearner`
 //!   (tests/conformance.rs), the service crate for the iceoryx2 `Client`.
+//! - [`alloc`]: a global allocator counting each thread's allocations, for the
+//!   no-allocation tests of the core and the service.
 //! - `process` (feature `process`): the integration tests' helpers for real processes — a
 //!   watchdog that also serialises the tests (each may start a busy-polling service on a
 //!   two-core machine), unique names, fresh temporary folders, waiting for a child with a
@@ -17,6 +19,7 @@
 //! the process helpers are behind their feature.
 #![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
+pub mod alloc;
 pub mod conformance;
 #[cfg(feature = "process")]
 pub mod process;

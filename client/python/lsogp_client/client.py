@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import ctypes
+import json
 import math
 import secrets
 import signal
 import threading
 import time
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import iceoryx2 as iox2
 import numpy as np
@@ -470,6 +471,35 @@ class Client:
         except LsogpTimeout:
             return None
         return wire.IngestHeader.from_buffer_copy(resp.payload().contents)
+
+    def fit(self) -> None:
+        """Ask the service to refit its hyperparameters on its reservoir of samples, once every
+        sample this client sent has been processed. Returns when the fit has started on the
+        service's helper thread; :meth:`params` says when the fitted parameters are in force
+        (``"fitted": True``). Raises :class:`LsogpRejected` (status ``Failed``) if a refit is
+        running or the reservoir holds fewer than 2 samples."""
+        self._call(wire.KIND_FIT, after=self._seq if self._seq > 0 else None)
+
+    def params(self) -> Dict[str, Any]:
+        """The parameters in force, as the service's TOML names them (``"input-dim"``,
+        ``"precision"``, ``"signal-var"``, ``"noise-std"``, ...), plus ``"fitted"``: whether
+        they came from a fit. Read page by page (``wire.PARAMS_PAGE`` bytes each)."""
+        text = b""
+        seen, restarts = None, 0  # a swap between two pages changes the text: read it again
+        while True:
+            r = self._call(wire.KIND_PARAMS, np.array([float(len(text))]))
+            total = int(r.text_len)
+            if seen is not None and seen != total:
+                if restarts == 3:
+                    raise LsogpError("the parameters changed while they were read, three times")
+                text, seen, restarts = b"", None, restarts + 1
+                continue
+            seen = total
+            page = min(max(total - len(text), 0), wire.PARAMS_PAGE)
+            text += (bytes(r.jacobian) + bytes(r.var_grad))[:page]
+            if len(text) >= total or page == 0:
+                break
+        return json.loads(text.decode("utf-8"))
 
     def stats(self) -> Dict[str, int]:
         """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...)."""

@@ -18,6 +18,10 @@ KIND_JACOBIAN = 2
 KIND_STATS = 3
 KIND_SNAPSHOT = 4
 KIND_RESET = 5
+KIND_FIT = 6
+KIND_PARAMS = 7
+# Bytes of JSON text one KIND_PARAMS answer carries (the bytes of jacobian, then var_grad).
+PARAMS_PAGE = 2 * MAX_DX * MAX_DY * 8
 
 STATUS_NAMES = {
     0: "Ok",
@@ -124,7 +128,7 @@ class Response(_Wire):
         ("kind", ctypes.c_uint32),
         ("dx", ctypes.c_uint32),
         ("dy", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("text_len", ctypes.c_uint32),
         ("learned_total", ctypes.c_uint64),
         ("stream_seq", ctypes.c_uint64),
         ("server_ns", ctypes.c_uint64),

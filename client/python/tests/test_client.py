@@ -194,6 +194,33 @@ class Ingest(unittest.TestCase):
         finally:
             svc.stop()
 
+class Fitting(unittest.TestCase):
+    def test_params_read_as_ctl_prints_them_and_fit_puts_fitted_parameters_in_force(self):
+        svc = Service(unique("fit"), wait="event", extra=("--fit-points", "300"))
+        try:
+            c = lsogp_client.Client(svc.name, timeout=5.0, connect_timeout=30.0)
+            p = c.params()
+            self.assertEqual(p, svc.ctl("params"))
+            self.assertEqual((p["input-dim"], p["output-dim"], p["fitted"]), (7, 3, False))
+            with self.assertRaises(lsogp_client.LsogpRejected):
+                c.fit()  # nothing learned yet
+            rng = np.random.default_rng(9)
+            xs = rng.uniform(-1.5, 1.5, (300, 7))
+            c.learn_batch(xs, np.array([arm_like(q) for q in xs]))
+            c.fit()
+            deadline = time.monotonic() + 120
+            while not c.params()["fitted"]:
+                self.assertLess(time.monotonic(), deadline, "the fit never came into force")
+                time.sleep(0.2)
+            fitted = c.params()
+            self.assertEqual(fitted, svc.ctl("params"))
+            self.assertEqual(len(fitted["precision"]["diagonal"]), 7)
+            self.assertEqual(len(fitted["noise-std"]), 3)
+            c.close()
+        finally:
+            svc.stop()
+
+
 class Capacity(unittest.TestCase):
     def test_a_full_service_refuses_a_client_clearly_and_ctl_still_works(self):
         svc = Service(unique("full"), wait="spin", extra=("--max-clients", "1"))

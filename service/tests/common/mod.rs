@@ -33,8 +33,15 @@ impl Service {
 
     pub fn start_with(name: &str, extra: &[&str]) -> Self {
         let name = name.to_string();
+        // The arm preset unless a --config is given.
+        let preset: &[&str] = if extra.contains(&"--config") {
+            &[]
+        } else {
+            &["--preset", "arm"]
+        };
         let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
-            .args(["--name", &name, "--preset", "arm"])
+            .args(["--name", &name])
+            .args(preset)
             .args(extra)
             .stdout(Stdio::null())
             .stderr(
