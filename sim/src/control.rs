@@ -17,6 +17,7 @@ use glam::{DMat3, DVec3};
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::change::{ChangeError, PlantChange};
 use crate::plants::{Mecanum, SpiralArm};
 
 /// Damped-least-squares controller parameters (Table I: `w`, `ρ`) and the exploration gain.
@@ -89,6 +90,9 @@ pub trait Task {
     fn goal(&self) -> DVec3;
     /// Replace the goal (used by long runs that chain goals).
     fn set_goal(&mut self, goal: DVec3);
+    /// Change the plant (issue 14's drift experiments); a change the plant has no part for is
+    /// refused.
+    fn change(&mut self, c: PlantChange) -> Result<(), ChangeError>;
 }
 
 /// Wrap an angle to `(−π, π]`.
@@ -167,7 +171,22 @@ impl Task for MecanumTask {
         DVec3::from_array(v)
     }
     fn true_jacobian(&self, _x: &[f64]) -> Vec<f64> {
-        Mecanum::jacobian().to_vec()
+        Mecanum::jacobian()
+            .iter()
+            .map(|v| v * self.robot.wheel_radius)
+            .collect()
+    }
+    fn change(&mut self, c: PlantChange) -> Result<(), ChangeError> {
+        match c {
+            PlantChange::WheelRadius(f) => {
+                self.robot.wheel_radius *= f;
+                Ok(())
+            }
+            _ => Err(ChangeError::Unsupported {
+                plant: "mecanum",
+                change: c,
+            }),
+        }
     }
     fn desired_change(&self, y: DVec3) -> DVec3 {
         self.desired_velocity() - y
@@ -233,6 +252,19 @@ impl ArmTask {
 impl Task for ArmTask {
     fn input_dim(&self) -> usize {
         7
+    }
+    fn change(&mut self, c: PlantChange) -> Result<(), ChangeError> {
+        match c {
+            PlantChange::LinkScale(f) => self.arm.links.iter_mut().for_each(|l| *l *= f),
+            PlantChange::JointOffset(rad) => self.arm.bend[..3].iter_mut().for_each(|b| *b += rad),
+            PlantChange::WheelRadius(_) => {
+                return Err(ChangeError::Unsupported {
+                    plant: "arm",
+                    change: c,
+                })
+            }
+        }
+        Ok(())
     }
     fn apply(&mut self, x: &[f64]) -> DVec3 {
         self.q = std::array::from_fn(|i| x[i]);

@@ -8,6 +8,10 @@
 //!   sees only `(x, y_noisy)` samples).
 //! - [`dynamics`]: the spiral arm's rigid-body parameters and its inverse dynamics by the
 //!   recursive Newton–Euler algorithm (the inverse-dynamics benchmark of `lsogp-bench`).
+//! - [`change`]: plant changes for drift experiments (`link-scale:F`, `joint-offset:RAD`,
+//!   `wheel-radius:F`), applied once at an iteration by [`runner::drive`]
+//!   ([`runner::Plan::change`]), with the goal that follows reported as
+//!   [`change::AfterChange`] (`after_change` in summary.json, a red line in the plots).
 //! - [`control`]: the damped-least-squares step of Eqs. 21–22 with exploration noise
 //!   proportional to the distance to the goal, and the two tasks.
 //! - [`runner`]: the loop, written once against [`lsogp::Learner`]: [`runner::Controller::step`]
@@ -25,6 +29,7 @@
 //!
 //! [`Plant`] bundles each experiment's settings (Table I and the documented controller gains).
 
+pub mod change;
 pub mod clock;
 pub mod control;
 pub mod demo;
@@ -197,5 +202,8 @@ impl<T: Task + ?Sized> Task for Box<T> {
     }
     fn set_goal(&mut self, goal: DVec3) {
         (**self).set_goal(goal)
+    }
+    fn change(&mut self, c: change::PlantChange) -> Result<(), change::ChangeError> {
+        (**self).change(c)
     }
 }

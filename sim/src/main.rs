@@ -19,9 +19,11 @@ use clap::{Parser, Subcommand};
 use glam::DVec3;
 use lsogp::{LocalLearner, PredictionMode, Topology};
 use lsogp_sim::clock::Clock;
+use lsogp_sim::control::Task;
 use lsogp_sim::output::{write_json, write_run, LatencyUs, Summary};
 use lsogp_sim::runner::{drive, latency_histogram, OnError, Plan, Until};
 use lsogp_sim::Plant;
+use rand::SeedableRng;
 
 mod cli;
 
@@ -80,6 +82,15 @@ struct RunArgs {
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
+    /// Change the plant before this iteration (0-based; a drift experiment, with --change):
+    /// the goal in force is then replaced by a new one, and summary.json gains
+    /// `after_change` for it.
+    #[arg(long, requires = "change")]
+    change_at: Option<usize>,
+    /// How the plant changes: `link-scale:F` or `joint-offset:RAD` (arm: the first three
+    /// joints' zero), `wheel-radius:F` (mecanum).
+    #[arg(long, requires = "change_at", value_parser = str::parse::<lsogp_sim::change::PlantChange>)]
+    change: Option<lsogp_sim::change::PlantChange>,
 }
 
 pub(crate) fn parse_goal(s: &str) -> Result<DVec3, String> {
@@ -114,9 +125,14 @@ fn run_one(
     .context("learner parameters")?;
     let mut learner = LocalLearner::new(params);
     let mut task = a.plant.task(seed, a.goal);
+    if let Some(c) = a.change {
+        // Refused before the run, not at the change.
+        a.plant.task(seed, a.goal).change(c)?;
+    }
+    // With a plant change the default budget starts at the change.
     let max_it = a
         .max_iterations
-        .unwrap_or_else(|| a.plant.default_max_iterations());
+        .unwrap_or_else(|| a.plant.default_max_iterations() + a.change_at.unwrap_or(0));
     if max_it == 0 {
         bail!("--max-iterations must be at least 1");
     }
@@ -126,14 +142,17 @@ fn run_one(
     } else {
         indicatif::ProgressBar::hidden()
     };
+    // Goals after the first (only with a plant change), as the stream draws them.
+    let mut goal_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5bd1_e995_5bd1_e995);
     let plan = Plan {
         until: Until::Goal {
             max_iterations: max_it,
         },
         clock: Clock::Immediate,
         on_error: OnError::Stop,
-        next_goal: &mut |g| g,
+        next_goal: &mut |state| a.plant.next_goal(state, &mut goal_rng),
         progress: &mut |_| pb.inc(1),
+        change: a.change_at.zip(a.change),
     };
     let result = drive(&mut learner, &mut task, &cfg, plan)?.run;
     pb.finish_and_clear();
@@ -160,11 +179,12 @@ fn main() -> Result<()> {
             let (s, _) = run_one(&a, a.seed, &out, true)?;
             println!("{}", serde_json::to_string(&s)?);
             eprintln!(
-                "{}: {} in {} iterations (final error {:.4}), iteration time p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; outputs in {}",
+                "{}: first goal {} in {} iterations (final error {:.4}){}, iteration time p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; outputs in {}",
                 a.plant.name(),
                 if s.reached { "reached" } else { "NOT reached" },
                 s.iterations,
                 s.final_error,
+                s.change_note(),
                 s.latency_us.p50,
                 s.latency_us.p99,
                 s.latency_us.max,
@@ -190,7 +210,35 @@ fn main() -> Result<()> {
             its.sort_unstable();
             let median = its.get(its.len() / 2).copied().unwrap_or(0);
             let lat = LatencyUs::of(&pooled);
-            println!("| seed | reached | iterations | final error | p99 µs |");
+            // With a plant change: the goal after it, per seed and in the median.
+            let after: Vec<_> = rows.iter().filter_map(|s| s.after_change).collect();
+            let mut after_its: Vec<usize> = after
+                .iter()
+                .filter(|c| c.reached)
+                .map(|c| c.iterations)
+                .collect();
+            after_its.sort_unstable();
+            let after_median = after_its.get(after_its.len() / 2).copied();
+            if !after.is_empty() {
+                println!("| seed | after the change: reached | iterations | mean Jacobian error |");
+                println!("| ---: | :---: | ---: | ---: |");
+                for (s, c) in rows.iter().zip(&after) {
+                    println!(
+                        "| {} | {} | {} | {:.3} |",
+                        s.seed,
+                        if c.reached { "yes" } else { "no" },
+                        c.iterations,
+                        c.jacobian_error
+                    );
+                }
+                println!(
+                    "\nafter the change: {}/{} reached; iterations median {}\n",
+                    after_its.len(),
+                    after.len(),
+                    after_median.map_or("—".into(), |m| m.to_string())
+                );
+            }
+            println!("| seed | first goal reached | iterations | final error | p99 µs |");
             println!("| ---: | :---: | ---: | ---: | ---: |");
             for s in &rows {
                 println!(
@@ -220,6 +268,8 @@ fn main() -> Result<()> {
                 "median_iterations": median,
                 "max_iterations": its.last().copied().unwrap_or(0),
                 "latency_us": lat,
+                "after_change_reached": after_its.len(),
+                "after_change_median_iterations": after_median,
                 "summaries": rows,
             });
             write_json(&out.join("batch.json"), &batch)?;

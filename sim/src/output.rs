@@ -87,13 +87,31 @@ pub struct Summary {
     pub basis_points: usize,
     /// Relative Frobenius error of the learned Jacobian at the last answered iteration.
     pub final_jacobian_error: f64,
+    /// With a plant change (`--change-at`): the goal that followed it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub after_change: Option<crate::change::AfterChange>,
 }
 
 impl Summary {
+    /// `"; after the plant change at iteration N: the next goal reached in M iterations, mean
+    /// Jacobian error E"` (empty without a change), for the binaries' one-line reports.
+    pub fn change_note(&self) -> String {
+        self.after_change.map_or_else(String::new, |c| {
+            format!(
+                "; after the plant change at iteration {}: the next goal {} in {} iterations, mean Jacobian error {:.3}",
+                c.at,
+                if c.reached { "reached" } else { "NOT reached" },
+                c.iterations,
+                c.jacobian_error
+            )
+        })
+    }
+
     /// Summarise a run.
     pub fn of(task: &str, seed: u64, r: &RunResult) -> Self {
         let last = r.iterations.last();
         Self {
+            after_change: r.after_change,
             task: task.to_string(),
             seed,
             reached: r.reached,

@@ -25,6 +25,9 @@ pub struct Mecanum {
     pub pose: DVec3,
     /// Integration step, s.
     pub dt: f64,
+    /// Wheel radius relative to the nominal one (1: Eq. 20 as written); the body velocity
+    /// scales with it (a plant change, `wheel-radius:F`).
+    pub wheel_radius: f64,
 }
 
 impl Default for Mecanum {
@@ -32,6 +35,7 @@ impl Default for Mecanum {
         Self {
             pose: DVec3::ZERO,
             dt: 0.1,
+            wheel_radius: 1.0,
         }
     }
 }
@@ -60,7 +64,7 @@ impl Mecanum {
     /// Apply wheel velocities `w` for one step: integrate the true body velocity, rotated into
     /// the world frame, over `dt` (explicit Euler). Returns the true body velocity.
     pub fn step(&mut self, w: &[f64; 4]) -> [f64; 3] {
-        let v = Self::body_velocity(w);
+        let v = Self::body_velocity(w).map(|c| c * self.wheel_radius);
         let (s, c) = self.pose.z.sin_cos();
         self.pose.x += (c * v[0] - s * v[1]) * self.dt;
         self.pose.y += (s * v[0] + c * v[1]) * self.dt;
@@ -241,6 +245,7 @@ mod unit {
         let mut m = Mecanum {
             pose: DVec3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2),
             dt: 0.1,
+            wheel_radius: 1.0,
         };
         m.step(&[1.0, 1.0, -1.0, -1.0]);
         assert!((m.pose - DVec3::new(0.0, 0.1, std::f64::consts::FRAC_PI_2)).length() < 1e-12);

@@ -39,8 +39,16 @@ fn bounds(vals: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// A line plot of `y` against the iteration number.
-pub fn series(file: &Path, title: &str, ylabel: &str, y: &[f64], log: bool) -> Result<()> {
+/// A line plot of `y` against the iteration number, with a red vertical line at iteration
+/// `mark` (1-based, the plant change of a drift run) if given.
+pub fn series(
+    file: &Path,
+    title: &str,
+    ylabel: &str,
+    y: &[f64],
+    log: bool,
+    mark: Option<usize>,
+) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(file, (900, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
@@ -71,6 +79,15 @@ pub fn series(file: &Path, title: &str, ylabel: &str, y: &[f64], log: bool) -> R
                 &BLUE,
             ))
             .map_err(err)?;
+        if let Some(m) = mark {
+            chart
+                .draw_series(LineSeries::new(
+                    [(m as f64, lo * 0.8), (m as f64, hi * 1.25)],
+                    RED.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label("plant change");
+        }
     } else {
         let (lo, hi) = bounds(y.iter().copied());
         let mut chart = ChartBuilder::on(&root)
@@ -92,6 +109,14 @@ pub fn series(file: &Path, title: &str, ylabel: &str, y: &[f64], log: bool) -> R
                 &BLUE,
             ))
             .map_err(err)?;
+        if let Some(m) = mark {
+            chart
+                .draw_series(LineSeries::new(
+                    [(m as f64, lo.min(0.0)), (m as f64, hi)],
+                    RED.stroke_width(2),
+                ))
+                .map_err(err)?;
+        }
     }
     root.present().map_err(err)?;
     Ok(())
@@ -462,12 +487,19 @@ pub fn run_plots(dir: &Path, task: &str, r: &RunResult) -> Result<()> {
         root.present().map_err(err)?;
     }
     let dist: Vec<f64> = r.iterations.iter().map(|i| i.distance).collect();
+    // The plant change, if any, is the red line (1-based like the x axis).
+    let mark = r.after_change.map(|c| c.at + 1);
     series(
         &dir.join("distance.png"),
-        "distance to goal",
+        if mark.is_some() {
+            "distance to goal (red: the plant change)"
+        } else {
+            "distance to goal"
+        },
         "distance",
         &dist,
         true,
+        mark,
     )?;
     let time: Vec<f64> = r.iterations.iter().map(|i| i.total_us).collect();
     series(
@@ -476,6 +508,7 @@ pub fn run_plots(dir: &Path, task: &str, r: &RunResult) -> Result<()> {
         "µs",
         &time,
         false,
+        mark,
     )?;
     percentile_plot(
         &dir.join("percentiles.png"),

@@ -19,6 +19,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use crate::change::{AfterChange, ChangeError, PlantChange};
 use crate::clock::Clock;
 use crate::control::{Dls, Task};
 
@@ -125,6 +126,9 @@ pub struct RunResult {
     pub latency: hdrhistogram::Histogram<u64>,
     /// Its parts.
     pub parts: Parts,
+    /// With a plant change ([`Plan::change`]): when it happened and how the goal that
+    /// followed it went.
+    pub after_change: Option<AfterChange>,
 }
 
 /// Why a run stopped early.
@@ -166,6 +170,9 @@ pub enum RunError {
         /// Iteration number.
         iteration: usize,
     },
+    /// The plant change asked for does not fit the plant.
+    #[error(transparent)]
+    Change(#[from] ChangeError),
 }
 
 impl RunError {
@@ -177,7 +184,7 @@ impl RunError {
                 *kind == ErrorKind::Unavailable
             }
             RunError::Unattached { .. } => true,
-            RunError::Config { .. } => false,
+            RunError::Config { .. } | RunError::Change(_) => false,
         }
     }
 }
@@ -396,6 +403,10 @@ pub struct Plan<'a> {
     pub next_goal: &'a mut dyn FnMut(DVec3) -> DVec3,
     /// Called after every iteration with the iterations so far.
     pub progress: &'a mut dyn FnMut(usize),
+    /// Change the plant before iteration `.0` (0-based) and replace the goal in force with
+    /// [`Plan::next_goal`]'s; goals reached before it are replaced the same way, and with
+    /// [`Until::Goal`] the run ends at the first goal reached after the change.
+    pub change: Option<(usize, PlantChange)>,
 }
 
 /// The outcome of [`drive`].
@@ -444,7 +455,11 @@ where
         on_error,
         next_goal,
         progress,
+        change,
     } = plan;
+    // The change's iteration, and the post-change goal's outcome once known.
+    let mut changed_at: Option<usize> = None;
+    let mut after_reached: Option<usize> = None;
     let mut ctl = Controller::new(task.input_dim(), cfg)?;
     let mut latency = latency_histogram();
     let mut parts = Parts::default();
@@ -472,6 +487,14 @@ where
         let late = clock.wait();
         if matches!(clock, Clock::Fixed(_)) {
             record(&mut late_h, late);
+        }
+        if let Some((at, c)) = change {
+            if changed_at.is_none() && iterations.len() == at {
+                task.change(c).map_err(RunError::Change)?;
+                task.set_goal(next_goal(task.state()));
+                goal_index += 1;
+                changed_at = Some(at);
+            }
         }
         if !attached && learner.available() {
             // A learner is back (a restart may wait differently): pick up its settings.
@@ -507,12 +530,19 @@ where
         progress(iterations.len());
         if task.reached() {
             goals += 1;
-            if first_goal_iterations.is_none() {
+            // The first goal only: a plant change replaces it (then it was not reached).
+            if first_goal_iterations.is_none() && goal_index == 0 {
                 first_goal_iterations = Some(iterations.len());
             }
+            if let (Some(at), None) = (changed_at, after_reached) {
+                after_reached = Some(iterations.len() - at);
+            }
+            // With a change still to come, or just after one, a reached goal is replaced
+            // until the goal that follows the change is reached.
+            let waiting_for_change = change.is_some() && changed_at.is_none();
             match until {
-                Until::Goal { .. } => break,
-                Until::Elapsed(_) => {
+                Until::Goal { .. } if !waiting_for_change => break,
+                _ => {
                     task.set_goal(next_goal(task.state()));
                     goal_index += 1;
                 }
@@ -534,6 +564,20 @@ where
             first_goal_iterations: first_goal_iterations.unwrap_or(iterations.len()),
             final_error: task.distance(),
             goal: first_goal,
+            after_change: changed_at.map(|at| {
+                let after = &iterations[at.min(iterations.len())..];
+                let answered: Vec<f64> = after
+                    .iter()
+                    .filter(|r| r.answered && r.jacobian_error.is_finite())
+                    .map(|r| r.jacobian_error)
+                    .collect();
+                AfterChange {
+                    at,
+                    reached: after_reached.is_some(),
+                    iterations: after_reached.unwrap_or(after.len()),
+                    jacobian_error: answered.iter().sum::<f64>() / answered.len().max(1) as f64,
+                }
+            }),
             iterations,
             latency,
             parts,
@@ -565,6 +609,7 @@ where
         on_error: OnError::Stop,
         next_goal: &mut |g| g,
         progress: &mut |_| {},
+        change: None,
     };
     Ok(drive(learner, task, cfg, plan)?.run)
 }

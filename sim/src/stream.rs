@@ -17,7 +17,9 @@ use lsogp::Learner;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::change::PlantChange;
 use crate::clock::{period_of, Clock, Scheduler, PAPER_BOUND};
+use crate::control::Task;
 use crate::output::{LatencyUs, Summary};
 use crate::runner::{drive, LoopResult, OnError, Plan, Until};
 use crate::Plant;
@@ -39,6 +41,8 @@ pub struct StreamConfig {
     pub timeout: Duration,
     /// How long before each deadline the scheduler stops sleeping and yields.
     pub spin: Duration,
+    /// Change the plant before this iteration (0-based), and how ([`Plan::change`]).
+    pub change: Option<(usize, PlantChange)>,
 }
 
 /// The outcome of a closed-loop stream.
@@ -146,6 +150,10 @@ pub fn closed_loop<L: Learner>(
         bail!("the iteration budget must be at least 1");
     }
     let mut task = plant.task(cfg.seed, cfg.goal);
+    if let Some((_, c)) = cfg.change {
+        // Refused before the run, not at the change.
+        plant.task(cfg.seed, cfg.goal).change(c)?;
+    }
     let run_cfg = plant.run_config(cfg.seed, max_iterations);
     let mut goal_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5bd1_e995_5bd1_e995);
     let plan = Plan {
@@ -154,6 +162,7 @@ pub fn closed_loop<L: Learner>(
         on_error: OnError::Hold,
         next_goal: &mut |state| plant.next_goal(state, &mut goal_rng),
         progress,
+        change: cfg.change,
     };
     let saved = learner.call_timeout();
     learner.set_call_timeout(cfg.timeout);

@@ -108,6 +108,7 @@ fn run(learner: &mut Flaky, on_error: OnError) -> Result<lsogp_sim::runner::Loop
         on_error,
         next_goal: &mut |g| g,
         progress: &mut |_| {},
+        change: None,
     };
     drive(learner, &mut task, &cfg, plan)
 }

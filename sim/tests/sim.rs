@@ -134,7 +134,10 @@ fn batch_prints_a_table() {
         .unwrap();
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("| seed | reached | iterations |"), "{text}");
+    assert!(
+        text.contains("| seed | first goal reached | iterations |"),
+        "{text}"
+    );
     assert!(text.contains("/3 reached"), "{text}");
     assert!(d.join("batch.json").exists() && d.join("seed-2/summary.json").exists());
     let _ = std::fs::remove_dir_all(&d);

@@ -82,6 +82,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
                 .max_iterations
                 .unwrap_or_else(|| plant.default_max_iterations());
             let cfg = StreamConfig {
+                change: None,
                 plant,
                 rate_hz: rate,
                 until: Until::Goal { max_iterations },

@@ -52,12 +52,13 @@ pub(crate) fn write_stream(
 pub(crate) fn describe(s: &StreamSummary) -> String {
     let l = &s.base.latency_us;
     format!(
-        "{} over IPC at {} Hz ({} service): first goal {} in {} iterations ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
+        "{} over IPC at {} Hz ({} service): first goal {} in {} iterations{} ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
         s.base.task,
         s.rate_hz,
         s.service_wait,
         if s.base.reached { "reached" } else { "NOT reached" },
         s.base.iterations,
+        s.base.change_note(),
         s.total_iterations,
         s.goals_reached,
         l.p50,

@@ -53,6 +53,15 @@ pub struct StreamArgs {
     /// later answer counts as model unavailable.
     #[arg(long)]
     timeout_ms: Option<f64>,
+    /// Change the plant before this iteration (0-based; a drift experiment, with --change):
+    /// the goal in force is then replaced by a new one, and summary.json gains
+    /// `after_change` for it.
+    #[arg(long, requires = "change", conflicts_with = "open_loop")]
+    change_at: Option<usize>,
+    /// How the plant changes: `link-scale:F` or `joint-offset:RAD` (arm: the first three
+    /// joints' zero), `wheel-radius:F` (mecanum).
+    #[arg(long, requires = "change_at", value_parser = str::parse::<lsogp_sim::change::PlantChange>)]
+    change: Option<lsogp_sim::change::PlantChange>,
     /// Stop sleeping this long before each deadline and yield instead, µs (sleep wake-ups
     /// are late by 60–100 µs on a VM; yielding costs CPU).
     #[arg(long, default_value_t = 100)]
@@ -113,7 +122,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
         None => Until::Goal {
             max_iterations: a
                 .max_iterations
-                .unwrap_or_else(|| a.plant.default_max_iterations()),
+                .unwrap_or_else(|| a.plant.default_max_iterations() + a.change_at.unwrap_or(0)),
         },
     };
     let timeout = timeout_for(a.rate_hz, a.timeout_ms)?;
@@ -133,6 +142,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             goal: a.goal,
             timeout,
             spin: Duration::from_micros(a.spin_us),
+            change: a.change_at.zip(a.change),
         };
         let pb = bar(budget, true);
         let r = closed_loop(&mut client, &cfg, &mut |_| pb.inc(1))?;
@@ -161,6 +171,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             goal: a.goal,
             timeout,
             spin: Duration::from_micros(a.spin_us),
+            change: a.change_at.zip(a.change),
         };
         let r = closed_loop(&mut client, &cfg, &mut |_| {})?;
         let s = write_stream(
