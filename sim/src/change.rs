@@ -9,7 +9,8 @@ use std::str::FromStr;
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 #[serde(tag = "kind", content = "value", rename_all = "kebab-case")]
 pub enum PlantChange {
-    /// Arm: every link's length times this factor (a replaced, longer link set).
+    /// Arm: every link's length times this factor, at least 1 (a replaced, longer link set;
+    /// goals are drawn within the nominal arm's reach).
     LinkScale(f64),
     /// Arm: joints 1, 2 and 3 (the first three) recalibrated: this many radians added to
     /// their zero.
@@ -23,7 +24,7 @@ pub enum PlantChange {
 #[non_exhaustive]
 pub enum ChangeError {
     /// Not `KIND:VALUE` with a known kind and a finite value in range.
-    #[error("--change: expected link-scale:F, joint-offset:RAD or wheel-radius:F (F > 0, finite), got {0:?}")]
+    #[error("--change: expected link-scale:F (F ≥ 1: goals are drawn for the nominal arm), joint-offset:RAD or wheel-radius:F (F > 0), finite, got {0:?}")]
     Syntax(String),
     /// The plant has no such part (a mecanum robot has no links, an arm no wheels).
     #[error("the {plant} plant cannot take the change {change:?}")]
@@ -46,7 +47,8 @@ impl FromStr for PlantChange {
             return Err(bad());
         }
         match kind.trim() {
-            "link-scale" if v > 0.0 => Ok(Self::LinkScale(v)),
+            // Goals are drawn within the nominal arm's reach: a shorter arm could not reach them.
+            "link-scale" if v >= 1.0 => Ok(Self::LinkScale(v)),
             "joint-offset" => Ok(Self::JointOffset(v)),
             "wheel-radius" if v > 0.0 => Ok(Self::WheelRadius(v)),
             _ => Err(bad()),
@@ -65,8 +67,8 @@ pub struct AfterChange {
     /// was not).
     pub iterations: usize,
     /// Mean relative Frobenius error of the learned Jacobian against the changed plant's, over
-    /// the answered iterations after the change.
-    pub jacobian_error: f64,
+    /// that goal's answered iterations (`None`: none was answered).
+    pub jacobian_error: Option<f64>,
 }
 
 #[cfg(test)]
@@ -84,6 +86,7 @@ mod tests {
             "wheel-radius: 0.8".parse(),
             Ok(PlantChange::WheelRadius(0.8))
         );
+        assert!("link-scale:0.9".parse::<PlantChange>().is_err());
         for bad in [
             "link-scale",
             "link-scale:0",

@@ -222,13 +222,13 @@ fn main() -> Result<()> {
             if !after.is_empty() {
                 println!("| seed | after the change: reached | iterations | mean Jacobian error |");
                 println!("| ---: | :---: | ---: | ---: |");
-                for (s, c) in rows.iter().zip(&after) {
+                for (s, c) in rows.iter().filter_map(|s| s.after_change.map(|c| (s, c))) {
                     println!(
-                        "| {} | {} | {} | {:.3} |",
+                        "| {} | {} | {} | {} |",
                         s.seed,
                         if c.reached { "yes" } else { "no" },
                         c.iterations,
-                        c.jacobian_error
+                        c.jacobian_error.map_or("—".into(), |e| format!("{e:.3}"))
                     );
                 }
                 println!(

@@ -98,11 +98,11 @@ impl Summary {
     pub fn change_note(&self) -> String {
         self.after_change.map_or_else(String::new, |c| {
             format!(
-                "; after the plant change at iteration {}: the next goal {} in {} iterations, mean Jacobian error {:.3}",
+                "; after the plant change at iteration {}: the next goal {} in {} iterations, mean Jacobian error {}",
                 c.at,
                 if c.reached { "reached" } else { "NOT reached" },
                 c.iterations,
-                c.jacobian_error
+                c.jacobian_error.map_or("— (no answer)".into(), |e| format!("{e:.3}"))
             )
         })
     }

@@ -85,8 +85,7 @@ pub fn series(
                     [(m as f64, lo * 0.8), (m as f64, hi * 1.25)],
                     RED.stroke_width(2),
                 ))
-                .map_err(err)?
-                .label("plant change");
+                .map_err(err)?;
         }
     } else {
         let (lo, hi) = bounds(y.iter().copied());

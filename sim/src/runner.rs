@@ -457,6 +457,16 @@ where
         progress,
         change,
     } = plan;
+    if let Some((at, _)) = change {
+        // A change at 0 would replace the first goal before it is pursued; one at or past the
+        // budget would never happen.
+        if at == 0 || at >= cfg.max_iterations {
+            return Err(RunError::Config {
+                what: "change-at (1 ..< the iteration budget)",
+                value: at as f64,
+            });
+        }
+    }
     // The change's iteration, and the post-change goal's outcome once known.
     let mut changed_at: Option<usize> = None;
     let mut after_reached: Option<usize> = None;
@@ -561,11 +571,15 @@ where
     Ok(LoopResult {
         run: RunResult {
             reached: first_goal_iterations.is_some(),
-            first_goal_iterations: first_goal_iterations.unwrap_or(iterations.len()),
+            // A first goal abandoned at a plant change was pursued until the change.
+            first_goal_iterations: first_goal_iterations
+                .unwrap_or(changed_at.unwrap_or(iterations.len())),
             final_error: task.distance(),
             goal: first_goal,
             after_change: changed_at.map(|at| {
                 let after = &iterations[at.min(iterations.len())..];
+                // The goal that followed the change only (with Until::Elapsed more follow).
+                let after = &after[..after_reached.unwrap_or(after.len()).min(after.len())];
                 let answered: Vec<f64> = after
                     .iter()
                     .filter(|r| r.answered && r.jacobian_error.is_finite())
@@ -575,7 +589,8 @@ where
                     at,
                     reached: after_reached.is_some(),
                     iterations: after_reached.unwrap_or(after.len()),
-                    jacobian_error: answered.iter().sum::<f64>() / answered.len().max(1) as f64,
+                    jacobian_error: (!answered.is_empty())
+                        .then(|| answered.iter().sum::<f64>() / answered.len() as f64),
                 }
             }),
             iterations,

@@ -55,7 +55,10 @@ fn a_run_changes_its_plant_at_the_iteration_and_reports_the_goal_after_it() {
         );
         // The run ended at that goal: the change's iteration plus the iterations after it.
         assert_eq!(r.iterations.len(), 120 + a.iterations, "{c:?}");
-        assert!(a.jacobian_error.is_finite() && a.jacobian_error > 0.0);
+        let e = a
+            .jacobian_error
+            .expect("answered iterations after the change");
+        assert!(e.is_finite() && e > 0.0);
         // A new goal was set at the change.
         assert!(
             r.iterations[120].goal_index > r.iterations[119].goal_index,
@@ -105,6 +108,13 @@ fn the_changed_plant_has_another_jacobian_and_wrong_changes_are_refused() {
         changed_run(Plant::Mecanum, 0, 5, PlantChange::JointOffset(0.1), 50),
         Err(RunError::Change(_))
     ));
+    // A change at 0 or at or past the budget is refused, not lost.
+    for at in [0, 50, 80] {
+        assert!(matches!(
+            changed_run(Plant::Mecanum, 0, at, PlantChange::WheelRadius(0.8), 50),
+            Err(RunError::Config { .. })
+        ));
+    }
 }
 
 #[test]

@@ -165,6 +165,49 @@ fn ipc_stream_gives_the_in_process_trajectory_for_the_same_seed() {
 }
 
 #[test]
+fn a_plant_change_over_ipc_gives_the_in_process_outcome() {
+    let _w = watchdog(120);
+    let dir = tmp("change");
+    let (plant, seed) = (Plant::Arm, 1u64);
+    let name = unique("change");
+    let mut svc = service(&name, plant, WaitMode::Spin, &dir);
+    let args = format!(
+        "arm --service {name} --rate-hz 400 --seed {seed} --until-goal --timeout-ms 5000 \
+         --reset --no-plots --change-at 60 --change link-scale:1.3"
+    );
+    let mut s = stream(&args, &dir.join("ipc"));
+    assert!(wait_for(&mut s, 60, "stream").success());
+    svc.stop(Duration::from_secs(5)).unwrap();
+    let local = Command::new(EXE)
+        .args([
+            "run",
+            "arm",
+            "--seed",
+            "1",
+            "--no-plots",
+            "--change-at",
+            "60",
+        ])
+        .args(["--change", "link-scale:1.3", "--out"])
+        .arg(dir.join("local"))
+        .output()
+        .unwrap();
+    assert!(
+        local.status.success(),
+        "{}",
+        String::from_utf8_lossy(&local.stderr)
+    );
+    let (ipc, local) = (
+        json_file(&dir.join("ipc/summary.json")),
+        json_file(&dir.join("local/summary.json")),
+    );
+    assert_eq!(ipc["model_unavailable_iterations"], 0);
+    assert_eq!(ipc["after_change"]["at"], 60);
+    assert_eq!(ipc["after_change"], local["after_change"]);
+    assert_eq!(ipc["iterations"], local["iterations"]);
+}
+
+#[test]
 fn stream_holds_its_command_while_the_service_is_gone_and_resumes_after_a_restart() {
     let _w = watchdog(120);
     let dir = tmp("restart");
