@@ -69,6 +69,12 @@ impl Source {
         }
     }
 
+    /// The same stream for another arm (a changed plant: `lsogp-bench drift`).
+    pub fn with_arm(mut self, arm: SpiralArm) -> Self {
+        self.arm = arm;
+        self
+    }
+
     /// The next input, without its output (for held-out sets).
     pub fn next_input(&mut self) -> [f64; 7] {
         match self.inputs {
@@ -106,6 +112,17 @@ impl Source {
 
     /// `n` held-out inputs of the same distribution (another seed) with noise-free outputs.
     pub fn test_set(target: Target, inputs: Inputs, seed: u64, n: usize) -> TestSet {
+        Self::test_set_of(target, inputs, seed, n, &SpiralArm::standard())
+    }
+
+    /// [`Source::test_set`] for another arm.
+    pub fn test_set_of(
+        target: Target,
+        inputs: Inputs,
+        seed: u64,
+        n: usize,
+        arm: &SpiralArm,
+    ) -> TestSet {
         let mut s = Source::new(target, inputs, seed ^ 0xdead_beef_cafe_f00d);
         // Trajectories: spread the held-out points over many targets, not one path.
         let stride = if inputs == Inputs::Trajectory { 37 } else { 1 };
@@ -116,8 +133,7 @@ impl Source {
                 x.push(q);
             }
         }
-        let arm = SpiralArm::standard();
-        let y = x.iter().map(|q| truth(target, &arm, q)).collect();
+        let y = x.iter().map(|q| truth(target, arm, q)).collect();
         TestSet { x, y }
     }
 }

@@ -10,6 +10,9 @@
 //! - `refit` starts `lsogp-service` with a poor kernel and `--fit-after N` under a fixed-rate
 //!   stream and a fixed-rate predict client: the predict round trips before, during and after
 //!   the fit and the swap (`.hgrm`, a plot), and the nMSE with the fit against without it.
+//! - `drift` learns the arm, changes it (longer links, recalibrated joints) and learns on, and
+//!   tests on the changed arm: LSOGP and the exact GP on everything and on the post-change
+//!   samples only (issue 14's baseline).
 //! - `per-leaf` compares one global fit with a fit per leaf region of the split tree (exact
 //!   local GPs on the same partition and samples), the paper's per-leaf suggestion.
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
@@ -40,6 +43,7 @@
 mod accuracy;
 mod baselines;
 mod data;
+mod drift;
 mod exact;
 mod fit;
 mod invdyn;
@@ -72,6 +76,9 @@ enum Cmd {
     /// A service with a poor kernel and `--fit-after N` under a fixed-rate stream: predict
     /// round trips before, during and after the fit and swap, and the nMSE it ends with.
     Refit(refit::Args),
+    /// A plant that changes under the learner: old samples, then changed ones, tested on the
+    /// changed plant, against a fresh model and the exact GP.
+    Drift(drift::Args),
     /// Per-leaf hyperparameters against one global fit, on the split tree's partition.
     PerLeaf(perleaf::Args),
     /// Stream a long synthetic trajectory and report per-sample cost at checkpoints.
@@ -103,6 +110,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Fit(a) => fit::run(a),
         Cmd::Refit(a) => refit::run(a),
         Cmd::PerLeaf(a) => perleaf::run(a),
+        Cmd::Drift(a) => drift::run(a),
         Cmd::Stream(a) => stream::run(a),
         Cmd::Latency(a) => latency::run(a).map(|_| ()),
         Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),

@@ -161,3 +161,46 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
     assert!(!only.join("accuracy.json").exists());
     assert_eq!(rows(only.join("fit.json"))[0]["points"], 100);
 }
+
+#[test]
+fn drift_tests_every_learner_on_the_changed_arm() {
+    let d = temp_dir("harness-drift");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args([
+            "drift",
+            "--before",
+            "400",
+            "--after",
+            "300",
+            "--test-points",
+            "100",
+        ])
+        .arg("--out")
+        .arg(&d)
+        .output()
+        .unwrap();
+    succeeded(out, "lsogp-bench drift");
+    let rows = rows(d.join("drift.json"));
+    assert_eq!(rows.len(), 4);
+    let nmse = |learner: &str, on: &str| {
+        rows.iter()
+            .find(|r| r["learner"] == learner && r["trained_on"].as_str().unwrap().starts_with(on))
+            .unwrap()["nmse_mean"]
+            .as_f64()
+            .unwrap()
+    };
+    // Old data that contradicts the changed arm does harm: the model of the new samples alone
+    // is the better one.
+    assert!(nmse("exact GP", "the post") < nmse("exact GP", "everything"));
+    assert!(nmse("LSOGP (split blend)", "the post") < nmse("LSOGP (split blend)", "everything"));
+    for r in &rows {
+        assert!(r["nmse_mean"].as_f64().unwrap().is_finite(), "{r}");
+    }
+    // A change the arm has no part for is refused.
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args(["drift", "--change", "wheel-radius:0.5", "--out"])
+        .arg(d.join("bad"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}

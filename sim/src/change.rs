@@ -56,6 +56,24 @@ impl FromStr for PlantChange {
     }
 }
 
+impl PlantChange {
+    /// Apply the change to an arm (what the arm task's [`crate::control::Task::change`] does);
+    /// `wheel-radius` is refused.
+    pub fn apply_to_arm(self, arm: &mut crate::plants::SpiralArm) -> Result<(), ChangeError> {
+        match self {
+            Self::LinkScale(f) => arm.links.iter_mut().for_each(|l| *l *= f),
+            Self::JointOffset(rad) => arm.bend[..3].iter_mut().for_each(|b| *b += rad),
+            Self::WheelRadius(_) => {
+                return Err(ChangeError::Unsupported {
+                    plant: "arm",
+                    change: self,
+                })
+            }
+        }
+        Ok(())
+    }
+}
+
 /// How a run went after its plant changed, for the goal that followed the change.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AfterChange {

@@ -254,17 +254,7 @@ impl Task for ArmTask {
         7
     }
     fn change(&mut self, c: PlantChange) -> Result<(), ChangeError> {
-        match c {
-            PlantChange::LinkScale(f) => self.arm.links.iter_mut().for_each(|l| *l *= f),
-            PlantChange::JointOffset(rad) => self.arm.bend[..3].iter_mut().for_each(|b| *b += rad),
-            PlantChange::WheelRadius(_) => {
-                return Err(ChangeError::Unsupported {
-                    plant: "arm",
-                    change: c,
-                })
-            }
-        }
-        Ok(())
+        c.apply_to_arm(&mut self.arm)
     }
     fn apply(&mut self, x: &[f64]) -> DVec3 {
         self.q = std::array::from_fn(|i| x[i]);
