@@ -12,11 +12,21 @@ fn rows(p: PathBuf) -> Vec<serde_json::Value> {
     json_file(&p).as_array().unwrap().clone()
 }
 
+/// `lsogp-bench ARGS --out OUT`: its output (not yet checked for success).
+fn bench(args: &[&str], out: &std::path::Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn scaling_writes_its_table_and_the_batch_learners_agree() {
     let d = temp_dir("harness-scaling");
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
-        .args([
+    let out = bench(
+        &[
             "scaling",
             "--max-t",
             "1200",
@@ -32,11 +42,9 @@ fn scaling_writes_its_table_and_the_batch_learners_agree() {
             "5",
             "--targets",
             "arm",
-        ])
-        .arg("--out")
-        .arg(&d)
-        .output()
-        .unwrap();
+        ],
+        &d,
+    );
     succeeded(out, "lsogp-bench");
     for f in ["scaling.md", "update-arm.png", "nmse-arm.png"] {
         assert!(d.join(f).exists(), "{f}");
@@ -70,8 +78,8 @@ fn scaling_writes_its_table_and_the_batch_learners_agree() {
 #[test]
 fn accuracy_reports_every_r_max_against_the_exact_gp() {
     let d = temp_dir("harness-accuracy");
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
-        .args([
+    let out = bench(
+        &[
             "accuracy",
             "--samples",
             "600",
@@ -79,11 +87,9 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
             "20,50",
             "--test-points",
             "100",
-        ])
-        .arg("--out")
-        .arg(&d)
-        .output()
-        .unwrap();
+        ],
+        &d,
+    );
     succeeded(out, "lsogp-bench");
     let rows = rows(d.join("accuracy.json"));
     // Per input stream: the exact GP, and per r_max the tree (nearest, mixture), the split
@@ -102,8 +108,8 @@ fn accuracy_reports_every_r_max_against_the_exact_gp() {
 #[test]
 fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
     let d = temp_dir("harness-accuracy-fit");
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
-        .args([
+    let out = bench(
+        &[
             "accuracy",
             "--samples",
             "300",
@@ -111,19 +117,15 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
             "30",
             "--test-points",
             "50",
-        ])
-        .args([
             "--inputs",
             "exploration",
             "--topology",
             "split",
             "--fit-points",
             "120",
-        ])
-        .arg("--out")
-        .arg(&d)
-        .output()
-        .unwrap();
+        ],
+        &d,
+    );
     succeeded(out, "lsogp-bench");
     let table = rows(d.join("accuracy.json"));
     // The exact GP and the three split-tree rules, once with each parameter set.
@@ -142,8 +144,8 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
     assert!(fits[0]["log_likelihood"].as_f64().unwrap().is_finite());
     // --fit-only: the fits alone.
     let only = temp_dir("harness-accuracy-fit-only");
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
-        .args([
+    let out = bench(
+        &[
             "accuracy",
             "--samples",
             "300",
@@ -151,12 +153,10 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
             "exploration",
             "--fit-points",
             "100",
-        ])
-        .arg("--fit-only")
-        .arg("--out")
-        .arg(&only)
-        .output()
-        .unwrap();
+            "--fit-only",
+        ],
+        &only,
+    );
     succeeded(out, "lsogp-bench");
     assert!(!only.join("accuracy.json").exists());
     assert_eq!(rows(only.join("fit.json"))[0]["points"], 100);
@@ -165,8 +165,8 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
 #[test]
 fn drift_tests_every_learner_on_the_changed_arm() {
     let d = temp_dir("harness-drift");
-    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
-        .args([
+    let out = bench(
+        &[
             "drift",
             "--before",
             "400",
@@ -174,11 +174,9 @@ fn drift_tests_every_learner_on_the_changed_arm() {
             "300",
             "--test-points",
             "100",
-        ])
-        .arg("--out")
-        .arg(&d)
-        .output()
-        .unwrap();
+        ],
+        &d,
+    );
     succeeded(out, "lsogp-bench drift");
     let rows = rows(d.join("drift.json"));
     assert_eq!(rows.len(), 4);
