@@ -29,6 +29,9 @@
 //!   suite (crate `lsogp-testkit`) holds them to the same answers and errors.
 //! - [`check_sample`] / [`check_input`] — the one input check ([`InputError`]), run by the
 //!   model, by `LocalLearner` and by the IPC client before it sends anything.
+//! - [`prior`] — a prior mean `m(x)` with its Jacobian: [`WithPrior`] wraps any [`Learner`]
+//!   to learn the residual `y − m(x)` and answer `m(x)` plus it (in process, or around a
+//!   transport's client, which then subtracts and adds the prior on the robot's side).
 //! - [`fit`] — hyperparameters from data: the precision (ARD or isotropic), signal variance
 //!   and noise that maximise the exact GP's log marginal likelihood on a subset, with the
 //!   analytic gradient, L-BFGS (`argmin`) from several starts and faer's Cholesky.
@@ -68,6 +71,7 @@ pub(crate) mod linalg;
 pub mod params;
 #[cfg(feature = "serde")]
 mod persist;
+pub mod prior;
 mod repair;
 pub mod sogp;
 pub mod tree;
@@ -83,6 +87,7 @@ pub use learner::{
 pub use params::{
     ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
 };
+pub use prior::{FnPrior, PriorMean, WithPrior};
 pub use sogp::LeafCounters;
 pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Workspace};
 

@@ -156,3 +156,45 @@ fn split_alloc_free(r_max: usize) {
         assert_eq!(query_allocations(&m, &xs), 0, "{mode:?}: queries allocated");
     }
 }
+
+#[test]
+fn the_prior_wrapper_adds_no_allocation() {
+    use lsogp::{Estimate, FnPrior, Learner, LocalLearner, WithPrior};
+    let p = Params {
+        topology: Topology::Single,
+        r_max: 100,
+        ..Params::arm()
+    };
+    let prior = FnPrior::new(
+        7,
+        3,
+        |x: &[f64], m: &mut [f64]| m.iter_mut().zip(x).for_each(|(m, x)| *m = 0.1 * x),
+        |_: &[f64], j: &mut [f64]| {
+            j.fill(0.0);
+            (0..3).for_each(|k| j[k * 7 + k] = 0.1);
+        },
+    );
+    let mut w = WithPrior::new(LocalLearner::new(p.check().unwrap()), prior).unwrap();
+    let mut r = rng(9);
+    for (x, y) in &fresh_samples(&mut r, 3000) {
+        w.learn(x, y).unwrap();
+    }
+    assert_eq!(
+        w.inner().model().basis_points(),
+        100,
+        "warm-up must fill the leaf"
+    );
+    let samples = fresh_samples(&mut r, 1000);
+    let mut e = Estimate::new(7, 3);
+    let start = allocs();
+    for (x, y) in &samples {
+        w.learn(x, y).unwrap();
+        w.predict(x, None, &mut e).unwrap();
+        w.jacobian(x, None, &mut e).unwrap();
+    }
+    let n = allocs() - start;
+    assert_eq!(
+        n, 0,
+        "learn, predict or jacobian through the prior allocated {n} times"
+    );
+}

@@ -12,6 +12,7 @@ mod fit;
 mod gradients;
 mod learner;
 mod persist;
+mod prior;
 mod pruning;
 mod split;
 mod tree;

@@ -25,6 +25,8 @@
 //!   [`open_loop`]: samples along a random walk, no control, for load tests.
 //! - [`demo`]: the learner service as a child process of the simulator binary (started,
 //!   watched and stopped), used by `lsogp-sim demo`.
+//! - [`prior`]: prior means for the plants ([`prior::NominalArm`]: the arm's kinematics with
+//!   wrong link lengths), for `lsogp-sim run arm --prior nominal`.
 //! - [`output`] and [`plot`]: `iterations.csv`, `summary.json`, `latency.hgrm`, PNG plots.
 //!
 //! [`Plant`] bundles each experiment's settings (Table I and the documented controller gains).
@@ -38,6 +40,7 @@ pub mod open_loop;
 pub mod output;
 pub mod plants;
 pub mod plot;
+pub mod prior;
 pub mod runner;
 pub mod stream;
 

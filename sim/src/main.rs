@@ -91,6 +91,17 @@ struct RunArgs {
     /// joints' zero), `wheel-radius:F` (mecanum).
     #[arg(long, requires = "change_at", value_parser = str::parse::<lsogp_sim::change::PlantChange>)]
     change: Option<lsogp_sim::change::PlantChange>,
+    /// Start from a prior mean and learn the residual: `nominal` (arm only: its kinematics with
+    /// every link ±10 % off).
+    #[arg(long, value_enum)]
+    prior: Option<PriorArg>,
+}
+
+/// `--prior`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PriorArg {
+    /// The plant's nominal model with deliberately wrong parameters.
+    Nominal,
 }
 
 pub(crate) fn parse_goal(s: &str) -> Result<DVec3, String> {
@@ -154,7 +165,15 @@ fn run_one(
         progress: &mut |_| pb.inc(1),
         change: a.change_at.zip(a.change),
     };
-    let result = drive(&mut learner, &mut task, &cfg, plan)?.run;
+    let result = match a.prior {
+        None => drive(&mut learner, &mut task, &cfg, plan)?.run,
+        Some(PriorArg::Nominal) => {
+            let prior = lsogp_sim::prior::NominalArm::with_link_error(0.1);
+            let mut w = lsogp::WithPrior::new(learner, prior)
+                .context("--prior nominal: the arm's prior (7 → 3) does not fit this plant")?;
+            drive(&mut w, &mut task, &cfg, plan)?.run
+        }
+    };
     pb.finish_and_clear();
     let summary = write_run(dir, a.plant.name(), seed, &result, !a.no_plots)?;
     Ok((summary, result.latency))

@@ -169,3 +169,51 @@ fn run_with_change_writes_after_change_and_refuses_a_wrong_one_before_running() 
         .unwrap();
     assert!(!out.status.success());
 }
+
+#[test]
+fn run_with_the_nominal_prior_starts_from_the_prior_and_mecanum_has_none() {
+    let d = temp_dir("sim-prior");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-sim"))
+        .args([
+            "run",
+            "arm",
+            "--seed",
+            "0",
+            "--prior",
+            "nominal",
+            "--no-plots",
+            "--out",
+        ])
+        .arg(&d)
+        .output()
+        .unwrap();
+    succeeded(out, "lsogp-sim run arm --prior nominal");
+    // Before any sample the Jacobian is the prior's: ±10 % link errors, a small error; without
+    // the prior the untrained model's Jacobian is zero (relative error 1).
+    let csv = std::fs::read_to_string(d.join("iterations.csv")).unwrap();
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "jacobian_error").unwrap();
+    let first: f64 = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .nth(col)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(first < 0.2, "first Jacobian error with the prior: {first}");
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-sim"))
+        .args([
+            "run",
+            "mecanum",
+            "--prior",
+            "nominal",
+            "--no-plots",
+            "--out",
+        ])
+        .arg(d.join("mecanum"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
