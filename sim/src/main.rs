@@ -95,6 +95,10 @@ struct RunArgs {
     /// every link ±10 % off).
     #[arg(long, value_enum)]
     prior: Option<PriorArg>,
+    /// With --prior: the residual model's signal variance (the preset's 1 is for the whole
+    /// output; a residual of a prior with ±10 % links is about 0.1 m, variance 0.01).
+    #[arg(long, default_value_t = 0.01, requires = "prior")]
+    residual_signal_var: f64,
 }
 
 /// `--prior`.
@@ -127,9 +131,15 @@ fn run_one(
         (Some(_), Topology::Split) => PredictionMode::Blend,
         (Some(_), _) => PredictionMode::Nearest,
     });
+    let signal_var = if a.prior.is_some() {
+        a.residual_signal_var
+    } else {
+        preset.signal_var
+    };
     let params = lsogp::Params {
         prediction,
         topology,
+        signal_var,
         ..preset
     }
     .check()
