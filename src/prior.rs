@@ -3,9 +3,9 @@
 //! residual `y − m(x)`, and answers `μ(x) = m(x) + μ_r(x)` with the Jacobian
 //! `∂μ/∂x = ∂m/∂x + ∂μ_r/∂x`; the variance is the residual model's (the prior is taken as
 //! exact). Around the in-process learner the prior runs in process; around a transport's
-//! client (`lsogp_client::Client`) the client subtracts it before publishing and adds it back
-//! to the answers, so the service only ever sees residuals (and its `ctl predict` answers the
-//! residual).
+//! client (`lsogp_client::Client`) the wrapper, on the robot's side, subtracts it before the
+//! client publishes and adds it back to the answers, so the service only ever sees residuals
+//! (and its `ctl predict` answers the residual).
 //!
 //! No allocation after construction: the prior's mean and Jacobian go into buffers made once.
 
@@ -108,10 +108,14 @@ impl<L: Learner, P: PriorMean> WithPrior<L, P> {
         &self.prior
     }
 
-    /// Whether `x` fits the prior (else the call goes to the inner learner as it is, which
-    /// refuses it with its own typed error).
+    /// Whether `x` fits the prior and the inner learner still has the prior's dimensions (a
+    /// transport's learner may come back with others after a restart): else the call goes to
+    /// the inner learner as it is, which refuses it with its own typed error, or answers
+    /// without the prior, consistently for every call.
     fn fits(&self, x: &[f64]) -> bool {
         x.len() == self.prior.input_dim()
+            && self.inner.input_dim() == self.prior.input_dim()
+            && self.inner.output_dim() == self.prior.output_dim()
     }
 }
 

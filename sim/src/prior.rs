@@ -24,6 +24,7 @@ impl NominalArm {
     }
 }
 
+/// `x` must have 7 entries (what [`lsogp::WithPrior`] guarantees); a shorter one panics.
 impl lsogp::PriorMean for NominalArm {
     fn input_dim(&self) -> usize {
         7

@@ -216,4 +216,6 @@ fn run_with_the_nominal_prior_starts_from_the_prior_and_mecanum_has_none() {
         .output()
         .unwrap();
     assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("does not fit this plant"), "{err}");
 }
