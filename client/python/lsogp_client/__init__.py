@@ -18,6 +18,7 @@ from .client import (
     LsogpServiceNotFound,
     LsogpTimeout,
 )
+from .prior import WithPrior
 from . import wire
 
 __all__ = [
@@ -30,5 +31,6 @@ __all__ = [
     "LsogpIpcError",
     "LsogpCapacityError",
     "LsogpIngestTimeout",
+    "WithPrior",
     "wire",
 ]

@@ -221,6 +221,40 @@ class Fitting(unittest.TestCase):
             svc.stop()
 
 
+class Prior(unittest.TestCase):
+    def test_with_prior_learns_residuals_and_adds_the_prior_back(self):
+        svc = Service(unique("prior"), wait="event")
+        try:
+            c = lsogp_client.Client(svc.name, timeout=5.0, connect_timeout=30.0)
+            mean = lambda q: np.array([0.5 * math.sin(q[0]), 0.5 * math.sin(q[1]), 0.1 * q[6]])
+
+            def jac(q):
+                j = np.zeros((3, 7))
+                j[0, 0], j[1, 1], j[2, 6] = 0.5 * math.cos(q[0]), 0.5 * math.cos(q[1]), 0.1
+                return j
+
+            w = lsogp_client.WithPrior(c, mean, jac)
+            rng = np.random.default_rng(11)
+            xs = rng.uniform(-1.5, 1.5, (200, 7))
+            seq = 0
+            for q in xs[:100]:
+                seq = w.learn(q, arm_like(q))
+            w.learn_batch(xs[100:], np.array([arm_like(q) for q in xs[100:]]))
+            q = xs[3]
+            m, v = w.predict(q, min_learned_seq=seq)
+            # The service holds the residuals: ctl answers without the prior.
+            rust = svc.ctl("predict", ",".join(repr(float(v)) for v in q))
+            self.assertEqual(m.tolist(), (np.array(rust["mean"]) + mean(q)).tolist())
+            self.assertEqual(v.tolist(), rust["var"])
+            J = w.jacobian(q)
+            rj = svc.ctl("jacobian", ",".join(repr(float(v)) for v in q))
+            self.assertTrue(np.array_equal(J, np.array(rj["jacobian"]).reshape(3, 7) + jac(q)))
+            self.assertEqual(w.stats()["learned"], 200)  # the client's own method
+            c.close()
+        finally:
+            svc.stop()
+
+
 class Capacity(unittest.TestCase):
     def test_a_full_service_refuses_a_client_clearly_and_ctl_still_works(self):
         svc = Service(unique("full"), wait="spin", extra=("--max-clients", "1"))
