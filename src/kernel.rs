@@ -26,6 +26,19 @@ pub enum Precision {
     Full(Vec<f64>),
 }
 
+impl Precision {
+    /// Length-scales `1/√p`: one for `Identity` (1) and `Isotropic`, one per input for
+    /// `Diagonal`, none for `Full` (no per-input length-scale).
+    pub fn length_scales(&self) -> Vec<f64> {
+        match self {
+            Precision::Identity => vec![1.0],
+            Precision::Isotropic(p) => vec![1.0 / p.sqrt()],
+            Precision::Diagonal(d) => d.iter().map(|p| 1.0 / p.sqrt()).collect(),
+            Precision::Full(_) => Vec::new(),
+        }
+    }
+}
+
 /// A validated RBF kernel with its metric factor `W`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Kernel {

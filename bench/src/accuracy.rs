@@ -212,7 +212,7 @@ impl Stream {
 }
 
 /// nMSE averaged over the outputs.
-fn mean_nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> f64 {
+pub(crate) fn mean_nmse<P: AsRef<[f64]>, T: AsRef<[f64]>>(pred: &[P], truth: &[T]) -> f64 {
     let v = crate::data::nmse(pred, truth);
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
@@ -308,11 +308,7 @@ fn fit_stream(a: &Args, s: &Stream, points: usize) -> Result<(Params, FitRow)> {
         ..Default::default()
     };
     let f = lsogp::fit::fit(&preset(a, s), &x, &y, &settings).context("fitting")?;
-    let length_scales = match &f.params.precision {
-        lsogp::Precision::Diagonal(p) => p.iter().map(|p| 1.0 / p.sqrt()).collect(),
-        lsogp::Precision::Isotropic(p) => vec![1.0 / p.sqrt()],
-        _ => Vec::new(),
-    };
+    let length_scales = f.params.precision.length_scales();
     let row = FitRow {
         stream: s.tests[0].0.clone(),
         points: f.points,

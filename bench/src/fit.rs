@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use lsogp::fit::{fit, FitSettings, Subset};
-use lsogp::{Params, Precision};
+use lsogp::Params;
 use lsogp_service::dataset;
 
 /// `lsogp-bench fit`.
@@ -99,11 +99,7 @@ pub fn run(a: Args) -> Result<()> {
     f.params.check().context("the fitted parameters")?;
     let text = toml::to_string(&f.params).context("writing the parameters as TOML")?;
     std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
-    let length_scales: Vec<f64> = match &f.params.precision {
-        Precision::Diagonal(p) => p.iter().map(|p| 1.0 / p.sqrt()).collect(),
-        Precision::Isotropic(p) => vec![1.0 / p.sqrt()],
-        _ => Vec::new(),
-    };
+    let length_scales = f.params.precision.length_scales();
     println!(
         "{}",
         serde_json::json!({

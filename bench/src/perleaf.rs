@@ -63,11 +63,6 @@ struct Row {
     nmse_local_exact_leaf_params: f64,
 }
 
-fn mean_nmse(pred: &[Vec<f64>], truth: &[Vec<f64>]) -> f64 {
-    let v = crate::data::nmse(pred, truth);
-    v.iter().sum::<f64>() / v.len().max(1) as f64
-}
-
 /// The region (leaf index) of each point: the leaf holding its nearest basis point.
 fn regions(model: &Lsogp, xs: &[Vec<f64>]) -> Vec<usize> {
     let kernel = model.params().kernel();
@@ -189,9 +184,9 @@ fn run_stream(a: &Args, s: &Stream, rows: &mut Vec<Row>) -> Result<()> {
             stream: name.clone(),
             leaves,
             regions_fitted: fitted,
-            nmse_split_tree: mean_nmse(&tree, ty),
-            nmse_local_exact_global_params: mean_nmse(&pg, ty),
-            nmse_local_exact_leaf_params: mean_nmse(&po, ty),
+            nmse_split_tree: crate::accuracy::mean_nmse(&tree, ty),
+            nmse_local_exact_global_params: crate::accuracy::mean_nmse(&pg, ty),
+            nmse_local_exact_leaf_params: crate::accuracy::mean_nmse(&po, ty),
         });
         println!("{:?}", rows.last());
     }

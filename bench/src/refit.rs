@@ -74,8 +74,7 @@ fn nmse(
         predict(q, &mut est)?;
         pred.push(est.mean.clone());
     }
-    let v = crate::data::nmse(&pred, y);
-    Ok(v.iter().sum::<f64>() / v.len() as f64)
+    Ok(crate::accuracy::mean_nmse(&pred, y))
 }
 
 /// Run `refit`.

@@ -32,7 +32,7 @@ use std::time::Instant;
 
 use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
 use lsogp::fit::{FitSettings, Fitted};
-use lsogp::{Lsogp, Params, Precision, Workspace};
+use lsogp::{Lsogp, Params, Workspace};
 use lsogp_client::wire::{MAX_DX, MAX_DY};
 
 /// Samples the backlog holds: a refit that falls this far behind the stream is abandoned
@@ -431,17 +431,6 @@ fn rebuild(
         fitted,
         json,
     }))
-}
-
-/// Length-scales `1/√p_d` of a precision (for the log; none for a full matrix).
-pub(crate) fn length_scales(p: &Precision) -> Vec<f64> {
-    match p {
-        Precision::Identity => vec![1.0],
-        Precision::Isotropic(v) => vec![1.0 / v.sqrt()],
-        Precision::Diagonal(d) => d.iter().map(|v| 1.0 / v.sqrt()).collect(),
-        // A full precision has no per-input length-scale.
-        Precision::Full(_) => Vec::new(),
-    }
 }
 
 #[cfg(test)]

@@ -104,7 +104,7 @@ impl State {
                 self.fitted = true;
                 self.params_json = json;
                 tracing::info!(
-                    length_scales = ?crate::refit::length_scales(&f.params.precision),
+                    length_scales = ?f.params.precision.length_scales(),
                     signal_var = f.params.signal_var,
                     noise_std = ?f.params.noise_std,
                     log_likelihood = f.log_likelihood,
