@@ -187,6 +187,13 @@ pub trait Learner {
         true
     }
 
+    /// The model's surprise gauge ([`crate::Surprise`]: how well it predicted the samples it
+    /// learned; high while the model is wrong, so a control loop can slow down), or `None` if
+    /// the transport does not report it (the default). May cost a round trip.
+    fn surprise(&mut self) -> Result<Option<crate::Surprise>, Self::QueryError> {
+        Ok(None)
+    }
+
     /// Pick up the settings of a learner that was restarted (default: nothing to do).
     fn resync(&mut self) -> Result<(), Self::QueryError> {
         Ok(())
@@ -290,6 +297,10 @@ impl Learner for LocalLearner {
             leaves: self.model.leaf_count(),
             basis_points: self.model.basis_points(),
         })
+    }
+
+    fn surprise(&mut self) -> Result<Option<crate::Surprise>, PredictError> {
+        Ok(Some(self.model.surprise()))
     }
 
     fn learn(&mut self, x: &[f64], y: &[f64]) -> Result<u64, LearnError> {

@@ -85,11 +85,11 @@ pub use learner::{
     ErrorKind, Estimate, Learner, LearnerError, LocalLearner, ModelSize, QueryTiming,
 };
 pub use params::{
-    ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
+    ChildInit, Forgetting, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
 };
 pub use prior::{FnPrior, PriorMean, WithPrior};
 pub use sogp::LeafCounters;
-pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Workspace};
+pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Surprise, Workspace};
 
 #[doc(hidden)]
 pub mod __bench {

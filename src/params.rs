@@ -131,6 +131,57 @@ pub enum ChildInit {
     Rebuild,
 }
 
+/// How a local model forgets old data when the plant changes under it (the paper's future work,
+/// item 2). See [`crate::sogp`] ("Surprise and forgetting").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum Forgetting {
+    /// Never (the paper's behaviour, the default).
+    #[default]
+    None,
+    /// A change detector per leaf and one for the model: when the recent squared
+    /// standardised residuals of a leaf exceed [`Params::surprise_threshold`] times their
+    /// long-run level, the leaf takes one back-to-prior step (KRLS-T's forgetting, Van
+    /// Vaerenbergh et al. 2012) by [`Params::forget_step`]; when the model's do, every leaf
+    /// does. Each then waits a window before it judges again, and a leaf that forgot within
+    /// the last [`Params::surprise_reference`] samples replaces its least significant point
+    /// instead of splitting. A model whose old data still predict as well as they did never
+    /// forgets, so a stationary stream is left as it is.
+    Auto,
+    /// KRLS-T's back-to-prior forgetting on every sample a leaf learns, by
+    /// [`Params::forget_lambda`]: the leaf remembers about `1/(1 − λ)` of its samples, also on
+    /// a stationary stream.
+    BackToPrior,
+}
+
+impl std::fmt::Display for Forgetting {
+    /// The command-line and TOML spelling ([`std::str::FromStr`] reads it back).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::None => "none",
+            Self::Auto => "auto",
+            Self::BackToPrior => "back-to-prior",
+        })
+    }
+}
+
+impl std::str::FromStr for Forgetting {
+    type Err = String;
+
+    /// `none`, `auto` or `back-to-prior` (the command-line and TOML spelling).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(Self::None),
+            "auto" => Ok(Self::Auto),
+            "back-to-prior" => Ok(Self::BackToPrior),
+            _ => Err(format!(
+                "expected `none`, `auto` or `back-to-prior`, got {s:?}"
+            )),
+        }
+    }
+}
+
 /// Unchecked learner parameters. Fill in, then call [`Params::check`].
 ///
 /// Defaults (via [`Params::new`]) follow the paper's Table I: `P = I`, `s² = 1`, `ν = 0.01`,
@@ -193,6 +244,32 @@ pub struct Params {
     /// `(r / r_max)²` of one), the learner's own included. A split being built gets what the
     /// learner leaves, and at least one operation per call. Default 3.
     pub split_budget: usize,
+    /// How leaves forget old data. Default [`Forgetting::None`].
+    pub forgetting: Forgetting,
+    /// [`Forgetting::Auto`]: the factor `λ` in `[0, 1]` of the back-to-prior step a leaf takes
+    /// when its detector fires (`α ← √λ α`, `Ω ← λ Ω`; 0 discards what the leaf learned and
+    /// keeps its basis), and the model takes on every leaf when the model-wide one does.
+    /// Default 0.8 (bench/README.md, "A plant that changes").
+    pub forget_step: f64,
+    /// [`Forgetting::BackToPrior`]: the factor `λ` in `[0, 1]` of the back-to-prior step
+    /// taken after every sample a leaf learns, `α ← √λ α`, `Ω ← λ Ω` (the posterior mean
+    /// shrinks towards 0, the covariance grows towards the prior); a leaf then remembers about
+    /// `1/(1 − λ)` of its samples. Default 0.999.
+    pub forget_lambda: f64,
+    /// [`Forgetting::Auto`]: a leaf's detector fires when its recent surprise exceeds this
+    /// many times its long-run level (`> 1`). The level is the leaf's own, not 1: with the
+    /// paper's preset kernel a model is far more uncertain than it is wrong (`z²` about 0.02
+    /// on the arm) and its surprise after a change rises 40-fold while staying below 1.
+    /// Default 4.
+    pub surprise_threshold: f64,
+    /// Samples over which a leaf's recent surprise (its squared standardised residual
+    /// `(y − μ)²/(σ² + σ_ε²)`, 1 for a calibrated model) and its evidence for forgetting are
+    /// averaged, exponentially; also the samples between two back-to-prior steps of
+    /// [`Forgetting::Auto`]. Default 20.
+    pub surprise_window: u32,
+    /// Samples over which the long-run surprise is averaged (at least `surprise_window`).
+    /// Default 1000.
+    pub surprise_reference: u32,
 }
 
 impl Default for Params {
@@ -223,6 +300,12 @@ impl Params {
             child_init: ChildInit::Project,
             overlap: 0.2,
             split_budget: 3,
+            forgetting: Forgetting::None,
+            forget_step: 0.8,
+            forget_lambda: 0.999,
+            surprise_threshold: 4.0,
+            surprise_window: 20,
+            surprise_reference: 1000,
         }
     }
 
@@ -301,6 +384,32 @@ impl Params {
             });
         }
         positive("rebuild_drift", p.rebuild_drift)?;
+        for (name, value) in [
+            ("forget_step", p.forget_step),
+            ("forget_lambda", p.forget_lambda),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(ParamError::Interval {
+                    name,
+                    interval: "[0, 1]",
+                    value,
+                });
+            }
+        }
+        range("surprise_window", p.surprise_window as usize, 1, 1 << 24)?;
+        range(
+            "surprise_reference",
+            p.surprise_reference as usize,
+            p.surprise_window as usize,
+            1 << 24,
+        )?;
+        if !(p.surprise_threshold.is_finite() && p.surprise_threshold > 1.0) {
+            return Err(ParamError::Interval {
+                name: "surprise_threshold",
+                interval: "(1, ∞)",
+                value: p.surprise_threshold,
+            });
+        }
         let kernel = Kernel::new(p.input_dim, &p.precision, p.signal_var)?;
         let noise_var: Vec<f64> = (0..p.output_dim)
             .map(|j| {

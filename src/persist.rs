@@ -15,13 +15,15 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::RestoreError;
-use crate::params::Params;
+use crate::params::{ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology};
 use crate::repair::{Job, Phase, Repair};
+use crate::sogp::Surprise;
 use crate::sogp::{LeafCounters, Sogp};
 use crate::tree::{Gate, Lsogp, Node, NodeKind, SplitJob, NO_PARENT};
 
-/// Snapshot format version written by this build.
-pub const FORMAT_VERSION: u32 = 2;
+/// Snapshot format version written by this build (3: forgetting's parameters, every leaf's
+/// surprise and the model's; version 2 snapshots still restore).
+pub const FORMAT_VERSION: u32 = 3;
 const MAGIC: [u8; 5] = *b"LSOGP";
 
 #[derive(Serialize, Deserialize)]
@@ -49,20 +51,21 @@ struct GateRepr {
 
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-struct JobRepr {
+struct JobRepr<L> {
     leaf: u32,
     node: u32,
     threshold: f64,
     half_width: f64,
     dir: Vec<f64>,
-    children: Vec<LeafRepr>,
+    children: Vec<L>,
     next: [usize; 2],
     copying: bool,
 }
 
+/// A leaf as format 2 wrote it; format 3 adds its surprise ([`LeafRepr`]).
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-struct LeafRepr {
+struct LeafBase {
     r: usize,
     z: Vec<f64>,
     alpha: Vec<f64>,
@@ -81,6 +84,81 @@ struct LeafRepr {
 
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
+struct LeafRepr {
+    base: LeafBase,
+    surprise: Surprise,
+}
+
+impl From<LeafBase> for LeafRepr {
+    fn from(base: LeafBase) -> Self {
+        Self {
+            base,
+            surprise: Surprise::default(),
+        }
+    }
+}
+
+/// What format 3 adds at the end of the body.
+#[derive(Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+struct Extra {
+    surprise: Surprise,
+    forgotten: u64,
+}
+
+/// The parameters as format 2 wrote them (before forgetting's).
+#[derive(Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct ParamsV2 {
+    input_dim: usize,
+    output_dim: usize,
+    precision: Precision,
+    signal_var: f64,
+    noise_std: Vec<f64>,
+    nu: f64,
+    r_max: usize,
+    max_children: usize,
+    prune_after: usize,
+    prediction: PredictionMode,
+    topology: Topology,
+    min_residual: f64,
+    health_every: u32,
+    rebuild_drift: f64,
+    split_direction: SplitDirection,
+    child_init: ChildInit,
+    overlap: f64,
+    split_budget: usize,
+}
+
+impl From<ParamsV2> for Params {
+    /// Forgetting's parameters at their defaults (no forgetting, as format 2's models had).
+    fn from(p: ParamsV2) -> Self {
+        Self {
+            input_dim: p.input_dim,
+            output_dim: p.output_dim,
+            precision: p.precision,
+            signal_var: p.signal_var,
+            noise_std: p.noise_std,
+            nu: p.nu,
+            r_max: p.r_max,
+            max_children: p.max_children,
+            prune_after: p.prune_after,
+            prediction: p.prediction,
+            topology: p.topology,
+            min_residual: p.min_residual,
+            health_every: p.health_every,
+            rebuild_drift: p.rebuild_drift,
+            split_direction: p.split_direction,
+            child_init: p.child_init,
+            overlap: p.overlap,
+            split_budget: p.split_budget,
+            ..Params::new(p.input_dim, p.output_dim)
+        }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 struct RepairRepr {
     job: Option<(usize, u64, usize, Phase, usize)>,
     l: Vec<f64>,
@@ -90,12 +168,14 @@ struct RepairRepr {
     streak: u32,
 }
 
+/// The body: format 3 is `Body<Params, LeafRepr, Extra>`, format 2
+/// `Body<ParamsV2, LeafBase, ()>` (a unit encodes as nothing).
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-struct Body {
-    params: Params,
+struct Body<P, L, E> {
+    params: P,
     nodes: Vec<NodeRepr>,
-    leaves: Vec<LeafRepr>,
+    leaves: Vec<L>,
     sum: Vec<f64>,
     centre: Vec<f64>,
     count: Vec<u64>,
@@ -106,8 +186,46 @@ struct Body {
     repair: RepairRepr,
     gates: Vec<GateRepr>,
     gate_dir: Vec<f64>,
-    job: Option<JobRepr>,
+    job: Option<JobRepr<L>>,
     retired: LeafCounters,
+    #[serde(default)]
+    extra: E,
+}
+
+type BodyV3 = Body<Params, LeafRepr, Extra>;
+type BodyV2 = Body<ParamsV2, LeafBase, ()>;
+
+impl From<BodyV2> for BodyV3 {
+    fn from(b: BodyV2) -> Self {
+        let leaves = |v: Vec<LeafBase>| v.into_iter().map(LeafRepr::from).collect();
+        Self {
+            params: b.params.into(),
+            nodes: b.nodes,
+            leaves: leaves(b.leaves),
+            sum: b.sum,
+            centre: b.centre,
+            count: b.count,
+            learned: b.learned,
+            spawned: b.spawned,
+            depth: b.depth,
+            query_clamps: b.query_clamps,
+            repair: b.repair,
+            gates: b.gates,
+            gate_dir: b.gate_dir,
+            job: b.job.map(|j| JobRepr {
+                leaf: j.leaf,
+                node: j.node,
+                threshold: j.threshold,
+                half_width: j.half_width,
+                dir: j.dir,
+                children: leaves(j.children),
+                next: j.next,
+                copying: j.copying,
+            }),
+            retired: b.retired,
+            extra: Extra::default(),
+        }
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -143,7 +261,7 @@ fn leaf_repr(l: &Sogp) -> LeafRepr {
     for o in 0..l.n_omega {
         omega.extend(packed(&l.omega[o * c2..(o + 1) * c2], l.cap, l.r));
     }
-    LeafRepr {
+    let base = LeafBase {
         r: l.r,
         z: l.z[..l.r * l.dx].to_vec(),
         alpha: l.alpha[..l.r * l.dy].to_vec(),
@@ -156,15 +274,23 @@ fn leaf_repr(l: &Sogp) -> LeafRepr {
         baseline: l.baseline.to_bits(),
         baseline_generation: l.baseline_generation,
         counters: l.counters,
+    };
+    LeafRepr {
+        base,
+        surprise: l.surprise,
     }
 }
 
 /// A leaf from its representation, every length and value checked.
 fn leaf_from(
-    l: LeafRepr,
+    repr: LeafRepr,
     (dx, dy, no): (usize, usize, usize),
     cap_limit: usize,
 ) -> Result<Sogp, RestoreError> {
+    let LeafRepr { base: l, surprise } = repr;
+    if !surprise_ok(&surprise) {
+        return Err(RestoreError::Corrupt("leaf surprise"));
+    }
     let r = l.r;
     let ok = r < cap_limit
         && l.z.len() == r * dx
@@ -197,11 +323,20 @@ fn leaf_from(
     s.baseline = f64::from_bits(l.baseline);
     s.baseline_generation = l.baseline_generation;
     s.counters = l.counters;
+    s.surprise = surprise;
     Ok(s)
 }
 
+/// Surprise averages are finite and non-negative, and `since ≤ seen`.
+fn surprise_ok(s: &Surprise) -> bool {
+    [s.recent, s.long, s.last]
+        .iter()
+        .all(|v| v.is_finite() && *v >= 0.0)
+        && s.since <= s.seen
+}
+
 impl Lsogp {
-    fn to_body(&self) -> Body {
+    fn to_body(&self) -> BodyV3 {
         let nodes = self
             .nodes
             .iter()
@@ -269,11 +404,18 @@ impl Lsogp {
                 next: j.next,
                 copying: j.copying,
             }),
+            extra: Extra {
+                surprise: self.surprise,
+                forgotten: self.forgotten,
+            },
         }
     }
 
-    fn from_body(b: Body) -> Result<Self, RestoreError> {
+    fn from_body(b: BodyV3) -> Result<Self, RestoreError> {
         use RestoreError::Corrupt;
+        if !surprise_ok(&b.extra.surprise) {
+            return Err(Corrupt("model surprise"));
+        }
         let params = b.params.check()?;
         let (dx, dy, no) = (params.input_dim(), params.output_dim(), params.n_omega);
         let cap_limit = params.params().r_max + 1;
@@ -384,7 +526,7 @@ impl Lsogp {
                     return Err(Corrupt("split job"));
                 }
                 let parent_r = leaves[j.leaf as usize].r;
-                let copied_ok = j.children.iter().all(|c| c.r <= parent_r);
+                let copied_ok = j.children.iter().all(|c| c.base.r <= parent_r);
                 if j.next.iter().any(|&n| n > parent_r) || !copied_ok {
                     return Err(Corrupt("split job progress"));
                 }
@@ -431,6 +573,8 @@ impl Lsogp {
             .collect();
         m.gate_dir = b.gate_dir;
         m.retired = b.retired;
+        m.surprise = b.extra.surprise;
+        m.forgotten = b.extra.forgotten;
         if let Some((job, dir)) = job {
             m.job = Some(job);
             m.job_dir = dir;
@@ -514,14 +658,17 @@ impl Lsogp {
         if h.magic != MAGIC {
             return Err(RestoreError::Format("bad magic".into()));
         }
-        if h.version != FORMAT_VERSION {
-            return Err(RestoreError::Version {
-                expected: FORMAT_VERSION,
-                got: h.version,
-            });
-        }
-        let body: Body =
-            postcard::from_bytes(rest).map_err(|e| RestoreError::Format(e.to_string()))?;
+        let format = |e: postcard::Error| RestoreError::Format(e.to_string());
+        let body: BodyV3 = match h.version {
+            FORMAT_VERSION => postcard::from_bytes(rest).map_err(format)?,
+            2 => postcard::from_bytes::<BodyV2>(rest).map_err(format)?.into(),
+            got => {
+                return Err(RestoreError::Version {
+                    expected: FORMAT_VERSION,
+                    got,
+                })
+            }
+        };
         Self::from_body(body)
     }
 
@@ -542,14 +689,18 @@ impl Lsogp {
         if env.format != "lsogp" {
             return Err(RestoreError::Format(format!("format is {:?}", env.format)));
         }
-        if env.version != FORMAT_VERSION {
-            return Err(RestoreError::Version {
-                expected: FORMAT_VERSION,
-                got: env.version,
-            });
-        }
-        let body: Body = serde_json::from_str(env.model.get())
-            .map_err(|e| RestoreError::Format(e.to_string()))?;
+        let format = |e: serde_json::Error| RestoreError::Format(e.to_string());
+        let text = env.model.get();
+        let body: BodyV3 = match env.version {
+            FORMAT_VERSION => serde_json::from_str(text).map_err(format)?,
+            2 => serde_json::from_str::<BodyV2>(text).map_err(format)?.into(),
+            got => {
+                return Err(RestoreError::Version {
+                    expected: FORMAT_VERSION,
+                    got,
+                })
+            }
+        };
         Self::from_body(body)
     }
 

@@ -190,6 +190,10 @@ impl<L: Learner, P: PriorMean> Learner for WithPrior<L, P> {
     fn fetch_model_size(&mut self) -> Result<Option<ModelSize>, Self::QueryError> {
         self.inner.fetch_model_size()
     }
+    /// The residual model's gauge: its surprise at `y − m(x)`, which is the surprise at `y`.
+    fn surprise(&mut self) -> Result<Option<crate::Surprise>, Self::QueryError> {
+        self.inner.surprise()
+    }
     fn available(&mut self) -> bool {
         self.inner.available()
     }

@@ -37,6 +37,18 @@
 //! (`Q`, `Ω`) per leaf. [`crate::Lsogp::drift`] measures the full drift and
 //! [`crate::Lsogp::rebuild`] rebuilds on demand. `Ω` cannot be rebuilt (the projected data
 //! are gone): predictive variances are clamped to `[0, s²]`, with the clamps counted.
+//!
+//! **Surprise and forgetting** (the paper's future work, item 2). Each assessment also gives
+//! the sample's squared standardised residual `z² = (1/d_y) Σⱼ (yⱼ − μⱼ)²/(σⱼ² + σ_εⱼ²)`
+//! (`= −qⱼ²/rⱼ` from Eqs. 4, 7, before the sample is learned). A leaf keeps a recent and a
+//! long-run exponential average of it (`Surprise`). Forgetting is KRLS-T's back-to-prior
+//! step (Van Vaerenbergh et al. 2012): the posterior over the basis, mean `Kα` and covariance
+//! `K + KΩK`, becomes `√λ Kα` and `λ(K + KΩK) + (1 − λ)K`, which is `α ← √λ α`, `Ω ← λ Ω`
+//! (`Q` unchanged), `O(R²)` (`Sogp::forget`). [`crate::Forgetting::BackToPrior`] takes it
+//! after every sample a leaf learns; [`crate::Forgetting::Auto`] when the leaf's recent
+//! average exceeds `surprise_threshold` times its long-run one (`Surprise::fires`), at most
+//! once per `surprise_window` samples; the tree does the same with the model's averages and
+//! then steps every leaf ([`crate::Lsogp::forget`]).
 
 use crate::kernel::Kernel;
 use crate::linalg::{dot, nan_max, spd_inverse, sym_swap, symv, syr, syr2};
@@ -94,6 +106,55 @@ impl LeafCounters {
     }
 }
 
+/// A leaf's surprise at the samples it learns: exponential averages of the squared
+/// standardised residual `z² = (1/d_y) Σⱼ (yⱼ − μⱼ)²/(σⱼ² + σ_εⱼ²)` of each sample it assessed,
+/// before learning it (1 on average for a calibrated model). See the module docs.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub(crate) struct Surprise {
+    /// Average `z²` over the last `surprise_window` samples since the last back-to-prior step
+    /// (exponential).
+    pub recent: f64,
+    /// Average `z²` over the last `surprise_reference` samples (exponential).
+    pub long: f64,
+    /// `z²` of the last sample assessed.
+    pub last: f64,
+    /// Samples observed.
+    pub seen: u64,
+    /// Samples observed since the last back-to-prior step (the recent average restarts there).
+    pub since: u64,
+    /// Back-to-prior steps taken.
+    pub forgets: u64,
+}
+
+impl Surprise {
+    /// Take one sample's `z²` into the averages (a non-finite one is ignored). The first
+    /// samples are averaged evenly, so an average starts at its data, not at 0.
+    pub fn observe(&mut self, z2: f64, window: u32, reference: u32) {
+        if !z2.is_finite() {
+            return;
+        }
+        self.seen += 1;
+        self.since += 1;
+        self.recent += (z2 - self.recent) / (self.since as f64).min(f64::from(window));
+        self.long += (z2 - self.long) / (self.seen as f64).min(f64::from(reference));
+        self.last = z2;
+    }
+
+    /// [`crate::Forgetting::Auto`]'s change detector: a full window since the last step, and
+    /// a recent average above `threshold` times the long-run level. The level is the leaf's
+    /// own, not 1 (see [`crate::Params::surprise_threshold`]).
+    pub fn fires(&self, threshold: f64, window: u32) -> bool {
+        self.since >= u64::from(window) && self.high(threshold)
+    }
+
+    /// Whether the recent average exceeds `threshold` times the long-run level now.
+    pub fn high(&self, threshold: f64) -> bool {
+        self.seen > 0 && self.recent > threshold * self.long
+    }
+}
+
 /// Result of assessing a datum against a leaf.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Assessment {
@@ -103,6 +164,8 @@ pub(crate) struct Assessment {
     pub gamma: f64,
     /// Significance `e = maxⱼ |qⱼ| γ` (Eq. 12).
     pub e: f64,
+    /// Squared standardised residual, mean over outputs ([`Surprise`]).
+    pub z2: f64,
 }
 
 /// Scratch space for learning, sized once for `r_max + 1` points.
@@ -116,6 +179,10 @@ pub(crate) struct LearnScratch {
     pub t: Vec<f64>,
     /// `q` per output (Eq. 4).
     pub q: Vec<f64>,
+    /// `z²` of the sample being learned against the leaf that learns it (NaN if none did).
+    pub z2: f64,
+    /// Back-to-prior steps taken while learning the current sample.
+    pub forgets: u64,
     /// `r` per `Ω` (Eq. 7).
     pub r: Vec<f64>,
     pub cap: usize,
@@ -130,6 +197,8 @@ impl LearnScratch {
             u: vec![0.0; cap],
             t: vec![0.0; cap],
             q: vec![0.0; dy],
+            z2: f64::NAN,
+            forgets: 0,
             r: vec![0.0; n_omega],
             cap,
         }
@@ -172,6 +241,8 @@ pub(crate) struct Sogp {
     pub baseline_generation: u64,
     /// History counters.
     pub counters: LeafCounters,
+    /// Surprise at the samples learned, and forgetting.
+    pub surprise: Surprise,
 }
 
 impl PartialEq for Sogp {
@@ -196,6 +267,7 @@ impl PartialEq for Sogp {
             && self.last_residual.to_bits() == o.last_residual.to_bits()
             && self.baseline.to_bits() == o.baseline.to_bits()
             && self.baseline_generation == o.baseline_generation
+            && self.surprise == o.surprise
             && bits(&self.z[..self.r * self.dx]) == bits(&o.z[..o.r * o.dx])
             && bits(&self.alpha[..self.r * self.dy]) == bits(&o.alpha[..o.r * o.dy])
             && bits(&self.y[..self.r * self.dy]) == bits(&o.y[..o.r * o.dy])
@@ -225,6 +297,7 @@ impl Sogp {
             baseline: 0.0,
             baseline_generation: 0,
             counters: LeafCounters::default(),
+            surprise: Surprise::default(),
         }
     }
 
@@ -324,13 +397,14 @@ impl Sogp {
                 *qj += ki * a;
             }
         }
-        let mut qmax = 0.0f64;
+        let (mut qmax, mut z2) = (0.0f64, 0.0);
         for j in 0..dy {
             let o = if self.n_omega == 1 { 0 } else { j };
-            // q = (y − μ)/(σ² + σ_ε²) = −r (y − μ).
+            // q = (y − μ)/(σ² + σ_ε²) = −r (y − μ), so (y − μ)²/(σ² + σ_ε²) = −q²/r.
             let qj = -sc.r[o] * (y[j] - sc.q[j]);
             sc.q[j] = qj;
             qmax = nan_max(qmax, qj.abs());
+            z2 -= qj * qj / sc.r[o];
         }
         symv(&self.q, self.cap, r, k, &mut sc.beta[..r]);
         let gamma = kxx - dot(k, &sc.beta[..r]);
@@ -338,6 +412,7 @@ impl Sogp {
             kxx,
             gamma,
             e: qmax * gamma,
+            z2: z2 / dy as f64,
         }
     }
 
@@ -389,6 +464,27 @@ impl Sogp {
         }
         self.apply_projection(sc);
         self.counters.projected += 1;
+    }
+
+    /// KRLS-T's back-to-prior step (Van Vaerenbergh et al. 2012, in this leaf's
+    /// parametrisation): the posterior over the basis, mean `K α` and covariance
+    /// `K + K Ω K` (Eqs. 2, 5), becomes mean `√λ K α` and covariance `λ(K + KΩK) + (1 − λ) K`,
+    /// that is `α ← √λ α`, `Ω ← λ Ω`; `Q` is unchanged. `O(R²)`, no allocation.
+    pub fn forget(&mut self, lambda: f64) {
+        let (r, dy, cap) = (self.r, self.dy, self.cap);
+        let root = lambda.sqrt();
+        for a in &mut self.alpha[..r * dy] {
+            *a *= root;
+        }
+        for o in 0..self.n_omega {
+            let blk = &mut self.omega[o * cap * cap..(o + 1) * cap * cap];
+            for i in 0..r {
+                for w in &mut blk[i * cap..i * cap + i + 1] {
+                    *w *= lambda;
+                }
+            }
+        }
+        self.surprise.forgets += 1;
     }
 
     /// Score of basis point `i` (Eq. 13): `maxⱼ |αᵢⱼ| / Qᵢᵢ`.
@@ -553,7 +649,8 @@ impl Sogp {
         true
     }
 
-    /// Initialise an empty leaf with its first datum (Algorithm 1, step 2).
+    /// Initialise an empty leaf with its first datum (Algorithm 1, step 2); returns its
+    /// assessment against the prior.
     pub fn init_with(
         &mut self,
         kern: &Kernel,
@@ -561,10 +658,42 @@ impl Sogp {
         zq: &[f64],
         y: &[f64],
         sc: &mut LearnScratch,
-    ) {
+    ) -> Assessment {
         debug_assert_eq!(self.r, 0);
         let a = self.assess(kern, noise_var, zq, y, sc);
         self.add(zq, y, &a, sc);
+        a
+    }
+
+    /// After this leaf learned a sample whose assessment gave `z2`: take it into the leaf's
+    /// [`Surprise`] and, if `may_forget` and the forgetting rule says so, take one
+    /// back-to-prior step ([`Sogp::forget`]), counted in `sc.forgets`.
+    pub fn after_learning(
+        &mut self,
+        z2: f64,
+        p: &crate::Params,
+        may_forget: bool,
+        sc: &mut LearnScratch,
+    ) {
+        self.surprise
+            .observe(z2, p.surprise_window, p.surprise_reference);
+        if !may_forget {
+            return;
+        }
+        let lambda = match p.forgetting {
+            crate::Forgetting::None => return,
+            crate::Forgetting::Auto => {
+                if !self.surprise.fires(p.surprise_threshold, p.surprise_window) {
+                    return;
+                }
+                // The recent average starts over on what follows the step.
+                self.surprise.since = 0;
+                p.forget_step
+            }
+            crate::Forgetting::BackToPrior => p.forget_lambda,
+        };
+        self.forget(lambda);
+        sc.forgets += 1;
     }
 
     /// Forget every basis point and counter, keeping the allocated buffers (a pooled leaf
@@ -577,6 +706,17 @@ impl Sogp {
         self.baseline = 0.0;
         self.baseline_generation = 0;
         self.counters = LeafCounters::default();
+        self.surprise = Surprise::default();
+    }
+
+    /// [`Sogp::clear`] for a child of `parent`'s split: it goes on judging surprise from its
+    /// parent's history (its own step count starts at 0).
+    pub fn restart_from(&mut self, parent: &Sogp) {
+        self.clear();
+        self.surprise = Surprise {
+            forgets: 0,
+            ..parent.surprise
+        };
     }
 
     /// Grow the buffers (keeping the points held) to a capacity of at least `n`, up to the

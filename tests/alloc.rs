@@ -198,3 +198,38 @@ fn the_prior_wrapper_adds_no_allocation() {
         "learn, predict or jacobian through the prior allocated {n} times"
     );
 }
+
+#[test]
+fn learning_through_a_change_with_forgetting_never_allocates_once_leaves_are_reserved() {
+    use lsogp::Forgetting;
+    for forgetting in [Forgetting::Auto, Forgetting::BackToPrior] {
+        let p = Params {
+            r_max: 40,
+            prune_after: 20,
+            forgetting,
+            forget_lambda: 0.995,
+            ..Params::new(7, 3)
+        };
+        let mut m = Lsogp::new(p.check().unwrap());
+        let mut r = rng(16);
+        feed(&mut m, &mut r, 500, 2.0, 0.01);
+        m.reserve_leaves(300);
+        let mut samples = fresh_samples(&mut r, 4000);
+        // The plant changes half way: every output changes sign.
+        for (_, y) in &mut samples[2000..] {
+            y.iter_mut().for_each(|v| *v = -*v);
+        }
+        let start = allocs();
+        for (x, y) in &samples {
+            m.learn(x, y).unwrap();
+        }
+        m.forget(0.5);
+        let n = allocs() - start;
+        let s = m.stats().surprise;
+        assert_eq!(n, 0, "{forgetting:?}: learn allocated {n} times ({s:?})");
+        assert!(
+            s.forgetting_steps > m.leaf_count() as u64,
+            "{forgetting:?}: no step"
+        );
+    }
+}

@@ -81,7 +81,7 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
     assert!(matches!(
         Lsogp::from_bytes(&v1),
         Err(RestoreError::Version {
-            expected: 2,
+            expected: 3,
             got: 1
         })
     ));
@@ -91,11 +91,11 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
         Lsogp::from_bytes(&bad_magic),
         Err(RestoreError::Format(_))
     ));
-    let json = m.to_json().replacen("\"version\":2", "\"version\":9", 1);
+    let json = m.to_json().replacen("\"version\":3", "\"version\":9", 1);
     assert!(matches!(
         Lsogp::from_json(&json),
         Err(RestoreError::Version {
-            expected: 2,
+            expected: 3,
             got: 9
         })
     ));
@@ -144,4 +144,41 @@ fn a_snapshot_whose_nodes_do_not_match_its_topology_is_refused() {
         Lsogp::from_json(&forged),
         Err(RestoreError::Corrupt(_))
     ));
+}
+
+#[test]
+fn format_2_snapshots_restore_and_answer_as_a_model_learned_today() {
+    // Written by the build before forgetting (commit b1742c2): the paper's tree after 300
+    // samples (binary), and the split tree in the middle of a split after 805 (JSON).
+    let tree = Lsogp::from_bytes(include_bytes!("fixtures/v2-tree.bin")).unwrap();
+    let p = Params {
+        noise_std: vec![0.01, 0.02, 0.03],
+        ..small_tree(5, 3, 25, 4)
+    };
+    let mut today = Lsogp::new(p.check().unwrap());
+    feed(&mut today, &mut rng(11), 300, 2.0, 0.02);
+    assert_eq!(tree.params(), today.params());
+    assert_same_answers(&tree, &today, 4);
+    let split = Lsogp::from_json(include_str!("fixtures/v2-split.json")).unwrap();
+    assert!(split.split_in_progress());
+    let mut today = Lsogp::new(
+        Params {
+            r_max: 30,
+            ..Params::new(2, 1)
+        }
+        .check()
+        .unwrap(),
+    );
+    let mut r = rng(12);
+    for _ in 0..805 {
+        feed(&mut today, &mut r, 1, 2.0, 0.02);
+    }
+    assert_same_answers(&split, &today, 5);
+    // Restored with forgetting off and a fresh gauge; they learn on as today's models do.
+    assert_eq!(split.params().params().forgetting, lsogp::Forgetting::None);
+    assert_eq!(split.stats().surprise.forgetting_steps, 0);
+    let (mut a, mut b) = (split, today);
+    feed(&mut a, &mut rng(13), 300, 2.0, 0.02);
+    feed(&mut b, &mut rng(13), 300, 2.0, 0.02);
+    assert_same_answers(&a, &b, 6);
 }

@@ -9,6 +9,7 @@ mod conformance;
 mod drift;
 mod exact_gp;
 mod fit;
+mod forgetting;
 mod gradients;
 mod learner;
 mod persist;

@@ -54,6 +54,9 @@ pub struct Args {
     /// uniformly from [-π, π]⁷, every sample new: the add-and-remove path, the worst case).
     #[arg(long, default_value = "trajectory")]
     input: String,
+    /// How leaves forget (`Params::forgetting`): `none`, `auto` or `back-to-prior`.
+    #[arg(long, default_value = "none", value_parser = str::parse::<lsogp::Forgetting>)]
+    forgetting: lsogp::Forgetting,
 }
 
 /// End-effector position of a 7-joint chain whose joint axes cycle z, y, x (links 0.15 m).
@@ -160,6 +163,7 @@ pub fn run(a: Args) -> Result<()> {
         } else {
             a.topology
         },
+        forgetting: a.forgetting,
         ..Params::arm()
     }
     .check()?;

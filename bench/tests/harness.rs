@@ -165,35 +165,53 @@ fn accuracy_with_fit_points_runs_the_fitted_parameters_beside_the_preset() {
 #[test]
 fn drift_tests_every_learner_on_the_changed_arm() {
     let d = temp_dir("harness-drift");
-    let out = bench(
-        &[
-            "drift",
-            "--before",
-            "400",
-            "--after",
-            "300",
-            "--test-points",
-            "100",
-        ],
-        &d,
-    );
+    let small = [
+        "drift",
+        "--before",
+        "400",
+        "--after",
+        "300",
+        "--test-points",
+        "100",
+    ];
+    let out = bench(&[&small[..], &["--told", "0.8"]].concat(), &d);
     succeeded(out, "lsogp-bench drift");
-    let rows = rows(d.join("drift.json"));
-    assert_eq!(rows.len(), 4);
-    let nmse = |learner: &str, on: &str| {
-        rows.iter()
+    let all = rows(d.join("drift.json"));
+    assert_eq!(all.len(), 6);
+    let row = |learner: &str, on: &str| {
+        all.iter()
             .find(|r| r["learner"] == learner && r["trained_on"].as_str().unwrap().starts_with(on))
-            .unwrap()["nmse_mean"]
-            .as_f64()
             .unwrap()
+            .clone()
     };
+    let nmse = |learner: &str, on: &str| row(learner, on)["nmse_mean"].as_f64().unwrap();
+    let (none, auto) = (
+        "LSOGP (split blend), forgetting none",
+        "LSOGP (split blend), forgetting auto",
+    );
     // Old data that contradicts the changed arm does harm: the model of the new samples alone
-    // is the better one.
+    // is the better one; forgetting takes back part of the harm, and so does being told.
     assert!(nmse("exact GP", "the post") < nmse("exact GP", "everything"));
-    assert!(nmse("LSOGP (split blend)", "the post") < nmse("LSOGP (split blend)", "everything"));
-    for r in &rows {
+    assert!(nmse(none, "the post") < nmse(none, "everything"));
+    assert!(nmse(auto, "everything") < nmse(none, "everything"));
+    assert!(nmse(none, "everything, told") < nmse(none, "everything"));
+    assert!(row(auto, "everything")["forgets"].as_u64().unwrap() > 0);
+    assert_eq!(row(none, "everything")["forgets"].as_u64(), Some(0));
+    for r in &all {
         assert!(r["nmse_mean"].as_f64().unwrap().is_finite(), "{r}");
     }
+    // Nothing changes: auto takes no step and answers as without forgetting.
+    let s = d.join("stationary");
+    let out = bench(&[&small[..], &["--stationary"]].concat(), &s);
+    succeeded(out, "lsogp-bench drift --stationary");
+    let rows = rows(s.join("drift.json"));
+    let of = |learner: &str| {
+        rows.iter()
+            .find(|r| r["learner"] == learner && r["trained_on"] == "everything")
+            .unwrap()
+    };
+    assert_eq!(of(auto)["forgets"].as_u64(), Some(0));
+    assert_eq!(of(auto)["nmse"], of(none)["nmse"]);
     // A change the arm has no part for is refused.
     let out = Command::new(env!("CARGO_BIN_EXE_lsogp-bench"))
         .args(["drift", "--change", "wheel-radius:0.5", "--out"])

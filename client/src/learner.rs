@@ -77,14 +77,24 @@ impl Learner for Client {
 
     /// A `stats` round trip, with the per-call timeout raised to at least a second for it.
     fn fetch_model_size(&mut self) -> Result<Option<ModelSize>, ClientError> {
-        let saved = self.timeout;
-        self.timeout = saved.max(Duration::from_secs(1));
-        let stats = self.stats();
-        self.timeout = saved;
-        let s = stats?;
+        let s = self.slow_stats()?;
         Ok(Some(ModelSize {
             leaves: s.leaves as usize,
             basis_points: s.basis_points as usize,
+        }))
+    }
+
+    /// From a `stats` round trip (the per-call timeout raised to at least a second for it).
+    fn surprise(&mut self) -> Result<Option<lsogp::Surprise>, ClientError> {
+        let s = self.slow_stats()?;
+        Ok(Some(lsogp::Surprise {
+            recent: s.surprise_recent,
+            long: s.surprise_long,
+            last: s.surprise_last,
+            worst_leaf: s.surprise_worst_leaf,
+            surprised_leaves: s.surprised_leaves as usize,
+            forgetting_steps: s.forgetting_steps,
+            model_forgets: s.model_forgets,
         }))
     }
 
@@ -123,5 +133,17 @@ impl Learner for Client {
 
     fn set_call_timeout(&mut self, timeout: Duration) {
         self.timeout = timeout;
+    }
+}
+
+impl Client {
+    /// [`Client::stats`] with the per-call timeout raised to at least a second (a stats
+    /// answer walks the tree).
+    fn slow_stats(&mut self) -> Result<crate::wire::WireStats, ClientError> {
+        let saved = self.timeout;
+        self.timeout = saved.max(Duration::from_secs(1));
+        let stats = self.stats();
+        self.timeout = saved;
+        stats
     }
 }

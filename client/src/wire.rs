@@ -6,9 +6,9 @@ use iceoryx2::prelude::*;
 
 /// Protocol version carried by every message. A mismatch is answered with
 /// [`Status::BadVersion`] (requests) or counted as rejected (samples); a client built for
-/// another version whose payload sizes differ (version 2's `Response` was 4416 bytes) cannot
-/// open the services at all (iceoryx2 compares the type details).
-pub const PROTOCOL_VERSION: u32 = 3;
+/// another version whose payload sizes differ (version 2's `Response` was 4416 bytes, version
+/// 3's 4432) cannot open the services at all (iceoryx2 compares the type details).
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Largest input dimension on the wire.
 pub const MAX_DX: usize = 32;
 /// Largest output dimension on the wire.
@@ -449,6 +449,23 @@ pub struct WireStats {
     /// Streams dropped from the service's table to keep it within `--max-streams` (the one
     /// that sent least recently goes first).
     pub evicted_streams: u64,
+    /// The model's surprise gauge ([`lsogp::Surprise`], stats responses only): the mean
+    /// squared standardised residual of the samples learned, over about the last
+    /// `surprise_window` of them (1 for a calibrated model; high while the model is wrong).
+    pub surprise_recent: f64,
+    /// The same over about the last `surprise_reference` samples.
+    pub surprise_long: f64,
+    /// The same for the last sample learned.
+    pub surprise_last: f64,
+    /// The largest recent surprise of any leaf.
+    pub surprise_worst_leaf: f64,
+    /// Leaves whose recent surprise exceeds `surprise_threshold` times their long-run level
+    /// now (the leaves the model is wrong in).
+    pub surprised_leaves: u64,
+    /// Back-to-prior steps of single leaves so far (a model-wide one counts one per leaf).
+    pub forgetting_steps: u64,
+    /// Model-wide back-to-prior steps so far.
+    pub model_forgets: u64,
 }
 
 /// The answer to a [`Request`].
@@ -542,7 +559,7 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 18 * 8);
+        assert_eq!(size_of::<WireStats>(), 25 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(IngestHeader, stream_id), 24);
         assert_eq!(offset_of!(IngestHeader, first_seq), 32);
@@ -552,15 +569,15 @@ mod layout {
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8
         );
         assert_eq!(
             offset_of!(Response, learn_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8 + 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8 + 8
         );
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 18 * 8 + 16
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8 + 16
         );
     }
 }

@@ -43,7 +43,9 @@ fn program() -> (BTreeMap<String, usize>, String) {
         WireStats {
             received, learned, rejected, dropped, requests, bad_requests, leaves, basis_points,
             depth, uptime_ns, input_dim, output_dim, request_p50_ns, request_p99_ns,
-            request_max_ns, wait_mode, duplicates, evicted_streams,
+            request_max_ns, wait_mode, duplicates, evicted_streams, surprise_recent,
+            surprise_long, surprise_last, surprise_worst_leaf, surprised_leaves,
+            forgetting_steps, model_forgets,
         }
         Response {
             version, status, kind, dx, dy, text_len, learned_total, stream_seq, server_ns, mean,

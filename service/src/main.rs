@@ -236,6 +236,13 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
                     "p99": s.request_p99_ns as f64 / 1e3,
                     "max": s.request_max_ns as f64 / 1e3,
                 },
+                "surprise": {
+                    "recent": s.surprise_recent, "long": s.surprise_long,
+                    "last": s.surprise_last, "worst_leaf": s.surprise_worst_leaf,
+                    "surprised_leaves": s.surprised_leaves,
+                    "forgetting_steps": s.forgetting_steps,
+                    "model_forgets": s.model_forgets,
+                },
             });
             println!("{j}");
         }

@@ -36,6 +36,7 @@ pub mod clock;
 pub mod control;
 pub mod demo;
 pub mod dynamics;
+pub mod fresh;
 pub mod open_loop;
 pub mod output;
 pub mod plants;

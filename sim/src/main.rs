@@ -2,8 +2,9 @@
 //! to the learner service over IPC.
 //!
 //! - `lsogp-sim run mecanum|arm [--seed N] [--seeds N] [--goal a,b,c] [--max-iterations N]
-//!   [--out DIR] [--predict nearest|mixture:K|blend] [--topology tree|split|single]`: in
-//!   process.
+//!   [--out DIR] [--predict nearest|mixture:K|blend] [--topology tree|split|single]
+//!   [--change-at N --change KIND [--fresh-at-change]] [--forgetting none|auto|back-to-prior]
+//!   [--prior nominal]`: in process.
 //! - `lsogp-sim stream mecanum|arm --service NAME --rate-hz HZ [--seed N] [--seeds N]
 //!   [--duration S | --until-goal] [--open-loop] [--out DIR]`: over IPC at a fixed rate.
 //! - `lsogp-sim demo`: start the service as a child, run both tasks through it, print a table.
@@ -91,6 +92,14 @@ struct RunArgs {
     /// joints' zero), `wheel-radius:F` (mecanum).
     #[arg(long, requires = "change_at", value_parser = str::parse::<lsogp_sim::change::PlantChange>)]
     change: Option<lsogp_sim::change::PlantChange>,
+    /// With --change-at: the learner forgets everything at the change and learns the changed
+    /// plant from scratch (the "fresh model" baseline forgetting is measured against).
+    #[arg(long, requires = "change_at", conflicts_with = "prior")]
+    fresh_at_change: bool,
+    /// How the learner forgets old data: `none` (the paper, the default), `auto` or
+    /// `back-to-prior` (`Params::forgetting`).
+    #[arg(long, value_parser = str::parse::<lsogp::Forgetting>)]
+    forgetting: Option<lsogp::Forgetting>,
     /// Start from a prior mean and learn the residual: `nominal` (arm only: its kinematics with
     /// every link ±10 % off).
     #[arg(long, value_enum)]
@@ -140,6 +149,7 @@ fn run_one(
         prediction,
         topology,
         signal_var,
+        forgetting: a.forgetting.unwrap_or(preset.forgetting),
         ..preset
     }
     .check()
@@ -176,6 +186,11 @@ fn run_one(
         change: a.change_at.zip(a.change),
     };
     let result = match a.prior {
+        None if a.fresh_at_change => {
+            let at = a.change_at.unwrap_or(0);
+            let mut fresh = lsogp_sim::fresh::FreshAt::new(learner, at);
+            drive(&mut fresh, &mut task, &cfg, plan)?.run
+        }
         None => drive(&mut learner, &mut task, &cfg, plan)?.run,
         Some(PriorArg::Nominal) => {
             let prior = lsogp_sim::prior::NominalArm::with_link_error(0.1);

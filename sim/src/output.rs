@@ -90,6 +90,10 @@ pub struct Summary {
     /// With a plant change (`--change-at`): the goal that followed it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub after_change: Option<crate::change::AfterChange>,
+    /// The learner's surprise gauge at the end of the run (`lsogp::Surprise`: how well it
+    /// predicted its samples, and the forgetting steps it took), if it reports one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surprise: Option<lsogp::Surprise>,
 }
 
 impl Summary {
@@ -112,6 +116,7 @@ impl Summary {
         let last = r.iterations.last();
         Self {
             after_change: r.after_change,
+            surprise: r.surprise,
             task: task.to_string(),
             seed,
             reached: r.reached,

@@ -129,6 +129,8 @@ pub struct RunResult {
     /// With a plant change ([`Plan::change`]): when it happened and how the goal that
     /// followed it went.
     pub after_change: Option<AfterChange>,
+    /// The learner's surprise gauge at the end ([`Learner::surprise`]), if it reports one.
+    pub surprise: Option<lsogp::Surprise>,
 }
 
 /// Why a run stopped early.
@@ -567,6 +569,8 @@ where
             last.basis_points = s.basis_points;
         }
     }
+    // Outside the timed loop too (over IPC a stats round trip).
+    let surprise = learner.surprise().ok().flatten();
     let (deadline_misses, skipped_slots) = clock.misses();
     Ok(LoopResult {
         run: RunResult {
@@ -596,6 +600,7 @@ where
             iterations,
             latency,
             parts,
+            surprise,
         },
         deadline_misses,
         skipped_slots,

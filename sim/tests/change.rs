@@ -219,3 +219,63 @@ fn run_with_the_nominal_prior_starts_from_the_prior_and_mecanum_has_none() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("does not fit this plant"), "{err}");
 }
+
+#[test]
+fn run_with_forgetting_or_a_fresh_model_reports_the_gauge_and_forgets() {
+    let d = temp_dir("sim-forgetting");
+    let run = |extra: &[&str], dir: &str| -> serde_json::Value {
+        let out = Command::new(env!("CARGO_BIN_EXE_lsogp-sim"))
+            .args(["run", "arm", "--seed", "0", "--change-at", "300"])
+            .args(["--change", "joint-offset:0.4", "--no-plots"])
+            .args(extra)
+            .args(["--out"])
+            .arg(d.join(dir))
+            .output()
+            .unwrap();
+        succeeded(out, "lsogp-sim run --change");
+        serde_json::from_str(&std::fs::read_to_string(d.join(dir).join("summary.json")).unwrap())
+            .unwrap()
+    };
+    let none = run(&[], "none");
+    let auto = run(&["--forgetting", "auto"], "auto");
+    let fresh = run(&["--fresh-at-change"], "fresh");
+    for s in [&none, &auto, &fresh] {
+        assert_keys(
+            &s["surprise"],
+            &[
+                "recent",
+                "long",
+                "last",
+                "worst_leaf",
+                "surprised_leaves",
+                "forgetting_steps",
+                "model_forgets",
+            ],
+        );
+        assert!(s["surprise"]["recent"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    assert_eq!(none["surprise"]["forgetting_steps"], 0);
+    // Seed 0: the recalibration shows in the model's surprise, and the model forgets.
+    assert!(
+        auto["surprise"]["model_forgets"].as_u64().unwrap() >= 1,
+        "{auto}"
+    );
+    // The fresh model starts over at the change: one basis point after the first iteration
+    // of the changed plant (iter 301 in iterations.csv), where the others keep theirs.
+    let points_at_301 = |dir: &str| -> u64 {
+        let csv = std::fs::read_to_string(d.join(dir).join("iterations.csv")).unwrap();
+        let mut lines = csv.lines();
+        let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = head.iter().position(|h| *h == "basis_points").unwrap();
+        let row = lines.find(|l| l.starts_with("301,")).unwrap();
+        row.split(',').nth(col).unwrap().parse().unwrap()
+    };
+    assert_eq!(points_at_301("fresh"), 1);
+    assert!(points_at_301("none") > 1);
+    // --fresh-at-change needs a change.
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-sim"))
+        .args(["run", "arm", "--fresh-at-change"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}

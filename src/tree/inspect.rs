@@ -7,6 +7,34 @@ use super::{Lsogp, Node, NodeKind, NO_PARENT};
 use crate::params::Topology;
 use crate::sogp::{LeafCounters, Sogp};
 
+/// The surprise gauge (see [`Stats::surprise`]): how well the model predicted the samples it
+/// learned. `z²` is a sample's squared standardised residual, the mean over outputs of
+/// `(yⱼ − μⱼ)²/(σⱼ² + σ_εⱼ²)` with the mean and latent variance of the leaf that learned it,
+/// taken before learning it: about 1 for a model that predicts as well as its variance says,
+/// far above 1 while the model is wrong (a plant that changed, a region never seen with an
+/// overconfident model). A control loop can slow down while `recent` is high.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Surprise {
+    /// Mean `z²` over about the last `surprise_window` samples (exponential).
+    pub recent: f64,
+    /// Mean `z²` over about the last `surprise_reference` samples (exponential).
+    pub long: f64,
+    /// `z²` of the last sample learned (0 before the first).
+    pub last: f64,
+    /// The largest recent mean `z²` of any leaf.
+    pub worst_leaf: f64,
+    /// Leaves whose recent surprise exceeds `surprise_threshold` times their own long-run
+    /// level now: the leaves the model is wrong in (under [`crate::Forgetting::Auto`], those
+    /// forgetting, a step per `surprise_window` samples while it lasts).
+    pub surprised_leaves: usize,
+    /// Back-to-prior steps taken by single leaves so far ([`crate::Forgetting`]; a
+    /// model-wide step counts one per leaf).
+    pub forgetting_steps: u64,
+    /// Model-wide back-to-prior steps ([`crate::Forgetting::Auto`]'s model-wide detector).
+    pub model_forgets: u64,
+}
+
 /// Model-wide statistics (see [`Lsogp::stats`]).
 #[derive(Debug, Clone, Default, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
@@ -38,9 +66,29 @@ pub struct Stats {
     pub repairs_abandoned: u64,
     /// Heap bytes held by the model.
     pub heap_bytes: usize,
+    /// The surprise gauge, model-wide and per leaf (summarised).
+    pub surprise: Surprise,
 }
 
 impl Lsogp {
+    /// The surprise gauge alone (what [`Lsogp::stats`] reports in `surprise`), `O(leaves)`.
+    pub fn surprise(&self) -> Surprise {
+        let p = self.params.params();
+        let mut surprise = Surprise {
+            recent: self.surprise.recent,
+            long: self.surprise.long,
+            last: self.surprise.last,
+            forgetting_steps: self.forgotten,
+            model_forgets: self.surprise.forgets,
+            ..Surprise::default()
+        };
+        for l in &self.leaves {
+            surprise.worst_leaf = surprise.worst_leaf.max(l.surprise.recent);
+            surprise.surprised_leaves += usize::from(l.surprise.high(p.surprise_threshold));
+        }
+        surprise
+    }
+
     /// Model-wide statistics.
     pub fn stats(&self) -> Stats {
         // Leaves replaced by their children left their counts in `retired`.
@@ -73,6 +121,7 @@ impl Lsogp {
             repairs_installed: self.repair.installed,
             repairs_abandoned: self.repair.abandoned,
             heap_bytes: heap + 8 * (self.repair.l.capacity() + self.repair.x.capacity()),
+            surprise: self.surprise(),
         }
     }
 
@@ -84,6 +133,33 @@ impl Lsogp {
             .iter()
             .map(|l| l.drift(&self.params.kernel))
             .fold(0.0, crate::linalg::nan_max)
+    }
+
+    /// Forget now, everywhere: one back-to-prior step ([`crate::Forgetting`]) by `lambda` in
+    /// `[0, 1]` (clamped; NaN forgets nothing) on every leaf, the children of a split being
+    /// built included, `O(Σ R²)`; `0` forgets every value learned and keeps the basis points
+    /// and the tree. For a change the caller knows of (a tool change, a payload picked up).
+    /// A split still copying its parent starts the copy over. Every leaf's recent surprise,
+    /// and the model's, start over.
+    pub fn forget(&mut self, lambda: f64) {
+        let lambda = if lambda.is_nan() {
+            1.0
+        } else {
+            lambda.clamp(0.0, 1.0)
+        };
+        let children = match self.job.as_mut() {
+            Some(j) if !j.copying => &mut j.children[..],
+            _ => &mut [],
+        };
+        for l in self.leaves.iter_mut().chain(children.iter_mut()) {
+            l.forget(lambda);
+            l.surprise.since = 0;
+            self.forgotten += 1;
+        }
+        self.surprise.since = 0;
+        if let Some(li) = self.job.as_ref().map(|j| j.leaf as usize) {
+            self.restart_copy_of(li);
+        }
     }
 
     /// Rebuild `Q = K(X_R,X_R)⁻¹` from scratch (Cholesky) in every leaf, `O(Σ R³)`. Returns the
@@ -285,6 +361,14 @@ impl LeafView<'_> {
     pub fn omega(&self, o: usize) -> Option<Vec<f64>> {
         let c2 = self.leaf.cap * self.leaf.cap;
         (o < self.leaf.n_omega).then(|| self.compact(&self.leaf.omega[o * c2..(o + 1) * c2]))
+    }
+    /// The leaf's recent and long-run mean squared standardised residual ([`Surprise`]).
+    pub fn surprise(&self) -> (f64, f64) {
+        (self.leaf.surprise.recent, self.leaf.surprise.long)
+    }
+    /// Back-to-prior steps this leaf took ([`crate::Forgetting`]).
+    pub fn forgetting_steps(&self) -> u64 {
+        self.leaf.surprise.forgets
     }
     /// `α`, `R × d_y` row-major.
     pub fn alpha(&self) -> Vec<f64> {

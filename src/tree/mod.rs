@@ -61,7 +61,7 @@ mod split;
 
 #[cfg(feature = "serde")]
 pub(crate) use gate::Gate;
-pub use inspect::{Cut, LeafView, Stats};
+pub use inspect::{Cut, LeafView, Stats, Surprise};
 pub use predict::Workspace;
 #[cfg(feature = "serde")]
 pub(crate) use split::SplitJob;
@@ -131,6 +131,12 @@ pub struct Lsogp {
     pub(crate) job_dir: Vec<f64>,
     /// Counters of the leaves that splits replaced.
     pub(crate) retired: crate::sogp::LeafCounters,
+    /// The model's surprise: each sample's `z²` against the leaf that learned it (for a
+    /// split tree's sample, the learner leaf); its `forgets` counts the model-wide
+    /// back-to-prior steps ([`crate::Forgetting::Auto`]).
+    pub(crate) surprise: crate::sogp::Surprise,
+    /// Back-to-prior steps of single leaves, model-wide ones included.
+    pub(crate) forgotten: u64,
     /// Spare leaf buffers (not model state).
     pool: Vec<Sogp>,
     split_scratch: split::SplitScratch,
@@ -158,6 +164,8 @@ impl Clone for Lsogp {
             job: self.job.clone(),
             job_dir: self.job_dir.clone(),
             retired: self.retired,
+            surprise: self.surprise,
+            forgotten: self.forgotten,
             pool: Vec::new(),
             split_scratch: self.split_scratch.clone(),
             scratch: self.scratch.clone(),
@@ -185,6 +193,8 @@ impl PartialEq for Lsogp {
             && self.job == o.job
             && (self.job.is_none() || self.job_dir == o.job_dir)
             && self.retired == o.retired
+            && self.surprise == o.surprise
+            && self.forgotten == o.forgotten
     }
 }
 
@@ -216,6 +226,8 @@ impl Lsogp {
             job: None,
             job_dir: vec![0.0; dx],
             retired: crate::sogp::LeafCounters::default(),
+            surprise: crate::sogp::Surprise::default(),
+            forgotten: 0,
             pool: Vec::with_capacity(4),
             split_scratch: split::SplitScratch::new(cap, dx),
             params,
@@ -286,9 +298,23 @@ impl Lsogp {
                 value: x[index],
             }));
         }
+        self.scratch.z2 = f64::NAN;
         let outcome = self.learn_metric(&zq, y);
         self.zq = zq;
         self.learned = self.learned.wrapping_add(1);
+        let p = self.params.params();
+        self.surprise
+            .observe(self.scratch.z2, p.surprise_window, p.surprise_reference);
+        self.forgotten += std::mem::take(&mut self.scratch.forgets);
+        // The model-wide detector: a change every leaf feels (a payload, a recalibration)
+        // shows in the model's surprise long before each leaf has seen a window of it.
+        if p.forgetting == crate::Forgetting::Auto
+            && self.surprise.fires(p.surprise_threshold, p.surprise_window)
+        {
+            let step = p.forget_step;
+            self.forget(step);
+            self.surprise.forgets += 1;
+        }
         Ok(outcome)
     }
 
@@ -310,7 +336,9 @@ impl Lsogp {
         let nv = &self.params.noise_var;
         let leaf = &mut self.leaves[li];
         if leaf.r == 0 {
-            leaf.init_with(kern, nv, zq, y, &mut self.scratch);
+            let a = leaf.init_with(kern, nv, zq, y, &mut self.scratch);
+            self.scratch.z2 = a.z2;
+            leaf.after_learning(a.z2, self.params.params(), false, &mut self.scratch);
             self.add_to_path(node, zq, 1.0);
             return LearnOutcome::Added;
         }
@@ -325,8 +353,11 @@ impl Lsogp {
                 return LearnOutcome::Skipped;
             }
         }
+        self.scratch.z2 = a.z2;
         let significant = a.gamma >= min_res * a.kxx && a.e > nu;
         let outcome = if significant && topo == Topology::Tree && leaf.r >= r_max {
+            // The full leaf does not learn the sample (a new leaf does), but it was surprised.
+            leaf.after_learning(a.z2, self.params.params(), false, &mut self.scratch);
             self.spawn(node, li, zq, y);
             self.repair.step(&mut self.leaves, &self.params.kernel);
             return LearnOutcome::Spawned;
@@ -355,6 +386,7 @@ impl Lsogp {
                 _ => break,
             }
         }
+        self.leaves[li].after_learning(a.z2, self.params.params(), true, &mut self.scratch);
         if topo == Topology::Single {
             while self.leaves[li].r > r_max {
                 let leaf = &mut self.leaves[li];

@@ -178,7 +178,11 @@ fn learn_into(
     let cost = |leaf: &Sogp| leaf.r.max(1) * leaf.r.max(1);
     *ops += cost(leaf);
     if leaf.r == 0 {
-        leaf.init_with(cx.kern, cx.nv, zq, y, sc);
+        let a = leaf.init_with(cx.kern, cx.nv, zq, y, sc);
+        if !readd {
+            sc.z2 = a.z2;
+            leaf.after_learning(a.z2, p, false, sc);
+        }
         changed(zq, 1.0);
         return Step::Added;
     }
@@ -191,12 +195,21 @@ fn learn_into(
             return Step::Skipped;
         }
     }
+    // A rebuilt child replays its parent's points: not a sample, not a surprise.
+    if !readd {
+        sc.z2 = a.z2;
+    }
     let room = a.gamma >= p.min_residual * a.kxx;
     let significant = room && (readd || a.e > p.nu);
     *ops += cost(leaf);
     let step = if significant && leaf.r >= p.r_max {
         match when_full {
-            WhenFull::Report => return Step::Full,
+            WhenFull::Report => {
+                // The sample goes to the children of a split (or, if the leaf has no cut, back
+                // here under `Force`, which observes it a second time: rare).
+                leaf.after_learning(a.z2, p, false, sc);
+                return Step::Full;
+            }
             WhenFull::Project => {
                 leaf.project(sc);
                 Step::Projected
@@ -237,6 +250,10 @@ fn learn_into(
                 _ => break,
             }
         }
+    }
+    if !readd {
+        // A splitting parent (prune = false) keeps its state: its children copy it.
+        leaf.after_learning(a.z2, p, prune, sc);
     }
     step
 }
@@ -283,8 +300,18 @@ impl Lsogp {
         // While a split is being built, the splitting leaf projects (its children mirror it)
         // and another full leaf adds a significant datum and drops its least significant
         // point, as one SOGP does, so a region the robot enters meanwhile is learned.
-        let when_full = if self.job.is_none() {
+        // Under `Forgetting::Auto`, a leaf that forgot within the last `surprise_reference`
+        // samples replaces its least significant point instead of splitting: its old points
+        // carry what it forgot, and splitting it would only spread the new data thinner.
+        let p = self.params.params();
+        let leaf = &self.leaves[li];
+        let recently_forgot = p.forgetting == crate::Forgetting::Auto
+            && leaf.surprise.forgets > 0
+            && leaf.surprise.since < u64::from(p.surprise_reference);
+        let when_full = if self.job.is_none() && !recently_forgot {
             WhenFull::Report
+        } else if self.job.is_none() {
+            WhenFull::Force
         } else if is_parent {
             WhenFull::Project
         } else {
@@ -306,6 +333,8 @@ impl Lsogp {
                 step = self.learn_leaf(node, li, zq, y, WhenFull::Force, true, &mut spent);
             }
         }
+        // The sample's surprise is the learner leaf's, whatever the children make of it.
+        let z2 = self.scratch.z2;
         let copying = self.job.as_ref().is_some_and(|j| j.copying);
         let fed = spent
             + if (is_parent || started) && copying {
@@ -318,7 +347,7 @@ impl Lsogp {
                         if clean {
                             child.apply_projection(&self.scratch);
                         } else {
-                            child.clear();
+                            child.restart_from(&self.leaves[li]);
                         }
                     }
                 }
@@ -338,6 +367,7 @@ impl Lsogp {
         {
             self.repair.start(li, &self.leaves[li]);
         }
+        self.scratch.z2 = z2;
         let outcome = match step {
             _ if started => LearnOutcome::Split,
             Step::Added => LearnOutcome::Added,
@@ -437,7 +467,7 @@ impl Lsogp {
         };
         let mut children = [take(), take()];
         for child in &mut children {
-            child.clear();
+            child.restart_from(parent);
             child.ensure_cap(parent.cap);
         }
         self.job = Some(SplitJob {
@@ -739,7 +769,7 @@ impl Lsogp {
         if let Some(job) = self.job.as_mut() {
             if job.copying && job.leaf as usize == li {
                 for child in &mut job.children {
-                    child.clear();
+                    child.restart_from(&self.leaves[li]);
                 }
             }
         }

@@ -341,6 +341,27 @@ pub fn model_size_matches<F: Fixture>(f: &mut F) {
     }
 }
 
+/// [`Learner::surprise`], where the learner reports it, equals the reference's gauge bit for
+/// bit (the same samples, the same assessments).
+pub fn surprise_matches<F: Fixture>(f: &mut F) {
+    let (dx, dy) = dims(f);
+    let mut r = reference(f);
+    let mut data = Data::new(9, dx, dy);
+    let last = feed(f.learner(), &mut r, &mut data, 300);
+    let mut out = Estimate::new(dx, dy);
+    f.learner()
+        .predict(&data.x(), Some(last), &mut out)
+        .unwrap();
+    let want = r.model().surprise();
+    assert!(want.recent > 0.0 && want.long > 0.0, "{want:?}");
+    let got = f.learner().surprise().unwrap();
+    assert_eq!(
+        got,
+        Some(want),
+        "the learner's surprise against the reference's"
+    );
+}
+
 /// The time a learner reports a query was held is part of the query's own round trip.
 pub fn timing_stays_within_the_round_trip<F: Fixture>(f: &mut F) {
     let (dx, dy) = dims(f);
@@ -450,6 +471,7 @@ macro_rules! __conformance_module {
                 sequence_ahead_is_refused,
                 empty_model_answers_the_prior,
                 model_size_matches,
+                surprise_matches,
                 timing_stays_within_the_round_trip,
                 $($extra,)*
             );

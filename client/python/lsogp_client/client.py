@@ -501,10 +501,17 @@ class Client:
                 break
         return json.loads(text.decode("utf-8"))
 
-    def stats(self) -> Dict[str, int]:
-        """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...)."""
+    def stats(self) -> Dict[str, float]:
+        """The service's counters (``received``, ``learned``, ``dropped``, ``leaves``, ...; ints)
+        and the model's surprise gauge (``surprise_recent``, ``surprise_long``,
+        ``surprise_last``, ``surprise_worst_leaf``: floats, the mean squared standardised
+        residual of the samples learned, about 1 for a calibrated model and high while it is
+        wrong; ``surprised_leaves``, ``forgetting_steps``, ``model_forgets``: ints)."""
         r = self._call(wire.KIND_STATS)
-        return {name: int(getattr(r.stats, name)) for name, _ in wire.WireStats._fields_}
+        return {
+            name: (float if kind is ctypes.c_double else int)(getattr(r.stats, name))
+            for name, kind in wire.WireStats._fields_
+        }
 
     def close(self) -> None:
         """Release the ports, the services and the node (also done when the client is

@@ -41,13 +41,15 @@ class Layouts(unittest.TestCase):
         self.assertEqual(ctypes.sizeof(wire.Request), 296)
         self.assertEqual(wire.Request.wait_ns.offset, 32)
         self.assertEqual(wire.Request.x.offset, 40)
-        self.assertEqual(ctypes.sizeof(wire.WireStats), 144)
+        self.assertEqual(ctypes.sizeof(wire.WireStats), 200)
+        self.assertEqual(wire.WireStats.surprise_recent.offset, 144)
+        self.assertEqual(wire.WireStats.model_forgets.offset, 192)
         self.assertEqual(wire.Response.mean.offset, 48)
         self.assertEqual(wire.Response.jacobian.offset, 176)
         self.assertEqual(wire.Response.var_grad.offset, 2224)
         self.assertEqual(wire.Response.stats.offset, 4272)
-        self.assertEqual(wire.Response.held_ns.offset, 4416)
-        self.assertEqual(ctypes.sizeof(wire.Response), 4432)
+        self.assertEqual(wire.Response.held_ns.offset, 4472)
+        self.assertEqual(ctypes.sizeof(wire.Response), 4488)
         self.assertEqual(ctypes.sizeof(wire.BatchHeader), 40)
         self.assertEqual(wire.BatchHeader.server_ns.offset, 32)
         self.assertEqual(ctypes.sizeof(wire.IngestHeader), 80)
@@ -76,6 +78,13 @@ class Conformance(unittest.TestCase):
             for key in ("received", "learned", "rejected", "dropped", "leaves", "basis_points",
                         "depth", "input_dim", "output_dim"):
                 self.assertEqual(mine[key], rust[key], key)
+            # The surprise gauge: floats, the same as ctl's, positive once samples are learned.
+            for key in ("recent", "long", "last", "worst_leaf"):
+                self.assertIsInstance(mine["surprise_" + key], float)
+                self.assertEqual(mine["surprise_" + key], rust["surprise"][key], key)
+            self.assertGreater(mine["surprise_recent"], 0.0)
+            for key in ("surprised_leaves", "forgetting_steps", "model_forgets"):
+                self.assertEqual(mine[key], rust["surprise"][key], key)
             qs = rng.uniform(-1.5, 1.5, (12, 7))
             for q in qs:
                 text = ",".join(repr(float(v)) for v in q)

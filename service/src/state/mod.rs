@@ -213,6 +213,13 @@ impl State {
             request_p50_ns: self.request_ns.value_at_quantile(0.5),
             request_p99_ns: self.request_ns.value_at_quantile(0.99),
             request_max_ns: self.request_ns.max(),
+            surprise_recent: st.surprise.recent,
+            surprise_long: st.surprise.long,
+            surprise_last: st.surprise.last,
+            surprise_worst_leaf: st.surprise.worst_leaf,
+            surprised_leaves: st.surprise.surprised_leaves as u64,
+            forgetting_steps: st.surprise.forgetting_steps,
+            model_forgets: st.surprise.model_forgets,
             ..self.counters_only()
         }
     }
