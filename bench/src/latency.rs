@@ -117,7 +117,7 @@ fn paced(
 }
 
 /// As [`time_calls`], optionally paced at `rate_hz` ([`paced`]).
-fn time_calls_at<L: Learner>(
+pub(crate) fn time_calls_at<L: Learner>(
     l: &mut L,
     xs: &[[f64; 7]],
     calls: usize,
@@ -139,7 +139,11 @@ where
     })
 }
 
-fn write_hgrm(dir: &std::path::Path, name: &str, h: &hdrhistogram::Histogram<u64>) -> Result<()> {
+pub(crate) fn write_hgrm(
+    dir: &std::path::Path,
+    name: &str,
+    h: &hdrhistogram::Histogram<u64>,
+) -> Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("{name}.hgrm")))?);
     lsogp_sim::output::write_hgrm(h, &mut f)?;
     std::io::Write::flush(&mut f)?;

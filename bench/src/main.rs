@@ -55,6 +55,8 @@ mod report;
 mod scaling;
 mod soak;
 mod stream;
+#[cfg(feature = "zenoh")]
+mod zlatency;
 
 use clap::{Parser, Subcommand};
 
@@ -85,6 +87,9 @@ enum Cmd {
     Stream(stream::Args),
     /// Spawn lsogp-service and measure predict/jacobian round trips over IPC.
     Latency(latency::Args),
+    /// Round trips over Zenoh against iceoryx2, and a Zenoh sample stream (feature `zenoh`).
+    #[cfg(feature = "zenoh")]
+    ZenohLatency(zlatency::Args),
     /// Update/predict time, nMSE and memory as T grows: LSOGP against SOGP, the exact GP,
     /// the full online GP and friedrich, in one process.
     Scaling(scaling::Args),
@@ -113,6 +118,8 @@ fn main() -> anyhow::Result<()> {
         Cmd::Drift(a) => drift::run(a),
         Cmd::Stream(a) => stream::run(a),
         Cmd::Latency(a) => latency::run(a).map(|_| ()),
+        #[cfg(feature = "zenoh")]
+        Cmd::ZenohLatency(a) => zlatency::run(a),
         Cmd::Scaling(a) => scaling::run(&a).map(|_| ()),
         Cmd::Accuracy(a) => accuracy::run(&a).map(|_| ()),
         Cmd::Report(a) => report::run(&a),

@@ -79,7 +79,7 @@ pub(crate) fn mix(mut z: u64) -> u64 {
     (z ^ (z >> 31)).max(1)
 }
 
-fn random_stream_id() -> u64 {
+pub(crate) fn random_stream_id() -> u64 {
     // Process id, time and an address mixed through splitmix64: unique enough per client.
     let t = Instant::now();
     let nanos = std::time::SystemTime::now()
@@ -90,7 +90,7 @@ fn random_stream_id() -> u64 {
 
 /// The model's dimensions from a `stats` answer, refused beyond the wire's limits (a sample
 /// or request could not carry them).
-fn wire_dims(s: &WireStats) -> Result<(usize, usize), ClientError> {
+pub(crate) fn wire_dims(s: &WireStats) -> Result<(usize, usize), ClientError> {
     let (dx, dy) = (s.input_dim as usize, s.output_dim as usize);
     if dx > MAX_DX || dy > MAX_DY {
         return Err(ClientError::Protocol(format!(
@@ -440,22 +440,8 @@ impl Client {
             Some(resp) => self.last = *resp.payload(),
             None => return Err(ClientError::Timeout(self.timeout)),
         }
-        match Status::from_u32(self.last.status) {
-            Some(Status::Ok) => Ok(&self.last),
-            // A service restarted with another model: the input check against its dimensions.
-            Some(Status::DimensionMismatch) => {
-                Err(ClientError::Input(lsogp::InputError::Dimension {
-                    which: lsogp::Which::Input,
-                    expected: self.last.dx as usize,
-                    got: x.len(),
-                }))
-            }
-            Some(Status::Timeout) => Err(ClientError::Timeout(self.timeout)),
-            Some(reason) => Err(ClientError::Rejected { reason }),
-            None => Err(ClientError::Rejected {
-                reason: Status::Failed,
-            }),
-        }
+        status_of(&self.last, x.len(), self.timeout)?;
+        Ok(&self.last)
     }
 
     /// Predict `n = xs.len() / d_x` points (`xs` row-major, `n ≤ 1024`) in one request on
@@ -543,20 +529,6 @@ impl Client {
         }
     }
 
-    pub(crate) fn fill(&self, out: &mut Estimate, grads: bool) {
-        let (dx, dy) = (self.last.dx as usize, self.last.dy as usize);
-        let r = &self.last;
-        for j in 0..dy.min(out.mean.len()) {
-            out.mean[j] = r.mean[j];
-            out.var[j] = r.var[j];
-        }
-        if grads {
-            let n = (dx * dy).min(out.jacobian.len());
-            out.jacobian[..n].copy_from_slice(&r.jacobian[..n]);
-            out.var_grad[..n].copy_from_slice(&r.var_grad[..n]);
-        }
-    }
-
     pub(crate) fn query(
         &mut self,
         kind: Kind,
@@ -573,7 +545,40 @@ impl Client {
         }
         lsogp::check_input(x, self.dims.0)?;
         self.call(kind, x, after)?;
-        self.fill(out, kind == Kind::Jacobian);
+        fill(&self.last, out, kind == Kind::Jacobian);
         Ok(())
+    }
+}
+
+/// A response's status as the result of the call that sent `x_len` inputs, with the call's
+/// `timeout` for [`ClientError::Timeout`] (one mapping for every transport).
+pub(crate) fn status_of(r: &Response, x_len: usize, timeout: Duration) -> Result<(), ClientError> {
+    match Status::from_u32(r.status) {
+        Some(Status::Ok) => Ok(()),
+        // A service restarted with another model: the input check against its dimensions.
+        Some(Status::DimensionMismatch) => Err(ClientError::Input(lsogp::InputError::Dimension {
+            which: lsogp::Which::Input,
+            expected: r.dx as usize,
+            got: x_len,
+        })),
+        Some(Status::Timeout) => Err(ClientError::Timeout(timeout)),
+        Some(reason) => Err(ClientError::Rejected { reason }),
+        None => Err(ClientError::Rejected {
+            reason: Status::Failed,
+        }),
+    }
+}
+
+/// Copy a response's answer into `out` (with the gradients for a Jacobian).
+pub(crate) fn fill(r: &Response, out: &mut Estimate, grads: bool) {
+    let (dx, dy) = (r.dx as usize, r.dy as usize);
+    for j in 0..dy.min(out.mean.len()) {
+        out.mean[j] = r.mean[j];
+        out.var[j] = r.var[j];
+    }
+    if grads {
+        let n = (dx * dy).min(out.jacobian.len());
+        out.jacobian[..n].copy_from_slice(&r.jacobian[..n]);
+        out.var_grad[..n].copy_from_slice(&r.var_grad[..n]);
     }
 }

@@ -96,6 +96,10 @@ pub enum ClientError {
         /// Why the next request failed.
         cause: Box<ClientError>,
     },
+    /// A Zenoh operation failed (feature `zenoh`); the source is Zenoh's own error.
+    #[cfg(feature = "zenoh")]
+    #[error("zenoh: {0}")]
+    Zenoh(#[source] Box<dyn std::error::Error + Send + Sync>),
     /// A control connection ([`crate::Client::connect_control`]) publishes no samples and makes no
     /// batch predictions; it learns through [`crate::Client::learn_batch`] only.
     #[error("{0} is not available on a control connection (use Client::connect)")]
@@ -113,6 +117,8 @@ impl LearnerError for ClientError {
             ClientError::ServiceNotFound { .. } | ClientError::Timeout(_) | ClientError::Ipc(_) => {
                 ErrorKind::Unavailable
             }
+            #[cfg(feature = "zenoh")]
+            ClientError::Zenoh(_) => ErrorKind::Unavailable,
             ClientError::IngestIncomplete { cause, .. } => cause.kind(),
             _ => ErrorKind::Other,
         }

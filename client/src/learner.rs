@@ -87,15 +87,7 @@ impl Learner for Client {
     /// From a `stats` round trip (the per-call timeout raised to at least a second for it).
     fn surprise(&mut self) -> Result<Option<lsogp::Surprise>, ClientError> {
         let s = self.slow_stats()?;
-        Ok(Some(lsogp::Surprise {
-            recent: s.surprise_recent,
-            long: s.surprise_long,
-            last: s.surprise_last,
-            worst_leaf: s.surprise_worst_leaf,
-            surprised_leaves: s.surprised_leaves as usize,
-            forgetting_steps: s.forgetting_steps,
-            model_forgets: s.model_forgets,
-        }))
+        Ok(Some(surprise_of(&s)))
     }
 
     /// [`Client::service_available`]; after calls that timed out for 100 ms without an
@@ -145,5 +137,18 @@ impl Client {
         let stats = self.stats();
         self.timeout = saved;
         stats
+    }
+}
+
+/// The model's surprise gauge from a `stats` answer (every transport).
+pub(crate) fn surprise_of(s: &crate::wire::WireStats) -> lsogp::Surprise {
+    lsogp::Surprise {
+        recent: s.surprise_recent,
+        long: s.surprise_long,
+        last: s.surprise_last,
+        worst_leaf: s.surprise_worst_leaf,
+        surprised_leaves: s.surprised_leaves as usize,
+        forgetting_steps: s.forgetting_steps,
+        model_forgets: s.model_forgets,
     }
 }

@@ -13,6 +13,7 @@
 //! | `error` | [`ClientError`] with iceoryx2's errors kept as sources, and its [`lsogp::ErrorKind`] |
 //! | `services` | opening the service's ports, with the capacity limits of [`wire::settings`] |
 //! | [`wire`] | the `#[repr(C)]` messages, statuses and settings |
+//! | [`zenoh`] | the key expressions and session settings ([`Endpoints`]) of the service over Zenoh; with feature `zenoh`, `ZenohClient`: the same [`lsogp::Learner`] over the network |
 //!
 //! - `learn` publishes a [`wire::Sample`] on `N/samples` (loaned in shared memory, written in
 //!   place) and returns its sequence number;
@@ -38,6 +39,7 @@ mod ingest;
 mod learner;
 mod services;
 pub mod wire;
+pub mod zenoh;
 
 pub use client::Client;
 pub use error::ClientError;
@@ -47,6 +49,9 @@ pub use services::{
     quiet_iceoryx2_logs, service_exists, Access, BatchFactory, IngestFactory, QueryFactory,
     SamplesFactory, WakeFactory,
 };
+pub use zenoh::Endpoints;
+#[cfg(feature = "zenoh")]
+pub use zenoh::ZenohClient;
 
 /// The repository README's examples, compiled and run as doc tests here (they use this crate
 /// and the core; the core itself has no IPC dependency, not even to test its README).

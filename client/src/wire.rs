@@ -104,6 +104,7 @@ pub const MAX_BATCH: usize = 1024;
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("lsogp::BatchHeader")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct BatchHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -136,6 +137,7 @@ pub fn ingest_service(name: &str) -> String {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[type_name("lsogp::IngestHeader")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct IngestHeader {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -179,6 +181,7 @@ pub fn query_service(name: &str) -> String {
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[type_name("lsogp::Sample")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct Sample {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -271,6 +274,7 @@ pub const PARAMS_PAGE: usize = 2 * MAX_DX * MAX_DY * 8;
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[type_name("lsogp::Request")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct Request {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,
@@ -410,6 +414,7 @@ impl Status {
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("lsogp::WireStats")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct WireStats {
     /// Samples received.
     pub received: u64,
@@ -472,6 +477,7 @@ pub struct WireStats {
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[type_name("lsogp::Response")]
 #[repr(C)]
+#[cfg_attr(feature = "zenoh", derive(bytemuck::Pod, bytemuck::Zeroable))]
 pub struct Response {
     /// [`PROTOCOL_VERSION`].
     pub version: u32,

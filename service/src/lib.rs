@@ -41,6 +41,8 @@ mod ingest;
 pub mod refit;
 mod snapshot;
 mod state;
+#[cfg(feature = "zenoh")]
+mod zenoh;
 
 pub use refit::{FitConfig, RefitError};
 
@@ -79,6 +81,10 @@ pub struct Config {
     pub capacity: Capacity,
     /// Hyperparameter fitting while serving (module [`refit`]).
     pub fit: FitConfig,
+    /// Serve over Zenoh too (feature `zenoh`): `lsogp/N/samples` and `lsogp/N/query` on a
+    /// session with these endpoints; `None`, iceoryx2 only (a build without the feature
+    /// refuses `Some` at start).
+    pub zenoh: Option<lsogp_client::Endpoints>,
 }
 
 /// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
@@ -129,6 +135,10 @@ pub enum ServiceError {
     /// The request-time histogram could not be made.
     #[error("request histogram: {0}")]
     Histogram(#[from] hdrhistogram::CreationError),
+    /// The Zenoh session or its ports could not be opened, or Zenoh endpoints were given to
+    /// a service built without the feature `zenoh`.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
 }
 
 fn ipc<E: std::error::Error + Send + Sync + 'static>(e: E) -> ServiceError {
@@ -190,6 +200,12 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     let (dx, dy) = (cfg.params.input_dim(), cfg.params.output_dim());
     if dx > MAX_DX || dy > MAX_DY {
         return Err(ServiceError::TooLarge { dx, dy });
+    }
+    #[cfg(not(feature = "zenoh"))]
+    if cfg.zenoh.is_some() {
+        return Err(ServiceError::Zenoh(
+            "this lsogp-service was built without the feature `zenoh`".into(),
+        ));
     }
     let removed = cleanup_dead_nodes();
     if removed > 0 {
@@ -292,7 +308,6 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     };
     st.counters.evicted_streams = evicted_at_restore;
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
-    tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     // Room for every request that can be held, twice over (a client that gave up frees its
     // slot before the service's deadline for it passes), from the service's own limits (an
     // existing service keeps those it was created with), so holding one never allocates.
@@ -305,6 +320,26 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // The batch being predicted.
     let mut batch_job: Option<BatchJob> = None;
     let mut pass = 0u32;
+    #[cfg(feature = "zenoh")]
+    let mut zenoh_ports = match &cfg.zenoh {
+        Some(e) => {
+            let z = zenoh::ZenohPorts::open(&cfg.name, e)?;
+            tracing::info!(listen = ?e.listen, connect = ?e.connect, "serving over zenoh too");
+            Some(z)
+        }
+        None => None,
+    };
+    // With Zenoh an event-mode service wakes every millisecond (Zenoh does not notify
+    // `N/wake`), so a Zenoh query waits at most about that long.
+    #[cfg(feature = "zenoh")]
+    let idle = if zenoh_ports.is_some() {
+        Duration::from_millis(1)
+    } else {
+        Duration::from_millis(10)
+    };
+    #[cfg(not(feature = "zenoh"))]
+    let idle = Duration::from_millis(10);
+    tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     // One pass over the ports: at most one sample or ingest row, then held and new requests,
     // then up to four points of a batch. Returns whether anything was done.
     let mut pump = |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant)>| -> bool {
@@ -390,6 +425,10 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 }
             }
         }
+        #[cfg(feature = "zenoh")]
+        if let Some(z) = zenoh_ports.as_mut() {
+            busy |= z.pump(st);
+        }
         busy
     };
     let mut housekeeping = |st: &mut State| {
@@ -444,11 +483,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 let r = waitset
                     .wait_and_process_once_with_timeout(
                         |_| CallbackProgression::Continue,
-                        if more {
-                            Duration::ZERO
-                        } else {
-                            Duration::from_millis(10)
-                        },
+                        if more { Duration::ZERO } else { idle },
                     )
                     .map_err(ipc)?;
                 // `Interrupt` is a wait cut short by a signal: SIGINT and SIGTERM also set

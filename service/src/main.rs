@@ -77,6 +77,37 @@ struct ServeArgs {
     /// Fit one noise level for all outputs instead of one per output.
     #[arg(long)]
     fit_shared_noise: bool,
+    /// Serve over Zenoh too, listening on this endpoint (`tcp/HOST:PORT`; repeatable):
+    /// `lsogp/N/samples` and `lsogp/N/query` (README.md, "Beyond one machine").
+    #[cfg(feature = "zenoh")]
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_listen: Vec<String>,
+    /// Serve over Zenoh too, connecting to this endpoint (a router or a peer; repeatable).
+    #[cfg(feature = "zenoh")]
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_connect: Vec<String>,
+    /// A full Zenoh configuration (JSON5: access control, scouting, …); the endpoints above,
+    /// when given, replace its own.
+    #[cfg(feature = "zenoh")]
+    #[arg(long, value_name = "FILE.json5")]
+    zenoh_config: Option<std::path::PathBuf>,
+}
+
+impl ServeArgs {
+    /// The Zenoh settings, if any was given.
+    fn zenoh(&self) -> Option<lsogp_client::Endpoints> {
+        #[cfg(feature = "zenoh")]
+        {
+            let e = lsogp_client::Endpoints {
+                listen: self.zenoh_listen.clone(),
+                connect: self.zenoh_connect.clone(),
+                config: self.zenoh_config.clone(),
+            };
+            (!e.is_empty()).then_some(e)
+        }
+        #[cfg(not(feature = "zenoh"))]
+        None
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -95,6 +126,11 @@ enum Cmd {
         /// Timeout of each call, ms.
         #[arg(long, default_value_t = 1000)]
         timeout_ms: u64,
+        /// Reach the service over Zenoh at this endpoint (`tcp/HOST:PORT`) instead of
+        /// iceoryx2 (stats, predict, jacobian, snapshot, reset).
+        #[cfg(feature = "zenoh")]
+        #[arg(long, value_name = "ENDPOINT")]
+        zenoh_connect: Option<String>,
         /// What to do.
         #[command(subcommand)]
         op: CtlOp,
@@ -221,31 +257,7 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
     let jac = matches!(op, CtlOp::Jacobian { .. });
     match op {
         CtlOp::Learn { data, rows } => println!("{}", ctl_learn(&mut c, &data, rows)?),
-        CtlOp::Stats => {
-            let s = c.stats()?;
-            let j = serde_json::json!({
-                "received": s.received, "learned": s.learned, "rejected": s.rejected,
-                "dropped": s.dropped, "duplicates": s.duplicates,
-                "evicted_streams": s.evicted_streams,
-                "requests": s.requests, "bad_requests": s.bad_requests,
-                "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
-                "uptime_s": s.uptime_ns as f64 * 1e-9,
-                "input_dim": s.input_dim, "output_dim": s.output_dim,
-                "request_us": {
-                    "p50": s.request_p50_ns as f64 / 1e3,
-                    "p99": s.request_p99_ns as f64 / 1e3,
-                    "max": s.request_max_ns as f64 / 1e3,
-                },
-                "surprise": {
-                    "recent": s.surprise_recent, "long": s.surprise_long,
-                    "last": s.surprise_last, "worst_leaf": s.surprise_worst_leaf,
-                    "surprised_leaves": s.surprised_leaves,
-                    "forgetting_steps": s.forgetting_steps,
-                    "model_forgets": s.model_forgets,
-                },
-            });
-            println!("{j}");
-        }
+        CtlOp::Stats => println!("{}", stats_json(&c.stats()?)),
         CtlOp::Reset => {
             c.reset()?;
             println!("{}", serde_json::json!({"reset": true}));
@@ -260,26 +272,81 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
         }
         CtlOp::Params => println!("{}", c.params_json()?),
         CtlOp::Predict { x: text } | CtlOp::Jacobian { x: text } => {
-            let x: Vec<f64> = text
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .context("x must be comma-separated numbers")?;
-            let (dx, dy) = c.dims();
-            if x.len() != dx {
-                bail!("the running model takes {dx} inputs, got {}", x.len());
-            }
-            let mut est = Estimate::new(dx, dy);
-            if jac {
-                c.jacobian(&x, None, &mut est)?;
-                println!(
-                    "{}",
-                    serde_json::json!({"mean": est.mean, "var": est.var, "jacobian": est.jacobian})
-                );
-            } else {
-                c.predict(&x, None, &mut est)?;
-                println!("{}", serde_json::json!({"mean": est.mean, "var": est.var}));
-            }
+            println!("{}", ctl_point(&mut c, jac, &text)?)
+        }
+    }
+    Ok(())
+}
+
+/// `ctl stats`'s JSON (the same over every transport).
+fn stats_json(s: &lsogp_client::wire::WireStats) -> serde_json::Value {
+    serde_json::json!({
+        "received": s.received, "learned": s.learned, "rejected": s.rejected,
+        "dropped": s.dropped, "duplicates": s.duplicates,
+        "evicted_streams": s.evicted_streams,
+        "requests": s.requests, "bad_requests": s.bad_requests,
+        "leaves": s.leaves, "basis_points": s.basis_points, "depth": s.depth,
+        "uptime_s": s.uptime_ns as f64 * 1e-9,
+        "input_dim": s.input_dim, "output_dim": s.output_dim,
+        "request_us": {
+            "p50": s.request_p50_ns as f64 / 1e3,
+            "p99": s.request_p99_ns as f64 / 1e3,
+            "max": s.request_max_ns as f64 / 1e3,
+        },
+        "surprise": {
+            "recent": s.surprise_recent, "long": s.surprise_long,
+            "last": s.surprise_last, "worst_leaf": s.surprise_worst_leaf,
+            "surprised_leaves": s.surprised_leaves,
+            "forgetting_steps": s.forgetting_steps,
+            "model_forgets": s.model_forgets,
+        },
+    })
+}
+
+/// `ctl predict X` / `ctl jacobian X` through any learner: parse `text`, query, the JSON.
+fn ctl_point<L: Learner>(c: &mut L, jac: bool, text: &str) -> Result<serde_json::Value>
+where
+    L::QueryError: Send + Sync,
+{
+    let x: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .context("x must be comma-separated numbers")?;
+    let (dx, dy) = (c.input_dim(), c.output_dim());
+    if x.len() != dx {
+        bail!("the running model takes {dx} inputs, got {}", x.len());
+    }
+    let mut est = Estimate::new(dx, dy);
+    Ok(if jac {
+        c.jacobian(&x, None, &mut est)?;
+        serde_json::json!({"mean": est.mean, "var": est.var, "jacobian": est.jacobian})
+    } else {
+        c.predict(&x, None, &mut est)?;
+        serde_json::json!({"mean": est.mean, "var": est.var})
+    })
+}
+
+/// `ctl --zenoh-connect ENDPOINT`: the same answers over Zenoh (stats, predict, jacobian,
+/// snapshot, reset).
+#[cfg(feature = "zenoh")]
+fn ctl_zenoh(name: &str, endpoint: &str, timeout: Duration, op: CtlOp) -> Result<()> {
+    let endpoints = lsogp_client::Endpoints::connect(endpoint);
+    let mut c = lsogp_client::ZenohClient::connect(name, &endpoints, timeout)?;
+    match op {
+        CtlOp::Stats => println!("{}", stats_json(&c.stats()?)),
+        CtlOp::Reset => {
+            c.reset()?;
+            println!("{}", serde_json::json!({"reset": true}));
+        }
+        CtlOp::Snapshot => {
+            c.snapshot()?;
+            println!("{}", serde_json::json!({"snapshot": true}));
+        }
+        CtlOp::Predict { x } => println!("{}", ctl_point(&mut c, false, &x)?),
+        CtlOp::Jacobian { x } => println!("{}", ctl_point(&mut c, true, &x)?),
+        CtlOp::Fit | CtlOp::Params | CtlOp::Learn { .. } => {
+            bail!("over Zenoh, ctl answers stats, predict, jacobian, snapshot and reset")
         }
     }
     Ok(())
@@ -293,8 +360,14 @@ fn main() -> Result<()> {
         name,
         timeout_ms,
         op,
+        #[cfg(feature = "zenoh")]
+        zenoh_connect,
     }) = cli.cmd
     {
+        #[cfg(feature = "zenoh")]
+        if let Some(endpoint) = zenoh_connect {
+            return ctl_zenoh(&name, &endpoint, Duration::from_millis(timeout_ms), op);
+        }
         return ctl(&name, Duration::from_millis(timeout_ms), op);
     }
     let a = cli.serve;
@@ -318,7 +391,9 @@ fn main() -> Result<()> {
     if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
         bail!("--snapshot-every must be a non-negative number of seconds");
     }
+    let zenoh = a.zenoh();
     let cfg = lsogp_service::Config {
+        zenoh,
         name: a.name,
         params,
         snapshot: a.snapshot,

@@ -49,6 +49,7 @@ pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Res
         max_streams: lsogp_service::DEFAULT_MAX_STREAMS,
         capacity: lsogp_client::wire::settings::Capacity::default(),
         fit: lsogp_service::FitConfig::default(),
+        zenoh: None,
         wait,
     };
     lsogp_service::run(&cfg, &stop).context("learner service")?;

@@ -443,19 +443,31 @@ impl State {
         timed_out: bool,
     ) {
         if let Ok(mut slot) = active.loan() {
-            let out = slot.payload_mut();
-            out.held_ns = held.as_nanos() as u64;
-            out.learn_ns = self.streams.get(&r.stream_id).map_or(0, |st| st.learn_ns);
-            if timed_out {
-                self.timeout_into(r, out);
-            } else {
-                self.answer(r, out);
-            }
-            let ns = received.elapsed().as_nanos() as u64;
-            out.server_ns = ns;
-            self.request_ns.saturating_record(ns.max(1));
+            self.fill_reply(r, received, held, timed_out, slot.payload_mut());
             let _ = slot.send();
         }
+    }
+
+    /// The answer to `r` (received at `received`, held for `held`; a timeout answer if
+    /// `timed_out`) into `out`, whatever the transport carries it.
+    pub(crate) fn fill_reply(
+        &mut self,
+        r: &Request,
+        received: Instant,
+        held: Duration,
+        timed_out: bool,
+        out: &mut Response,
+    ) {
+        out.held_ns = held.as_nanos() as u64;
+        out.learn_ns = self.streams.get(&r.stream_id).map_or(0, |st| st.learn_ns);
+        if timed_out {
+            self.timeout_into(r, out);
+        } else {
+            self.answer(r, out);
+        }
+        let ns = received.elapsed().as_nanos() as u64;
+        out.server_ns = ns;
+        self.request_ns.saturating_record(ns.max(1));
     }
 }
 

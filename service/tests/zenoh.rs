@@ -1,0 +1,279 @@
+//! The service over Zenoh (feature `zenoh`; loopback TCP only, a unique port per case): the
+//! transport conformance suite with `ZenohClient` against the real `lsogp-service`
+//! (`--zenoh-listen tcp/127.0.0.1:PORT`), samples from both transports landing in one model,
+//! and bad bytes on every key. Test names: `conformance::zenoh::<case>`, `zenoh_*`.
+#![cfg(feature = "zenoh")]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, missing_docs)]
+
+mod common;
+
+use std::time::Duration;
+
+use lsogp_client::{Endpoints, ZenohClient};
+
+/// A loopback port free a moment ago (the OS picks it).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A service serving Zenoh on `port` as well as iceoryx2.
+fn start(name: &str, port: u16) -> common::Service {
+    common::Service::start_with(name, &["--zenoh-listen", &endpoint(port)])
+}
+
+fn connect(name: &str, port: u16, timeout: Duration) -> ZenohClient {
+    ZenohClient::connect(name, &Endpoints::connect(&endpoint(port)), timeout)
+        .unwrap_or_else(|e| panic!("zenoh connect to {name} on {port}: {e}"))
+}
+
+mod conformance {
+    use std::time::Duration;
+
+    use lsogp::{Params, ValidParams};
+    use lsogp_client::ZenohClient;
+    use lsogp_testkit::conformance::{Fixture, Outage};
+    use lsogp_testkit::process::{unique, watchdog, Watchdog};
+
+    use crate::common::Service;
+
+    pub struct Zenoh {
+        client: ZenohClient,
+        service: Service,
+        port: u16,
+        _watchdog: Watchdog,
+    }
+
+    const TIMEOUT: Duration = Duration::from_millis(1500);
+
+    impl Fixture for Zenoh {
+        type L = ZenohClient;
+
+        fn params(&self) -> ValidParams {
+            Params::arm().check().unwrap()
+        }
+
+        fn learner(&mut self) -> &mut ZenohClient {
+            &mut self.client
+        }
+    }
+
+    impl Outage for Zenoh {
+        fn take_down(&mut self) {
+            self.service.kill9();
+        }
+
+        fn bring_back(&mut self) {
+            self.service = super::start(&self.service.name, self.port);
+        }
+    }
+
+    pub fn zenoh(_case: &str) -> Zenoh {
+        let watchdog = watchdog(180);
+        let port = super::free_port();
+        let service = super::start(&unique("zconf"), port);
+        let client = super::connect(&service.name, port, TIMEOUT.max(Duration::from_secs(10)));
+        let mut z = Zenoh {
+            client,
+            service,
+            port,
+            _watchdog: watchdog,
+        };
+        lsogp::Learner::set_call_timeout(&mut z.client, TIMEOUT);
+        z
+    }
+
+    lsogp_testkit::conformance_suite!(zenoh, super::zenoh, outage);
+}
+
+#[test]
+fn zenoh_and_iceoryx2_samples_land_in_one_model_and_keep_their_seqs() {
+    use lsogp::{Estimate, Learner};
+    let _w = common::watchdog(180);
+    let port = free_port();
+    let svc = start(&lsogp_testkit::process::unique("zmix"), port);
+    let mut ipc = svc.client();
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    let mut reference = lsogp::LocalLearner::new(lsogp::Params::arm().check().unwrap());
+    let mut e = Estimate::new(7, 3);
+    for i in 0..100u32 {
+        let x: Vec<f64> = (0..7)
+            .map(|d| (f64::from(i) * 0.1 + d as f64).sin())
+            .collect();
+        let y = [x[0].cos(), x[1] * 0.5, x[2].sin()];
+        // Alternately over each transport, each waiting for its own sample before the next
+        // goes out, so the service learns them in this order.
+        let seq = if i % 2 == 0 {
+            let s = ipc.learn(&x, &y).unwrap();
+            ipc.predict(&x, Some(s), &mut e).unwrap();
+            s
+        } else {
+            let s = z.learn(&x, &y).unwrap();
+            z.predict(&x, Some(s), &mut e).unwrap();
+            s
+        };
+        assert_eq!(
+            seq,
+            u64::from(i / 2 + 1),
+            "each stream counts its own samples"
+        );
+        reference.learn(&x, &y).unwrap();
+    }
+    let s = z.stats().unwrap();
+    assert_eq!((s.learned, s.received), (100, 100));
+    // The one model answers over both transports as the reference fed the same samples.
+    let (mut a, mut b, mut r) = (
+        Estimate::new(7, 3),
+        Estimate::new(7, 3),
+        Estimate::new(7, 3),
+    );
+    for k in 0..10 {
+        let q: Vec<f64> = (0..7)
+            .map(|d| (k as f64 * 0.37 - d as f64 * 0.2).cos())
+            .collect();
+        ipc.jacobian(&q, None, &mut a).unwrap();
+        z.jacobian(&q, None, &mut b).unwrap();
+        reference.jacobian(&q, None, &mut r).unwrap();
+        for (got, want) in [(&a, &r), (&b, &r)] {
+            assert_eq!(got.mean, want.mean);
+            assert_eq!(got.jacobian, want.jacobian);
+        }
+    }
+}
+
+#[test]
+fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
+    use lsogp::{Estimate, Learner};
+    use lsogp_client::zenoh::lib::Wait;
+    let _w = common::watchdog(180);
+    let port = free_port();
+    let svc = start(&lsogp_testkit::process::unique("zbad"), port);
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    let x = [0.1; 7];
+    let seq = z.learn(&x, &[0.2, 0.3, 0.4]).unwrap();
+    let mut before = Estimate::new(7, 3);
+    z.jacobian(&x, Some(seq), &mut before).unwrap();
+    let s0 = z.stats().unwrap();
+    let session = z.session().clone();
+    // Queries that are no request: an error reply each, counted as bad requests.
+    for bytes in [vec![], vec![7u8; 5], vec![0u8; 4000]] {
+        let replies = session
+            .get(lsogp_client::zenoh::query_key(&svc.name))
+            .payload(bytes)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        let reply = replies.recv().unwrap();
+        assert!(reply.result().is_err(), "bad bytes got a normal reply");
+    }
+    // A query without a payload at all.
+    let replies = session
+        .get(lsogp_client::zenoh::query_key(&svc.name))
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap();
+    assert!(replies.recv().unwrap().result().is_err());
+    // Samples that are no sample: counted as received and rejected.
+    let key = lsogp_client::zenoh::samples_key(&svc.name);
+    for bytes in [vec![1u8; 3], vec![0u8; 1000]] {
+        session.put(&key, bytes).wait().unwrap();
+    }
+    // A sample of the right size from another protocol version: rejected too.
+    let mut old = lsogp_client::wire::Sample {
+        version: 3,
+        dx: 7,
+        dy: 3,
+        ..Default::default()
+    };
+    old.x[..7].copy_from_slice(&x);
+    session
+        .put(&key, lsogp_client::zenoh::encode(&old))
+        .wait()
+        .unwrap();
+    // The client's own next sample comes after them on the same session, so once it is
+    // learned they have been processed.
+    let seq = z.learn(&x, &[0.2, 0.3, 0.4]).unwrap();
+    let mut after = Estimate::new(7, 3);
+    z.jacobian(&x, Some(seq), &mut after).unwrap();
+    let s1 = z.stats().unwrap();
+    assert_eq!(s1.bad_requests - s0.bad_requests, 4);
+    assert_eq!(s1.rejected - s0.rejected, 3);
+    assert_eq!(s1.learned - s0.learned, 1);
+    // The model learned only the good samples: the same as a reference fed them.
+    let mut r = lsogp::LocalLearner::new(lsogp::Params::arm().check().unwrap());
+    r.learn(&x, &[0.2, 0.3, 0.4]).unwrap();
+    r.learn(&x, &[0.2, 0.3, 0.4]).unwrap();
+    let mut want = Estimate::new(7, 3);
+    r.jacobian(&x, None, &mut want).unwrap();
+    assert_eq!(after.mean, want.mean);
+    assert_eq!(after.jacobian, want.jacobian);
+    drop(before);
+}
+
+#[test]
+fn zenoh_ctl_prints_what_ctl_prints_over_iceoryx2() {
+    use lsogp::Learner;
+    let _w = common::watchdog(180);
+    let port = free_port();
+    let svc = start(&lsogp_testkit::process::unique("zctl"), port);
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    let mut seq = 0;
+    for i in 0..50u32 {
+        let x: Vec<f64> = (0..7)
+            .map(|d| (f64::from(i) * 0.3 + d as f64).cos())
+            .collect();
+        seq = z.learn(&x, &[x[0], x[1], x[2]]).unwrap();
+    }
+    let mut e = lsogp::Estimate::new(7, 3);
+    z.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
+    let at = endpoint(port);
+    let over = |args: &[&str]| {
+        let zargs: Vec<&str> = [&["--zenoh-connect", at.as_str()][..], args].concat();
+        (
+            common::ctl_json(&svc.name, args),
+            common::ctl_json(&svc.name, &zargs),
+        )
+    };
+    for op in ["predict", "jacobian"] {
+        let (ipc, zen) = over(&[op, "0.1,0.2,0.3,-0.4,0.5,0.6,0.7"]);
+        assert_eq!(ipc, zen, "{op}");
+        assert!(ipc["mean"].as_array().unwrap().len() == 3);
+    }
+    let (ipc, zen) = over(&["stats"]);
+    for key in [
+        "learned",
+        "received",
+        "rejected",
+        "leaves",
+        "basis_points",
+        "input_dim",
+        "surprise",
+    ] {
+        assert_eq!(ipc[key], zen[key], "{key}");
+    }
+    assert_eq!(zen["learned"], 50);
+    // Reset over Zenoh empties the model.
+    let (_, zen) = over(&["reset"]);
+    assert_eq!(zen["reset"], true);
+    assert_eq!(common::ctl_json(&svc.name, &["stats"])["basis_points"], 0);
+    // What ctl does not do over Zenoh is refused.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args([
+            "ctl",
+            "--name",
+            &svc.name,
+            "--zenoh-connect",
+            &endpoint(port),
+            "params",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
