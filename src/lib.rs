@@ -74,6 +74,7 @@ mod persist;
 pub mod prior;
 mod repair;
 pub mod sogp;
+mod surprise;
 pub mod tree;
 
 #[cfg(feature = "serde")]
