@@ -197,6 +197,20 @@ fn rate_name(r: f64) -> String {
     }
 }
 
+/// Learn `n` samples of the held trajectory (seed 7) through `c`'s acknowledged ingest;
+/// returns the trajectory, to go on from where the warm-up ended.
+pub(crate) fn warm_up(c: &mut Client, n: usize) -> Result<Trajectory> {
+    let mut traj = Trajectory::new(7, false);
+    let (mut wx, mut wy) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let (x, y) = traj.next_sample();
+        wx.extend_from_slice(&x);
+        wy.extend_from_slice(&y);
+    }
+    c.learn_batch(&wx, &wy)?;
+    Ok(traj)
+}
+
 /// The lsogp-service binary: `given`, or the one next to this executable (both are built by
 /// `cargo build --release`).
 pub fn service_exe(given: Option<&std::path::Path>) -> Result<PathBuf> {
@@ -300,14 +314,7 @@ pub fn run(a: Args) -> Result<String> {
         // The warm-up goes through the acknowledged ingest: published back to back, 5000
         // samples would overflow the service's 4096-sample buffer while it learns (that, not
         // the 1 kHz stream, was where the earlier reports' drops came from).
-        let mut traj = Trajectory::new(7, false);
-        let (mut wx, mut wy) = (Vec::new(), Vec::new());
-        for _ in 0..a.warmup {
-            let (x, y) = traj.next_sample();
-            wx.extend_from_slice(&x);
-            wy.extend_from_slice(&y);
-        }
-        remote.learn_batch(&wx, &wy)?;
+        warm_up(&mut remote, a.warmup)?;
         remote.predict(&[0.0; 7], None, &mut est)?;
         // Idle CPU of the service over 3 s with no traffic.
         let pid = svc.0.id();

@@ -14,7 +14,7 @@ use lsogp::{Estimate, Learner};
 use lsogp_client::{Client, Endpoints, ZenohClient};
 use lsogp_sim::output::LatencyUs;
 
-use crate::latency::{service_exe, time_calls_at, write_hgrm, Child9};
+use crate::latency::{service_exe, time_calls_at, warm_up, write_hgrm, Child9};
 use crate::stream::Trajectory;
 
 /// Arguments of `zenoh-latency`.
@@ -80,14 +80,7 @@ pub fn run(a: Args) -> Result<()> {
         Duration::from_secs(10),
     )
     .context("the service answers no Zenoh query: is it built with --features zenoh?")?;
-    let mut traj = Trajectory::new(7, false);
-    let (mut wx, mut wy) = (Vec::new(), Vec::new());
-    for _ in 0..a.warmup {
-        let (x, y) = traj.next_sample();
-        wx.extend_from_slice(&x);
-        wy.extend_from_slice(&y);
-    }
-    ipc.learn_batch(&wx, &wy)?;
+    let mut traj = warm_up(&mut ipc, a.warmup)?;
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
     let mut rows = Vec::new();
