@@ -453,21 +453,7 @@ impl Client {
         vars: &mut [f64],
     ) -> Result<(), ClientError> {
         let (dx, dy) = self.dims;
-        if dx == 0 || xs.len() % dx != 0 || xs.len() / dx > MAX_BATCH {
-            return Err(ClientError::DimensionMismatch {
-                what: "xs",
-                expected: dx,
-                got: xs.len(),
-            });
-        }
-        let n = xs.len() / dx;
-        if means.len() != n * dy || vars.len() != n * dy {
-            return Err(ClientError::DimensionMismatch {
-                what: "means/vars",
-                expected: n * dy,
-                got: means.len().min(vars.len()),
-            });
-        }
+        let n = batch_shape(self.dims, xs, means, vars)?;
         let Some(batch) = &self.batch else {
             return Err(ClientError::ControlConnection("predict_batch"));
         };
@@ -486,29 +472,8 @@ impl Client {
         let Some(resp) = resp else {
             return Err(ClientError::Timeout(self.timeout));
         };
-        let h = *resp.user_header();
-        match Status::from_u32(h.status) {
-            Some(Status::Ok) => {}
-            Some(reason) => return Err(ClientError::Rejected { reason }),
-            None => {
-                return Err(ClientError::Rejected {
-                    reason: Status::Failed,
-                })
-            }
-        }
-        let p = resp.payload();
-        if p.len() != n * 2 * dy {
-            return Err(ClientError::Protocol(format!(
-                "batch response has {} values, expected {}",
-                p.len(),
-                n * 2 * dy
-            )));
-        }
-        for i in 0..n {
-            means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
-            vars[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
-        }
-        Ok(())
+        batch_status(resp.user_header())?;
+        unpack_batch(resp.payload(), n, dy, means, vars)
     }
 
     /// Keep the timeout bookkeeping of [`lsogp::Learner::available`]: when a call was last
@@ -581,4 +546,64 @@ pub(crate) fn fill(r: &Response, out: &mut Estimate, grads: bool) {
         out.jacobian[..n].copy_from_slice(&r.jacobian[..n]);
         out.var_grad[..n].copy_from_slice(&r.var_grad[..n]);
     }
+}
+
+/// The number of points of a batch request, checked: `xs` whole rows of `d_x` (at most
+/// [`MAX_BATCH`]), `means` and `vars` `n · d_y` values each.
+pub(crate) fn batch_shape(
+    (dx, dy): (usize, usize),
+    xs: &[f64],
+    means: &[f64],
+    vars: &[f64],
+) -> Result<usize, ClientError> {
+    if dx == 0 || xs.len() % dx != 0 || xs.len() / dx > MAX_BATCH {
+        return Err(ClientError::DimensionMismatch {
+            what: "xs",
+            expected: dx,
+            got: xs.len(),
+        });
+    }
+    let n = xs.len() / dx;
+    if means.len() != n * dy || vars.len() != n * dy {
+        return Err(ClientError::DimensionMismatch {
+            what: "means/vars",
+            expected: n * dy,
+            got: means.len().min(vars.len()),
+        });
+    }
+    Ok(n)
+}
+
+/// A batch reply's status as a result.
+pub(crate) fn batch_status(h: &BatchHeader) -> Result<(), ClientError> {
+    match Status::from_u32(h.status) {
+        Some(Status::Ok) => Ok(()),
+        Some(reason) => Err(ClientError::Rejected { reason }),
+        None => Err(ClientError::Rejected {
+            reason: Status::Failed,
+        }),
+    }
+}
+
+/// Split a batch reply's `n · 2·d_y` values (per point: means, then variances) into `means`
+/// and `vars`.
+pub(crate) fn unpack_batch(
+    p: &[f64],
+    n: usize,
+    dy: usize,
+    means: &mut [f64],
+    vars: &mut [f64],
+) -> Result<(), ClientError> {
+    if p.len() != n * 2 * dy {
+        return Err(ClientError::Protocol(format!(
+            "batch response has {} values, expected {}",
+            p.len(),
+            n * 2 * dy
+        )));
+    }
+    for i in 0..n {
+        means[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy..i * 2 * dy + dy]);
+        vars[i * dy..(i + 1) * dy].copy_from_slice(&p[i * 2 * dy + dy..(i + 1) * 2 * dy]);
+    }
+    Ok(())
 }

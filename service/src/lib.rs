@@ -318,12 +318,12 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // The ingest request being learned, and the pass count (its share of the passes).
     let mut job: Option<IngestJob> = None;
     // The batch being predicted.
-    let mut batch_job: Option<BatchJob> = None;
+    let mut batch_job: Option<BatchJob<batch::ActiveBatch>> = None;
     let mut pass = 0u32;
     #[cfg(feature = "zenoh")]
     let mut zenoh_ports = match &cfg.zenoh {
         Some(e) => {
-            let z = zenoh::ZenohPorts::open(&cfg.name, e)?;
+            let z = zenoh::ZenohPorts::open(&cfg.name, e, dy)?;
             tracing::info!(listen = ?e.listen, connect = ?e.connect, "serving over zenoh too");
             Some(z)
         }

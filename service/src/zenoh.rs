@@ -1,16 +1,23 @@
 //! Serving over Zenoh beside iceoryx2 (feature `zenoh`): a subscriber on `lsogp/N/samples`
-//! and a queryable on `lsogp/N/query` (client/src/zenoh.rs has the keys and the payloads: the
-//! wire structs' bytes). The main loop polls them in the same pass as the iceoryx2 ports, so
-//! samples from both land in the one model and a query is answered, held for its stream and
-//! timed out exactly as on `N/query`; iceoryx2's path is unchanged.
+//! and queryables on `lsogp/N/query` and `lsogp/N/batch` (client/src/zenoh.rs has the keys and
+//! the payloads: the wire structs' bytes). The main loop polls them in the same pass as the
+//! iceoryx2 ports, so samples from both land in the one model, a query is answered, held for
+//! its stream and timed out exactly as on `N/query`, and a batch is predicted a few points per
+//! pass as on `N/batch`; iceoryx2's path is unchanged.
+//!
+//! Unlike the iceoryx2 path, Zenoh allocates for every message it carries (its buffers, a
+//! reply's bytes); the model's work in between does not.
 
 use std::time::{Duration, Instant};
 
-use lsogp_client::wire::{Request, Response, Sample};
-use lsogp_client::zenoh::{decode, query_key, samples_key, Endpoints};
+use lsogp_client::wire::{BatchHeader, Request, Response, Sample, MAX_BATCH, MAX_DX};
+use lsogp_client::zenoh::{
+    batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
+};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::Wait;
 
+use crate::batch::{BatchJob, BatchPort};
 use crate::state::State;
 use crate::ServiceError;
 
@@ -24,13 +31,46 @@ const HELD_MAX: usize = 1024;
 
 type Held = (zenoh::query::Query, Request, Instant, Instant);
 
+/// A query on `lsogp/N/batch`, decoded.
+pub(crate) struct ZenohBatch {
+    query: zenoh::query::Query,
+    header: BatchHeader,
+    xs: Vec<f64>,
+}
+
+impl BatchPort for ZenohBatch {
+    fn header(&self) -> BatchHeader {
+        self.header
+    }
+
+    fn xs(&self) -> &[f64] {
+        &self.xs
+    }
+
+    /// A Zenoh query does not say whether its client still waits: the answer is sent.
+    fn connected(&self) -> bool {
+        true
+    }
+
+    fn send(self, header: BatchHeader, values: &[f64]) {
+        let _ = self
+            .query
+            .reply(self.query.key_expr().clone(), encode_batch(&header, values))
+            .wait();
+    }
+}
+
 /// The service's Zenoh session and ports, and the queries held for their stream.
 pub(crate) struct ZenohPorts {
     _session: zenoh::Session,
     samples: zenoh::pubsub::Subscriber<FifoChannelHandler<zenoh::sample::Sample>>,
     query: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
+    batch: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
     held: Vec<Held>,
     out: Box<Response>,
+    batch_job: Option<BatchJob<ZenohBatch>>,
+    /// One batch answer (`MAX_BATCH · 2 · d_y` values).
+    batch_out: Vec<f64>,
 }
 
 fn zenoh_error(e: impl std::fmt::Display) -> ServiceError {
@@ -38,8 +78,8 @@ fn zenoh_error(e: impl std::fmt::Display) -> ServiceError {
 }
 
 impl ZenohPorts {
-    /// Open the session and declare the service's ports for `name`.
-    pub(crate) fn open(name: &str, endpoints: &Endpoints) -> Result<Self, ServiceError> {
+    /// Open the session and declare the service's ports for `name`, a model of `dy` outputs.
+    pub(crate) fn open(name: &str, endpoints: &Endpoints, dy: usize) -> Result<Self, ServiceError> {
         let session = endpoints.open(true).map_err(zenoh_error)?;
         let samples = session
             .declare_subscriber(samples_key(name))
@@ -51,17 +91,26 @@ impl ZenohPorts {
             .with(FifoChannel::new(QUERY_CHANNEL))
             .wait()
             .map_err(zenoh_error)?;
+        let batch = session
+            .declare_queryable(batch_key(name))
+            .with(FifoChannel::new(QUERY_CHANNEL))
+            .wait()
+            .map_err(zenoh_error)?;
         Ok(Self {
             _session: session,
             samples,
             query,
+            batch,
             held: Vec::with_capacity(HELD_MAX),
             out: Box::new(Response::default()),
+            batch_job: None,
+            batch_out: vec![0.0; MAX_BATCH * 2 * dy],
         })
     }
 
     /// One pass: at most one sample, then held queries whose stream caught up or whose wait
-    /// ran out, then every new query. Returns whether anything was done.
+    /// ran out, then every new query, then a few points of a batch. Returns whether anything
+    /// was done.
     pub(crate) fn pump(&mut self, st: &mut State) -> bool {
         let mut busy = false;
         if let Ok(Some(s)) = self.samples.try_recv() {
@@ -111,6 +160,56 @@ impl ZenohPorts {
                 self.answer(st, &q, &req, t0, Duration::ZERO, true);
             } else {
                 self.answer(st, &q, &req, t0, Duration::ZERO, false);
+            }
+        }
+        busy |= self.pump_batch(st);
+        busy
+    }
+
+    /// Start a batch if none is being predicted (bytes that are no batch get an error reply
+    /// and count as a bad request), then predict a few of its points.
+    fn pump_batch(&mut self, st: &mut State) -> bool {
+        let mut busy = false;
+        if self.batch_job.is_none() {
+            if let Ok(Some(q)) = self.batch.try_recv() {
+                busy = true;
+                // At most a full batch of the widest input (more is refused by its header).
+                let mut xs = Vec::new();
+                let bytes = q.payload().map(|p| p.to_bytes());
+                let header = bytes
+                    .as_deref()
+                    .filter(|b| {
+                        b.len() <= std::mem::size_of::<BatchHeader>() + 8 * MAX_BATCH * MAX_DX
+                    })
+                    .and_then(|b| decode_batch(b, &mut xs));
+                match header {
+                    Some(header) => {
+                        let port = ZenohBatch {
+                            query: q,
+                            header,
+                            xs,
+                        };
+                        self.batch_job = BatchJob::start(port, st, &mut self.batch_out);
+                    }
+                    None => {
+                        st.counters.requests = st.counters.requests.saturating_add(1);
+                        st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
+                        let _ = q
+                            .reply_err(format!(
+                                "expected a {}-byte lsogp::BatchHeader and n · dx f64 inputs",
+                                std::mem::size_of::<BatchHeader>()
+                            ))
+                            .wait();
+                    }
+                }
+            }
+        }
+        if let Some(j) = self.batch_job.as_mut() {
+            busy = true;
+            if j.step(st, &mut self.batch_out) {
+                if let Some(done) = self.batch_job.take() {
+                    done.finish(st, &self.batch_out);
+                }
             }
         }
         busy

@@ -173,13 +173,62 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
         let reply = replies.recv().unwrap();
         assert!(reply.result().is_err(), "bad bytes got a normal reply");
     }
-    // A query without a payload at all.
-    let replies = session
-        .get(lsogp_client::zenoh::query_key(&svc.name))
-        .timeout(Duration::from_secs(5))
-        .wait()
-        .unwrap();
-    assert!(replies.recv().unwrap().result().is_err());
+    // A query without a payload at all, on both queryables.
+    for key in [
+        lsogp_client::zenoh::query_key(&svc.name),
+        lsogp_client::zenoh::batch_key(&svc.name),
+    ] {
+        let replies = session
+            .get(key)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        assert!(replies.recv().unwrap().result().is_err());
+    }
+    // Batch queries that are no batch (shorter than the header, or not whole f64s after it):
+    // an error reply each, counted as bad requests.
+    for bytes in [vec![1u8; 5], vec![0u8; 40 + 7]] {
+        let replies = session
+            .get(lsogp_client::zenoh::batch_key(&svc.name))
+            .payload(bytes)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        assert!(replies.recv().unwrap().result().is_err());
+    }
+    // Batch headers that do not fit (another version; more values than n · dx): a status
+    // reply each, counted as bad requests.
+    let bad = |version: u32, n: u32, values: usize| {
+        let h = lsogp_client::wire::BatchHeader {
+            version,
+            n,
+            dx: 7,
+            ..Default::default()
+        };
+        let replies = session
+            .get(lsogp_client::zenoh::batch_key(&svc.name))
+            .payload(lsogp_client::zenoh::encode_batch(&h, &vec![0.1; values]))
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        let bytes = replies
+            .recv()
+            .unwrap()
+            .result()
+            .unwrap()
+            .payload()
+            .to_bytes()
+            .into_owned();
+        let mut vals = Vec::new();
+        let h = lsogp_client::zenoh::decode_batch(&bytes, &mut vals).unwrap();
+        (h.status, vals.len())
+    };
+    use lsogp_client::wire::Status;
+    assert_eq!(bad(3, 1, 7), (Status::BadVersion as u32, 0));
+    assert_eq!(
+        bad(lsogp_client::wire::PROTOCOL_VERSION, 2, 7),
+        (Status::DimensionMismatch as u32, 0)
+    );
     // Samples that are no sample: counted as received and rejected.
     let key = lsogp_client::zenoh::samples_key(&svc.name);
     for bytes in [vec![1u8; 3], vec![0u8; 1000]] {
@@ -203,7 +252,7 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
     let mut after = Estimate::new(7, 3);
     z.jacobian(&x, Some(seq), &mut after).unwrap();
     let s1 = z.stats().unwrap();
-    assert_eq!(s1.bad_requests - s0.bad_requests, 4);
+    assert_eq!(s1.bad_requests - s0.bad_requests, 9);
     assert_eq!(s1.rejected - s0.rejected, 3);
     assert_eq!(s1.learned - s0.learned, 1);
     // The model learned only the good samples: the same as a reference fed them.
@@ -215,6 +264,64 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
     assert_eq!(after.mean, want.mean);
     assert_eq!(after.jacobian, want.jacobian);
     drop(before);
+}
+
+#[test]
+fn zenoh_batch_equals_the_in_process_model_bit_for_bit() {
+    use lsogp::{Estimate, Learner};
+    let _w = common::watchdog(180);
+    let port = free_port();
+    let svc = start(&lsogp_testkit::process::unique("zbatch"), port);
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    let mut ipc = svc.client();
+    let mut reference = lsogp::LocalLearner::new(lsogp::Params::arm().check().unwrap());
+    let mut seq = 0;
+    for i in 0..300u32 {
+        let x: Vec<f64> = (0..7)
+            .map(|d| (f64::from(i) * 0.05 + d as f64 * 0.7).sin() * 2.0)
+            .collect();
+        let y = [x[0].cos() + x[3], x[1] * x[2], x[4].sin()];
+        seq = z.learn(&x, &y).unwrap();
+        reference.learn(&x, &y).unwrap();
+    }
+    let mut e = Estimate::new(7, 3);
+    z.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
+    // Batches of 1, 5 and the largest, 1024 points (predicted a few per pass).
+    for n in [1usize, 5, lsogp_client::wire::MAX_BATCH] {
+        let xs: Vec<f64> = (0..n * 7)
+            .map(|k| ((k as f64) * 0.013).cos() * 2.5)
+            .collect();
+        let (mut m, mut v) = (vec![0.0; n * 3], vec![0.0; n * 3]);
+        z.predict_batch(&xs, &mut m, &mut v).unwrap();
+        let (mut mi, mut vi) = (vec![0.0; n * 3], vec![0.0; n * 3]);
+        ipc.predict_batch(&xs, &mut mi, &mut vi).unwrap();
+        assert_eq!(
+            (&m, &v),
+            (&mi, &vi),
+            "Zenoh and iceoryx2 batches differ, n = {n}"
+        );
+        for i in 0..n {
+            reference
+                .predict(&xs[i * 7..(i + 1) * 7], None, &mut e)
+                .unwrap();
+            assert_eq!(
+                &m[i * 3..(i + 1) * 3],
+                &e.mean[..],
+                "mean of point {i} of {n}"
+            );
+            assert_eq!(
+                &v[i * 3..(i + 1) * 3],
+                &e.var[..],
+                "variance of point {i} of {n}"
+            );
+        }
+    }
+    // Shapes refused before anything is sent.
+    let (mut m, mut v) = (vec![0.0; 3], vec![0.0; 3]);
+    assert!(matches!(
+        z.predict_batch(&[0.0; 6], &mut m, &mut v),
+        Err(lsogp_client::ClientError::DimensionMismatch { .. })
+    ));
 }
 
 #[test]
