@@ -24,8 +24,15 @@ use crate::Plant;
 pub use lsogp_client::wire::WaitMode;
 
 /// Run the learner service for `plant` (Table I parameters) in this process until SIGINT or
-/// SIGTERM, or, with `stop_on_eof`, until stdin closes.
-pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Result<()> {
+/// SIGTERM, or, with `stop_on_eof`, until stdin closes; with `zenoh`, over Zenoh too (a build
+/// without the feature `zenoh` refuses it at start).
+pub fn serve(
+    name: &str,
+    plant: Plant,
+    wait: WaitMode,
+    stop_on_eof: bool,
+    zenoh: Option<lsogp_client::Endpoints>,
+) -> Result<()> {
     let params = plant
         .learner_params()
         .check()
@@ -49,7 +56,7 @@ pub fn serve(name: &str, plant: Plant, wait: WaitMode, stop_on_eof: bool) -> Res
         max_streams: lsogp_service::DEFAULT_MAX_STREAMS,
         capacity: lsogp_client::wire::settings::Capacity::default(),
         fit: lsogp_service::FitConfig::default(),
-        zenoh: None,
+        zenoh,
         wait,
     };
     lsogp_service::run(&cfg, &stop).context("learner service")?;
@@ -68,6 +75,18 @@ impl ServiceChild {
     /// Start `exe serve --name NAME --plant PLANT --wait WAIT --stop-on-eof`, its log
     /// (stderr) going to `log`.
     pub fn spawn(exe: &Path, name: &str, plant: Plant, wait: WaitMode, log: &Path) -> Result<Self> {
+        Self::spawn_with(exe, name, plant, wait, log, &[])
+    }
+
+    /// [`ServiceChild::spawn`] with more arguments for `serve` (`--zenoh-listen ENDPOINT`).
+    pub fn spawn_with(
+        exe: &Path,
+        name: &str,
+        plant: Plant,
+        wait: WaitMode,
+        log: &Path,
+        extra: &[String],
+    ) -> Result<Self> {
         let log_file = std::fs::File::create(log)
             .with_context(|| format!("cannot create {}", log.display()))?;
         let mut child = Command::new(exe)
@@ -81,6 +100,7 @@ impl ServiceChild {
                 wait.name(),
                 "--stop-on-eof",
             ])
+            .args(extra)
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
             .stderr(log_file)

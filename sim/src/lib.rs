@@ -23,6 +23,9 @@
 //! - [`stream`]: the closed loop at a fixed rate for a plant ([`stream::closed_loop`], over
 //!   iceoryx2 when the learner is `lsogp_client::Client`) and its `summary.json`;
 //!   [`open_loop`]: samples along a random walk, no control, for load tests.
+//! - [`remote`]: the service over either transport ([`remote::Remote`]: iceoryx2's `Client`,
+//!   or Zenoh's `ZenohClient` with the feature `zenoh`; [`remote::Transport`]).
+//! - [`fleet`]: K robots closing their own loops at once through one learner (or one each).
 //! - [`demo`]: the learner service as a child process of the simulator binary (started,
 //!   watched and stopped), used by `lsogp-sim demo`.
 //! - [`prior`]: prior means for the plants ([`prior::NominalArm`]: the arm's kinematics with
@@ -36,12 +39,14 @@ pub mod clock;
 pub mod control;
 pub mod demo;
 pub mod dynamics;
+pub mod fleet;
 pub mod fresh;
 pub mod open_loop;
 pub mod output;
 pub mod plants;
 pub mod plot;
 pub mod prior;
+pub mod remote;
 pub mod runner;
 pub mod stream;
 

@@ -7,6 +7,9 @@
 //!   [--prior nominal]`: in process.
 //! - `lsogp-sim stream mecanum|arm --service NAME --rate-hz HZ [--seed N] [--seeds N]
 //!   [--duration S | --until-goal] [--open-loop] [--out DIR]`: over IPC at a fixed rate.
+//!   `--transport zenoh --connect ENDPOINT` (feature `zenoh`) reaches the service over Zenoh.
+//! - `lsogp-sim fleet mecanum|arm --robots K [--models shared|separate|both] [--spawn]
+//!   [--transport ipc|zenoh] [--runs N] [--stagger-s S]`: K robots at once, one model or K.
 //! - `lsogp-sim demo`: start the service as a child, run both tasks through it, print a table.
 //! - `lsogp-sim serve --name N --plant P [--wait event|spin]`: the learner service in this
 //!   binary (what the demo starts).
@@ -42,6 +45,9 @@ enum Cmd {
     Run(RunArgs),
     /// Stream to a running learner service at a fixed rate and close the loop over IPC.
     Stream(cli::StreamArgs),
+    /// K robots with their own seeds and goals close their own loops at once through one
+    /// shared model, or one model each, over IPC or Zenoh; a table per robot index.
+    Fleet(cli::FleetArgs),
     /// Start the learner service as a child, run the mecanum and the arm task through it at
     /// 100 Hz and at 1 kHz, stop it, print a table against the paper's figures.
     Demo(cli::DemoArgs),
@@ -211,6 +217,7 @@ fn main() -> Result<()> {
         Cmd::Run(a) => a,
         Cmd::Stream(a) => return cli::stream(a),
         Cmd::Demo(a) => return cli::demo(a),
+        Cmd::Fleet(a) => return cli::fleet(a),
         Cmd::Serve(a) => return cli::serve(a),
         Cmd::Timer(a) => return cli::timer(a),
     };

@@ -4,14 +4,13 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use lsogp::Learner;
-use lsogp_client::Client;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::clock::{period_of, Scheduler};
 use crate::output::LatencyUs;
+use crate::remote::Remote;
 use crate::runner::{latency_histogram, record};
 use crate::stream::check_dims;
 use crate::Plant;
@@ -46,8 +45,8 @@ pub struct OpenLoopSummary {
 /// Stream samples of `plant` along a seeded random walk of its inputs (wheel velocities
 /// within ±2 m/s, joint angles within ±π) at `rate_hz` for `duration`, without control.
 /// Returns the summary and the publish-latency histogram (ns).
-pub fn open_loop(
-    client: &mut Client,
+pub fn open_loop<R: Remote>(
+    client: &mut R,
     plant: Plant,
     rate_hz: f64,
     duration: Duration,
@@ -75,7 +74,7 @@ pub fn open_loop(
     let mut interrupted = false;
     let noise = plant.noise_std();
     while sched.next_deadline() < end {
-        if client.termination_requested() {
+        if client.stop_requested() {
             interrupted = true;
             break;
         }
@@ -100,7 +99,7 @@ pub fn open_loop(
     let elapsed = started.elapsed();
     // Let the service catch up, then read its counters.
     let mut est = lsogp::Estimate::new(dx, 3);
-    client.set_timeout(Duration::from_secs(2));
+    client.set_call_timeout(Duration::from_secs(2));
     let (mut learned, mut dropped) = (0, 0);
     if last_seq > 0 && client.predict(&x, Some(last_seq), &mut est).is_ok() {
         if let Ok(s) = client.stats() {

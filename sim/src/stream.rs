@@ -21,6 +21,7 @@ use crate::change::PlantChange;
 use crate::clock::{period_of, Clock, Scheduler, PAPER_BOUND};
 use crate::control::Task;
 use crate::output::{LatencyUs, Summary};
+use crate::remote::Transport;
 use crate::runner::{drive, LoopResult, OnError, Plan, Until};
 use crate::Plant;
 
@@ -76,6 +77,9 @@ pub struct StreamSummary {
     pub service: String,
     /// The service's wait mode (`spin` or `event`).
     pub service_wait: String,
+    /// How the service was reached (`ipc` or `zenoh`).
+    #[serde(default)]
+    pub transport: Transport,
     /// Stopped by SIGINT/SIGTERM.
     pub interrupted: bool,
     /// The last error the model gave, if any.
@@ -84,7 +88,13 @@ pub struct StreamSummary {
 
 impl StreamSummary {
     /// Summarise a stream.
-    pub fn of(r: &StreamResult, cfg: &StreamConfig, service: &str, wait: &str) -> Self {
+    pub fn of(
+        r: &StreamResult,
+        cfg: &StreamConfig,
+        service: &str,
+        wait: &str,
+        transport: Transport,
+    ) -> Self {
         let over = r
             .run
             .latency
@@ -105,6 +115,7 @@ impl StreamSummary {
             elapsed_s: r.elapsed.as_secs_f64(),
             service: service.to_string(),
             service_wait: wait.to_string(),
+            transport,
             interrupted: r.interrupted,
             last_model_error: r.last_model_error.clone(),
         }

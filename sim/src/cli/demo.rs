@@ -102,6 +102,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
                 &cfg,
                 &name,
                 a.wait.name(),
+                lsogp_sim::remote::Transport::Ipc,
                 !a.no_plots,
             )?;
             eprintln!("{}", describe(&s));

@@ -1,7 +1,9 @@
-//! The IPC subcommands of `lsogp-sim`: `stream` ([`stream`]), `demo` ([`demo`]), `serve`
-//! and `timer`, with the helpers they share; the tables they print are in `tables`.
+//! The IPC subcommands of `lsogp-sim`: `stream` ([`stream`]), `fleet` ([`fleet`]), `demo`
+//! ([`demo`]), `serve` and `timer`, with the helpers they share; the tables they print are in
+//! `tables` (the fleet's in `fleet`).
 
 mod demo;
+mod fleet;
 mod stream;
 mod tables;
 
@@ -10,13 +12,14 @@ use std::time::Duration;
 
 use anyhow::{bail, Result};
 use lsogp_client::wire::WaitMode;
-use lsogp_client::Client;
 use lsogp_sim::clock::{period_of, Scheduler, PAPER_BOUND};
 use lsogp_sim::output::{write_common, write_hgrm_file, write_json, LatencyUs};
+use lsogp_sim::remote::{Remote, Transport};
 use lsogp_sim::stream::{StreamConfig, StreamResult, StreamSummary};
 use lsogp_sim::Plant;
 
 pub use demo::{demo, DemoArgs};
+pub use fleet::{fleet, FleetArgs};
 pub use stream::{stream, StreamArgs};
 
 pub(crate) fn secs(what: &str, s: f64) -> Result<Duration> {
@@ -26,7 +29,7 @@ pub(crate) fn secs(what: &str, s: f64) -> Result<Duration> {
     Ok(Duration::from_secs_f64(s))
 }
 
-pub(crate) fn wait_name(c: &mut Client) -> String {
+pub(crate) fn wait_name<R: Remote>(c: &mut R) -> String {
     match c.stats().map(|s| WaitMode::from_wire(s.wait_mode)) {
         Ok(Some(w)) => w.name().into(),
         _ => "unknown".into(),
@@ -40,11 +43,12 @@ pub(crate) fn write_stream(
     cfg: &StreamConfig,
     service: &str,
     wait: &str,
+    transport: Transport,
     plots: bool,
 ) -> Result<StreamSummary> {
     write_common(dir, cfg.plant.name(), &r.run, plots)?;
     write_hgrm_file(&dir.join("start-late.hgrm"), &r.start_late)?;
-    let s = StreamSummary::of(r, cfg, service, wait);
+    let s = StreamSummary::of(r, cfg, service, wait, transport);
     write_json(&dir.join("summary.json"), &s)?;
     Ok(s)
 }
@@ -52,8 +56,12 @@ pub(crate) fn write_stream(
 pub(crate) fn describe(s: &StreamSummary) -> String {
     let l = &s.base.latency_us;
     format!(
-        "{} over IPC at {} Hz ({} service): first goal {} in {} iterations{} ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
+        "{} over {} at {} Hz ({} service): first goal {} in {} iterations{} ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
         s.base.task,
+        match s.transport {
+            Transport::Ipc => "IPC",
+            Transport::Zenoh => "Zenoh",
+        },
         s.rate_hz,
         s.service_wait,
         if s.base.reached { "reached" } else { "NOT reached" },
@@ -103,12 +111,20 @@ pub struct ServeArgs {
     /// Stop when stdin closes (how a parent process stops its child, also when it dies).
     #[arg(long)]
     stop_on_eof: bool,
+    /// Serve over Zenoh too, listening on this endpoint, `tcp/HOST:PORT` (repeatable; the
+    /// feature `zenoh`).
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_listen: Vec<String>,
 }
 
 /// `lsogp-sim serve`.
 pub fn serve(a: ServeArgs) -> Result<()> {
     lsogp_service::init_logging();
-    lsogp_sim::demo::serve(&a.name, a.plant, a.wait, a.stop_on_eof)
+    let zenoh = (!a.zenoh_listen.is_empty()).then(|| lsogp_client::Endpoints {
+        listen: a.zenoh_listen.clone(),
+        ..lsogp_client::Endpoints::default()
+    });
+    lsogp_sim::demo::serve(&a.name, a.plant, a.wait, a.stop_on_eof, zenoh)
 }
 
 /// `lsogp-sim timer`.

@@ -10,6 +10,7 @@ use lsogp_client::Client;
 use lsogp_sim::clock::period_of;
 use lsogp_sim::open_loop::open_loop;
 use lsogp_sim::output::{write_hgrm_file, write_json};
+use lsogp_sim::remote::{Remote, Transport};
 use lsogp_sim::runner::Until;
 use lsogp_sim::stream::{closed_loop, StreamConfig};
 use lsogp_sim::Plant;
@@ -24,6 +25,8 @@ pub struct StreamArgs {
     /// The learner service's model name (its `--name`).
     #[arg(long)]
     service: String,
+    #[command(flatten)]
+    to: TransportArgs,
     /// Iterations (samples) per second.
     #[arg(long)]
     rate_hz: f64,
@@ -80,15 +83,82 @@ pub struct StreamArgs {
     no_plots: bool,
 }
 
+/// How to reach the learner service: `--transport`, and for Zenoh its endpoints.
+#[derive(clap::Args, Debug, Clone)]
+pub struct TransportArgs {
+    /// `ipc` (iceoryx2, this host) or `zenoh` (TCP; needs the feature `zenoh`).
+    #[arg(long, default_value = "ipc", value_parser = str::parse::<Transport>)]
+    pub transport: Transport,
+    /// Zenoh: an endpoint of the service to connect to, `tcp/HOST:PORT` (repeatable).
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Zenoh: a full Zenoh configuration (JSON5; TLS, access control, a router);
+    /// `--connect` endpoints replace its own.
+    #[arg(long, value_name = "FILE.json5")]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl TransportArgs {
+    /// The Zenoh session settings (an error unless `--transport zenoh` has somewhere to go,
+    /// and for Zenoh settings without `--transport zenoh`).
+    pub fn endpoints(&self) -> Result<lsogp_client::Endpoints> {
+        let e = lsogp_client::Endpoints {
+            listen: Vec::new(),
+            connect: self.connect.clone(),
+            config: self.zenoh_config.clone(),
+        };
+        match self.transport {
+            Transport::Zenoh if e.is_empty() => {
+                bail!("--transport zenoh needs --connect ENDPOINT or --zenoh-config FILE")
+            }
+            Transport::Ipc if !e.is_empty() => {
+                bail!("--connect and --zenoh-config are for --transport zenoh")
+            }
+            _ => Ok(e),
+        }
+    }
+}
+
+/// Connect to `service` over `to` and call `then` with the client (one generic body for
+/// both transports).
+macro_rules! with_remote {
+    ($to:expr, $service:expr, $timeout:expr, |$c:ident| $then:expr) => {{
+        let endpoints = $to.endpoints()?;
+        match $to.transport {
+            Transport::Ipc => {
+                let $c = Client::connect($service, $timeout).with_context(|| {
+                    format!("connecting to the learner service {:?}", $service)
+                })?;
+                $then
+            }
+            #[cfg(feature = "zenoh")]
+            Transport::Zenoh => {
+                let $c = lsogp_sim::remote::connect_zenoh($service, &endpoints, $timeout)?;
+                $then
+            }
+            #[cfg(not(feature = "zenoh"))]
+            Transport::Zenoh => {
+                let _ = endpoints;
+                bail!("this lsogp-sim was built without the feature zenoh (cargo build -p lsogp-sim --features zenoh)")
+            }
+        }
+    }};
+}
+pub(crate) use with_remote;
+
 /// `lsogp-sim stream`.
 pub fn stream(a: StreamArgs) -> Result<()> {
+    let timeout = secs("--connect-timeout", a.connect_timeout)?;
+    with_remote!(a.to, &a.service, timeout, |client| stream_on(&a, client))
+}
+
+fn stream_on<R: Remote>(a: &StreamArgs, mut client: R) -> Result<()> {
     let out = a
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("stream-{}", a.plant.name())));
     let period = period_of(a.rate_hz)?;
-    let mut client = Client::connect(&a.service, secs("--connect-timeout", a.connect_timeout)?)
-        .with_context(|| format!("connecting to the learner service {:?}", a.service))?;
+    let transport = client.transport();
     let wait = wait_name(&mut client);
     if a.open_loop {
         let d = secs("--duration", a.duration.unwrap_or(0.0))?;
@@ -147,7 +217,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
         let pb = bar(budget, true);
         let r = closed_loop(&mut client, &cfg, &mut |_| pb.inc(1))?;
         pb.finish_and_clear();
-        let s = write_stream(&out, &r, &cfg, &a.service, &wait, !a.no_plots)?;
+        let s = write_stream(&out, &r, &cfg, &a.service, &wait, transport, !a.no_plots)?;
         println!("{}", serde_json::to_string(&s)?);
         eprintln!("{}; outputs in {}", describe(&s), out.display());
         return Ok(());
@@ -180,6 +250,7 @@ pub fn stream(a: StreamArgs) -> Result<()> {
             &cfg,
             &a.service,
             &wait,
+            transport,
             !a.no_plots,
         )?;
         pb.inc(1);
