@@ -11,7 +11,7 @@
 //! - `lsogp/N/batch`: a queryable for batch predictions; the query's payload is a
 //!   [`crate::wire::BatchHeader`] followed by `n · dx` inputs (`f64`, row-major), the reply a
 //!   header (its `status`) followed, when the status is `Ok`, by `n · 2·dy` values: each
-//!   point's means, then its latent variances ([`encode_batch`], [`decode_batch`]).
+//!   point's means, then its latent variances (`encode_batch`, `decode_batch`).
 //!
 //! Payloads are the `#[repr(C)]` structs of [`crate::wire`] as their bytes (little-endian: the
 //! supported platforms are; checked at compile time), the protocol version in their first
