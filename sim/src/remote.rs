@@ -1,7 +1,7 @@
 //! The learner service as the streams' learner, over either transport: [`Remote`] is what the
 //! stream, open-loop and fleet loops need beyond [`lsogp::Learner`] (the service's counters and
 //! a reset), implemented by the iceoryx2 [`Client`] and, with the feature `zenoh`, by
-//! [`lsogp_client::ZenohClient`]; [`Transport`] names the two on the command line.
+//! `lsogp_client::ZenohClient`; [`Transport`] names the two on the command line.
 //!
 //! Everything else (samples, queries with read-your-writes, timeouts, a dead or restarted
 //! service) goes through the [`lsogp::Learner`] seam, so the loops are the same code over
