@@ -53,15 +53,20 @@ pub(crate) fn write_stream(
     Ok(s)
 }
 
+/// `IPC` or `Zenoh`, for the lines and tables printed.
+pub(crate) fn transport_label(t: Transport) -> &'static str {
+    match t {
+        Transport::Ipc => "IPC",
+        Transport::Zenoh => "Zenoh",
+    }
+}
+
 pub(crate) fn describe(s: &StreamSummary) -> String {
     let l = &s.base.latency_us;
     format!(
         "{} over {} at {} Hz ({} service): first goal {} in {} iterations{} ({} in total, {} goals); iteration latency p50 {:.1} µs, p90 {:.1}, p99 {:.1}, p99.9 {:.1}, max {:.1} µs; over 20 ms: {}; deadline misses: {} ({} slots skipped); model unavailable: {}",
         s.base.task,
-        match s.transport {
-            Transport::Ipc => "IPC",
-            Transport::Zenoh => "Zenoh",
-        },
+        transport_label(s.transport),
         s.rate_hz,
         s.service_wait,
         if s.base.reached { "reached" } else { "NOT reached" },

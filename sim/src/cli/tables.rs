@@ -38,8 +38,9 @@ pub(crate) fn seeds(plant: &str, rate_hz: f64, rows: &[StreamSummary]) -> String
     let _ = writeln!(
         out,
 
-        "\n{} over IPC at {} Hz: {}/{} reached; iterations median {} max {}; deadline misses {}; model unavailable {}",
+        "\n{} over {} at {} Hz: {}/{} reached; iterations median {} max {}; deadline misses {}; model unavailable {}",
         plant,
+        super::transport_label(rows.first().map(|s| s.transport).unwrap_or_default()),
         rate_hz,
         ok.len(),
         rows.len(),
