@@ -38,9 +38,58 @@ pub struct Args {
     /// The lsogp-service binary, built with `--features zenoh` (default: next to this one).
     #[arg(long)]
     service: Option<PathBuf>,
+    /// Over Zenoh's TLS transport with mutual authentication (feature `zenoh-tls`): a folder
+    /// with `ca.pem`, `server.pem`, `server-key.pem`, `robot.pem` and `robot-key.pem` (such as
+    /// service/tests/fixtures/tls); the service and the client get Zenoh config files for them.
+    #[arg(long, value_name = "DIR")]
+    tls: Option<PathBuf>,
     /// Output folder.
     #[arg(long, default_value = "bench/results/zenoh-latency")]
     out: PathBuf,
+}
+
+/// The service's and the client's Zenoh config files for TLS with mutual authentication on
+/// `endpoint` (`tls/…`), written into `out`; scouting off on both.
+fn tls_configs(
+    dir: &std::path::Path,
+    endpoint: &str,
+    out: &std::path::Path,
+) -> Result<(PathBuf, PathBuf)> {
+    let dir = dir
+        .canonicalize()
+        .with_context(|| format!("--tls {}", dir.display()))?;
+    let f = |n: &str| dir.join(n).display().to_string();
+    let write = |file: &str, endpoints: String, tls: String| -> Result<PathBuf> {
+        let path = out.join(file);
+        std::fs::write(
+            &path,
+            format!(
+                "{{ mode: \"peer\", {endpoints}, scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }}, transport: {{ link: {{ tls: {{ {tls} }} }} }} }}\n"
+            ),
+        )?;
+        Ok(path)
+    };
+    let service = write(
+        "zenoh-tls-service.json5",
+        format!("listen: {{ endpoints: [{endpoint:?}] }}"),
+        format!(
+            "root_ca_certificate: {:?}, listen_certificate: {:?}, listen_private_key: {:?}, enable_mtls: true",
+            f("ca.pem"),
+            f("server.pem"),
+            f("server-key.pem")
+        ),
+    )?;
+    let client = write(
+        "zenoh-tls-client.json5",
+        format!("connect: {{ endpoints: [{endpoint:?}] }}, listen: {{ endpoints: [] }}"),
+        format!(
+            "root_ca_certificate: {:?}, enable_mtls: true, connect_certificate: {:?}, connect_private_key: {:?}",
+            f("ca.pem"),
+            f("robot.pem"),
+            f("robot-key.pem")
+        ),
+    )?;
+    Ok((service, client))
 }
 
 #[derive(serde::Serialize)]
@@ -62,24 +111,41 @@ pub fn run(a: Args) -> Result<()> {
             .port(),
         p => p,
     };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
     let name = format!("lsogp-bench-zenoh-{}", std::process::id());
+    let (zenoh_args, endpoints, label) = match &a.tls {
+        None => {
+            let endpoint = format!("tcp/127.0.0.1:{port}");
+            (
+                vec!["--zenoh-listen".to_string(), endpoint.clone()],
+                Endpoints::connect(&endpoint),
+                "zenoh",
+            )
+        }
+        Some(dir) => {
+            let (service, client) = tls_configs(dir, &format!("tls/127.0.0.1:{port}"), &a.out)?;
+            (
+                vec!["--zenoh-config".to_string(), service.display().to_string()],
+                Endpoints {
+                    config: Some(client),
+                    ..Endpoints::default()
+                },
+                "zenoh-tls",
+            )
+        }
+    };
     let _svc = Child9(
         Command::new(&exe)
             .args(["--name", &name, "--preset", "arm", "--wait", "spin"])
-            .args(["--zenoh-listen", &endpoint])
+            .args(&zenoh_args)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .with_context(|| format!("cannot start {}", exe.display()))?,
     );
     let mut ipc = Client::connect(&name, Duration::from_secs(10))?;
-    let mut z = ZenohClient::connect(
-        &name,
-        &Endpoints::connect(&endpoint),
-        Duration::from_secs(10),
-    )
-    .context("the service answers no Zenoh query: is it built with --features zenoh?")?;
+    let mut z = ZenohClient::connect(&name, &endpoints, Duration::from_secs(10)).context(
+        "the service answers no Zenoh query: is it built with --features zenoh (zenoh-tls for --tls)?",
+    )?;
     let mut traj = warm_up(&mut ipc, a.warmup)?;
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
@@ -94,7 +160,7 @@ pub fn run(a: Args) -> Result<()> {
     for &rate in &a.rates {
         let hz = (rate > 0.0).then_some(rate);
         for (call, jac) in [("predict", false), ("jacobian", true)] {
-            for transport in ["iceoryx2", "zenoh"] {
+            for transport in ["iceoryx2", label] {
                 let h = match transport {
                     "iceoryx2" => time_calls_at(&mut ipc, &xs, a.calls, jac, hz)?,
                     _ => time_calls_at(&mut z, &xs, a.calls, jac, hz)?,

@@ -157,7 +157,8 @@ pub fn encode_batch(header: &BatchHeader, values: &[f64]) -> Vec<u8> {
 }
 
 /// A batch payload's header and values (`None` when the bytes are shorter than a header or
-/// the rest is not whole `f64`s); the values are copied into `values`, which is cleared first.
+/// the rest is not whole `f64`s, and `values` is then left as it was); otherwise the values
+/// replace `values`' contents.
 #[cfg(feature = "zenoh")]
 pub fn decode_batch(bytes: &[u8], values: &mut Vec<f64>) -> Option<BatchHeader> {
     let n = std::mem::size_of::<BatchHeader>();

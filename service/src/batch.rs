@@ -1,8 +1,8 @@
 //! Batch predictions on `N/batch`: up to `MAX_BATCH` points per request, predicted a few per
 //! pass of the service's loop, between samples and queries (like an ingest), so a long batch
 //! neither stalls a sample stream (which would overflow its buffer and drop samples) nor
-//! delays a query by more than a few predictions. One batch is predicted at a time; the
-//! others wait in the port's queue. Under a stream, later points of a batch may see samples
+//! delays a query by more than a few predictions. One batch per transport is predicted at a
+//! time; the others wait in their port's queue. Under a stream, later points of a batch may see samples
 //! learned after its first points. The same job serves `lsogp/N/batch` over Zenoh
 //! ([`BatchPort`] is what a transport gives it).
 

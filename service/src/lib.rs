@@ -81,8 +81,8 @@ pub struct Config {
     pub capacity: Capacity,
     /// Hyperparameter fitting while serving (module [`refit`]).
     pub fit: FitConfig,
-    /// Serve over Zenoh too (feature `zenoh`): `lsogp/N/samples` and `lsogp/N/query` on a
-    /// session with these endpoints; `None`, iceoryx2 only (a build without the feature
+    /// Serve over Zenoh too (feature `zenoh`): `lsogp/N/samples`, `lsogp/N/query` and
+    /// `lsogp/N/batch` on a session with these endpoints; `None`, iceoryx2 only (a build without the feature
     /// refuses `Some` at start).
     pub zenoh: Option<lsogp_client::Endpoints>,
 }

@@ -78,7 +78,7 @@ struct ServeArgs {
     #[arg(long)]
     fit_shared_noise: bool,
     /// Serve over Zenoh too, listening on this endpoint (`tcp/HOST:PORT`; repeatable):
-    /// `lsogp/N/samples` and `lsogp/N/query` (README.md, "Beyond one machine").
+    /// `lsogp/N/samples`, `lsogp/N/query` and `lsogp/N/batch` (README.md, "Beyond one machine").
     #[cfg(feature = "zenoh")]
     #[arg(long, value_name = "ENDPOINT")]
     zenoh_listen: Vec<String>,

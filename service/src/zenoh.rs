@@ -26,6 +26,9 @@ use crate::ServiceError;
 const SAMPLES_CHANNEL: usize = 4096;
 /// Queries waiting in the queryable's channel.
 const QUERY_CHANNEL: usize = 1024;
+/// Batch queries waiting in their queryable's channel (each up to 1024 points; one is
+/// predicted at a time, a few points per pass).
+const BATCH_CHANNEL: usize = 16;
 /// Queries held for their stream at most; one past this is answered `Timeout` at once.
 const HELD_MAX: usize = 1024;
 
@@ -47,7 +50,8 @@ impl BatchPort for ZenohBatch {
         &self.xs
     }
 
-    /// A Zenoh query does not say whether its client still waits: the answer is sent.
+    /// A Zenoh query does not say whether its client still waits: every batch is predicted
+    /// and answered (at most `BATCH_CHANNEL` wait; Zenoh holds further queries back).
     fn connected(&self) -> bool {
         true
     }
@@ -93,7 +97,7 @@ impl ZenohPorts {
             .map_err(zenoh_error)?;
         let batch = session
             .declare_queryable(batch_key(name))
-            .with(FifoChannel::new(QUERY_CHANNEL))
+            .with(FifoChannel::new(BATCH_CHANNEL))
             .wait()
             .map_err(zenoh_error)?;
         Ok(Self {
@@ -173,15 +177,14 @@ impl ZenohPorts {
         if self.batch_job.is_none() {
             if let Ok(Some(q)) = self.batch.try_recv() {
                 busy = true;
-                // At most a full batch of the widest input (more is refused by its header).
+                // At most a full batch of the widest input, checked before the bytes are
+                // gathered (a larger payload gets an error reply).
                 let mut xs = Vec::new();
-                let bytes = q.payload().map(|p| p.to_bytes());
-                let header = bytes
-                    .as_deref()
-                    .filter(|b| {
-                        b.len() <= std::mem::size_of::<BatchHeader>() + 8 * MAX_BATCH * MAX_DX
-                    })
-                    .and_then(|b| decode_batch(b, &mut xs));
+                let most = std::mem::size_of::<BatchHeader>() + 8 * MAX_BATCH * MAX_DX;
+                let header = q
+                    .payload()
+                    .filter(|p| p.len() <= most)
+                    .and_then(|p| decode_batch(&p.to_bytes(), &mut xs));
                 match header {
                     Some(header) => {
                         let port = ZenohBatch {

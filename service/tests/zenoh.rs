@@ -196,7 +196,7 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
             .unwrap();
         assert!(replies.recv().unwrap().result().is_err());
     }
-    // Batch headers that do not fit (another version; more values than n · dx): a status
+    // Batch headers that do not fit (another version; fewer values than n · dx): a status
     // reply each, counted as bad requests.
     let bad = |version: u32, n: u32, values: usize| {
         let h = lsogp_client::wire::BatchHeader {

@@ -112,9 +112,15 @@ impl Gate {
         }
     }
 
+    /// A robot's ticket: it arrives once, by [`Ticket::arrive`], or not ready when it is
+    /// dropped before (an error or a panic on the way), so the others never wait in vain.
+    pub fn ticket(&self) -> Ticket<'_> {
+        Ticket { gate: Some(self) }
+    }
+
     /// Arrive (`ready`: whether this robot can run) and wait for the others. Returns the
     /// common start instant if all were ready. Every robot must arrive exactly once.
-    pub fn arrive(&self, ready: bool) -> Option<Instant> {
+    fn arrive(&self, ready: bool) -> Option<Instant> {
         let mut s = self.state.lock().unwrap_or_else(PoisonError::into_inner);
         s.0 += 1;
         s.1 |= !ready;
@@ -127,6 +133,28 @@ impl Gate {
         let failed = s.1;
         drop(s);
         (!failed).then(|| *self.start.get_or_init(Instant::now))
+    }
+}
+
+/// One robot's place at a [`Gate`].
+#[derive(Debug)]
+pub struct Ticket<'a> {
+    gate: Option<&'a Gate>,
+}
+
+impl Ticket<'_> {
+    /// Arrive (`ready`: whether this robot can run) and wait for the others; the common start
+    /// instant if all were ready.
+    pub fn arrive(mut self, ready: bool) -> Option<Instant> {
+        self.gate.take().and_then(|g| g.arrive(ready))
+    }
+}
+
+impl Drop for Ticket<'_> {
+    fn drop(&mut self) {
+        if let Some(g) = self.gate.take() {
+            g.arrive(false);
+        }
     }
 }
 
@@ -145,20 +173,22 @@ pub struct RobotRun {
     pub result: StreamResult,
 }
 
-/// One robot's life (module docs): reset its model first if `reset` (a robot with its own
-/// model, or the one robot that clears the shared model), arrive at `gate`, start
-/// `k · stagger` after the others' common start, run its closed loop. It arrives at the gate
-/// whatever happens before, so the others never wait for it in vain.
+/// One robot's life (module docs): check the service runs its plant's model, reset the
+/// model first if `reset` (a robot with its own model, or the one robot that clears the
+/// shared model), arrive at the gate with `ticket`, start `k · stagger` after the others'
+/// common start, run its closed loop. It arrives at the gate whatever happens before, so the
+/// others never wait for it in vain.
 pub fn robot<R: Remote>(
     client: &mut R,
     k: usize,
     cfg: &StreamConfig,
     stagger: Duration,
     reset: bool,
-    gate: &Gate,
+    ticket: Ticket<'_>,
     progress: &(dyn Fn() + Sync),
 ) -> Result<RobotRun> {
     let ready = (|| -> Result<String> {
+        crate::stream::check_dims(client, cfg.plant)?;
         if reset {
             client.reset().context("resetting the model")?;
         }
@@ -166,7 +196,7 @@ pub fn robot<R: Remote>(
         Ok(lsogp_client::wire::WaitMode::from_wire(s.wait_mode)
             .map_or_else(|| "unknown".to_string(), |w| w.name().to_string()))
     })();
-    let Some(start) = gate.arrive(ready.is_ok()) else {
+    let Some(start) = ticket.arrive(ready.is_ok()) else {
         ready?;
         bail!("robot {k} did not start: another robot of the fleet failed to get ready");
     };
@@ -236,14 +266,23 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::panic)]
     fn the_gate_starts_all_or_none() {
-        for fail in [None, Some(2usize)] {
+        // No failure; robot 2 gives its ticket up; robot 1 panics holding it.
+        for fail in [None, Some((2usize, false)), Some((1, true))] {
             let gate = Gate::new(4);
             let starts: Vec<Option<Instant>> = std::thread::scope(|s| {
                 let hs: Vec<_> = (0..4)
                     .map(|k| {
-                        let gate = &gate;
-                        s.spawn(move || gate.arrive(Some(k) != fail))
+                        let ticket = gate.ticket();
+                        s.spawn(move || match fail {
+                            Some((f, true)) if f == k => panic!("robot {k} fails"),
+                            Some((f, false)) if f == k => {
+                                drop(ticket);
+                                None
+                            }
+                            _ => ticket.arrive(true),
+                        })
                     })
                     .collect();
                 hs.into_iter().map(|h| h.join().unwrap_or(None)).collect()
@@ -252,7 +291,7 @@ mod tests {
                 None => {
                     assert!(starts.iter().all(|s| s.is_some() && *s == starts[0]));
                 }
-                Some(_) => assert!(starts.iter().all(Option::is_none)),
+                Some(_) => assert!(starts.iter().all(Option::is_none), "{fail:?}"),
             }
         }
     }

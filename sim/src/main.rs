@@ -43,7 +43,8 @@ struct Cli {
 enum Cmd {
     /// Run one experiment (or a batch over seeds) in process and write its outputs.
     Run(RunArgs),
-    /// Stream to a running learner service at a fixed rate and close the loop over IPC.
+    /// Stream to a running learner service at a fixed rate and close the loop over IPC (or
+    /// Zenoh, `--transport zenoh`).
     Stream(cli::StreamArgs),
     /// K robots with their own seeds and goals close their own loops at once through one
     /// shared model, or one model each, over IPC or Zenoh; a table per robot index.

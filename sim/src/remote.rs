@@ -113,20 +113,23 @@ pub fn connect_zenoh(
     Ok(client.stop_on(stop_flag()?))
 }
 
-/// The process's one SIGINT/SIGTERM flag, registered on first use.
+/// The process's one SIGINT/SIGTERM flag, registered on first use (under a lock, so robots
+/// connecting at once register it once).
 #[cfg(feature = "zenoh")]
 fn stop_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
     use std::sync::atomic::AtomicBool;
-    use std::sync::{Arc, OnceLock};
-    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
-    if let Some(f) = FLAG.get() {
+    use std::sync::{Arc, Mutex, PoisonError};
+    static FLAG: Mutex<Option<Arc<AtomicBool>>> = Mutex::new(None);
+    let mut slot = FLAG.lock().unwrap_or_else(PoisonError::into_inner);
+    if let Some(f) = slot.as_ref() {
         return Ok(Arc::clone(f));
     }
     let f = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&f))?;
     }
-    Ok(Arc::clone(FLAG.get_or_init(|| f)))
+    *slot = Some(Arc::clone(&f));
+    Ok(f)
 }
 
 #[cfg(test)]

@@ -62,6 +62,18 @@ fn csv_column(path: &Path, name: &str) -> Vec<f64> {
         .collect()
 }
 
+/// A child killed (if still running) and reaped on drop, whatever the test did.
+struct Reaped(Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+        }
+        let _ = self.0.wait();
+    }
+}
+
 fn tmp(tag: &str) -> PathBuf {
     temp_dir(&unique(tag))
 }
@@ -128,22 +140,26 @@ fn zenoh_stream_stops_on_sigterm_with_its_outputs_written() {
         "mecanum --service {name} --transport zenoh --connect tcp/127.0.0.1:{port} \
          --rate-hz 100 --duration 60 --no-plots"
     );
-    let mut s = sim("stream", &args, &out);
-    // Once the loop runs (its summary is written only at the end, so wait for the service to
-    // have learned from it), ask it to stop.
-    let mut seen = false;
-    for _ in 0..200 {
-        std::thread::sleep(Duration::from_millis(100));
-        let log = std::fs::read_to_string(dir.join(format!("{name}.log"))).unwrap_or_default();
-        if log.contains("ready") {
-            seen = true;
-            std::thread::sleep(Duration::from_secs(2));
+    let mut s = Reaped(sim("stream", &args, &out));
+    // Once the loop runs (the service has learned from it, so the stream connected and took
+    // over SIGINT/SIGTERM before its first sample), ask it to stop.
+    let mut watcher = lsogp_client::ZenohClient::connect(
+        &name,
+        &lsogp_client::Endpoints::connect(&format!("tcp/127.0.0.1:{port}")),
+        Duration::from_secs(30),
+    )
+    .unwrap();
+    let mut learned = 0;
+    for _ in 0..300 {
+        learned = watcher.stats().map(|st| st.learned).unwrap_or(0);
+        if learned > 0 {
             break;
         }
+        std::thread::sleep(Duration::from_millis(100));
     }
-    assert!(seen, "the service did not come up");
-    lsogp_testkit::process::sigterm(&s);
-    assert!(wait_with_deadline(&mut s, Duration::from_secs(20), "stream").success());
+    assert!(learned > 0, "the stream never streamed");
+    lsogp_testkit::process::sigterm(&s.0);
+    assert!(wait_with_deadline(&mut s.0, Duration::from_secs(20), "stream").success());
     svc.stop(Duration::from_secs(5)).unwrap();
     let summary = json_file(&out.join("summary.json"));
     assert_eq!(summary["interrupted"], true);

@@ -64,7 +64,8 @@ class ZenohExample(unittest.TestCase):
                     sample.seq = i + 1
                     sample.x[:7] = q
                     sample.y[:3] = [math.cos(q[0]), q[1] * q[2], math.sin(q[3])]
-                    session.put(f"lsogp/{name}/samples", bytes(sample))
+                    session.put(f"lsogp/{name}/samples", bytes(sample),
+                                congestion_control=zenoh.CongestionControl.BLOCK)
                 req = wire.Request(version=wire.PROTOCOL_VERSION, kind=wire.KIND_PREDICT, dx=7,
                                    stream_id=77, min_learned_seq=200, wait_ns=10_000_000_000)
                 replies = [r for r in session.get(f"lsogp/{name}/query", payload=bytes(req),

@@ -6,19 +6,17 @@
 //! stream ids, own iceoryx2 node or Zenoh session and TCP connection), and one command owns
 //! the run, its seeds, its outputs and its table. K processes would add only a launcher.
 
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use lsogp_client::Client;
 use lsogp_sim::demo::{ServiceChild, WaitMode};
-use lsogp_sim::fleet::{median, robot, FleetConfig, Gate, RobotRun};
+use lsogp_sim::fleet::{robot, FleetConfig, Gate, RobotRun};
 use lsogp_sim::output::write_json;
 use lsogp_sim::remote::Transport;
 use lsogp_sim::Plant;
 
-use super::stream::{with_remote, TransportArgs};
+use super::transport::{with_remote, TransportArgs};
 use super::{bar, secs, timeout_for, write_stream};
 
 /// Which models the fleet learns with.
@@ -125,10 +123,12 @@ struct Services {
     to: Vec<TransportArgs>,
 }
 
-fn free_port() -> Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+/// `n` distinct loopback ports free a moment ago (all held open until every one is chosen).
+fn free_ports(n: usize) -> Result<Vec<u16>> {
+    let held = (0..n)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
+        .collect::<std::io::Result<Vec<_>>>()?;
+    held.iter().map(|l| Ok(l.local_addr()?.port())).collect()
 }
 
 /// The services of `models` for `a`: started with --spawn, else named after --service.
@@ -148,11 +148,15 @@ fn services(a: &FleetArgs, models: Models, base: &str, out: &Path) -> Result<Ser
     let exe = std::env::current_exe().context("locating the lsogp-sim binary")?;
     let mut unique: Vec<String> = names.clone();
     unique.dedup();
+    let ports = match a.to.transport {
+        Transport::Zenoh => free_ports(unique.len())?,
+        Transport::Ipc => Vec::new(),
+    };
     let (mut children, mut endpoints) = (Vec::new(), Vec::new());
-    for name in &unique {
+    for (i, name) in unique.iter().enumerate() {
         let mut extra = Vec::new();
-        if a.to.transport == Transport::Zenoh {
-            let e = format!("tcp/127.0.0.1:{}", free_port()?);
+        if let Some(p) = ports.get(i) {
+            let e = format!("tcp/127.0.0.1:{p}");
             extra = vec!["--zenoh-listen".to_string(), e.clone()];
             endpoints.push(e);
         }
@@ -191,38 +195,32 @@ fn one_run(
     shared: bool,
     timeout: Duration,
     pb: &indicatif::ProgressBar,
-) -> Result<Vec<RobotRun>> {
+) -> Vec<Result<RobotRun>> {
     let gate = Gate::new(cfg.robots);
     let progress = || pb.inc(1);
     let results: Vec<Result<RobotRun>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..cfg.robots)
             .map(|k| {
-                let (gate, progress) = (&gate, &progress);
+                // Arrives not ready if dropped before `robot` takes it (a failed connect, a
+                // panic), so the others never wait for this robot in vain.
+                let ticket = gate.ticket();
+                let progress = &progress;
                 let (name, to) = (&svc.names[k], &svc.to[k]);
                 let rcfg = cfg.robot(run, k);
                 let stagger = cfg.stagger;
-                s.spawn(move || {
-                    let mut entered = false;
-                    let r = (|| -> Result<RobotRun> {
-                        with_remote!(to, name, timeout, |client| {
-                            let mut client = client;
-                            entered = true;
-                            robot(
-                                &mut client,
-                                k,
-                                &rcfg,
-                                stagger,
-                                !shared || k == 0,
-                                gate,
-                                progress,
-                            )
-                        })
-                    })();
-                    if !entered {
-                        // Failed before it met the others: they must not wait for it.
-                        gate.arrive(false);
-                    }
-                    r
+                s.spawn(move || -> Result<RobotRun> {
+                    with_remote!(to, name, timeout, |client| {
+                        let mut client = client;
+                        robot(
+                            &mut client,
+                            k,
+                            &rcfg,
+                            stagger,
+                            !shared || k == 0,
+                            ticket,
+                            progress,
+                        )
+                    })
                 })
             })
             .collect();
@@ -234,7 +232,7 @@ fn one_run(
             })
             .collect()
     });
-    results.into_iter().collect()
+    results
 }
 
 /// `lsogp-sim fleet`.
@@ -250,6 +248,15 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
             "--stagger-s must be a number of seconds ≥ 0, got {}",
             a.stagger_s
         );
+    }
+    if a.spawn && a.robots > lsogp_client::wire::settings::DEFAULT_MAX_CLIENTS {
+        bail!(
+            "--spawn starts services for {} clients: at most that many --robots",
+            lsogp_client::wire::settings::DEFAULT_MAX_CLIENTS
+        );
+    }
+    if a.to.transport == Transport::Zenoh && !cfg!(feature = "zenoh") {
+        bail!("this lsogp-sim was built without the feature zenoh (cargo build -p lsogp-sim --features zenoh)");
     }
     if a.spawn && (!a.to.connect.is_empty() || a.to.zenoh_config.is_some()) {
         bail!("--spawn starts the services on loopback: no --connect or --zenoh-config");
@@ -293,6 +300,7 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
         Models::Separate => &[Models::Separate],
     };
     let mut rows = Vec::new();
+    let mut errors: Vec<String> = Vec::new();
     let mut interrupted = false;
     'modes: for &models in modes {
         let svc = services(&a, models, &base, &out)?;
@@ -304,7 +312,13 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
         let pb = bar((a.runs * a.robots * max_iterations) as u64, true);
         pb.set_message(format!("{mode} models"));
         for run in 0..a.runs {
-            let runs = one_run(&svc, &cfg, run, models == Models::Shared, timeout, &pb)?;
+            let mut runs = Vec::new();
+            for r in one_run(&svc, &cfg, run, models == Models::Shared, timeout, &pb) {
+                match r {
+                    Ok(r) => runs.push(r),
+                    Err(e) => errors.push(format!("{mode} run {run}: {e:#}")),
+                }
+            }
             for r in &runs {
                 let dir = out
                     .join(mode)
@@ -336,13 +350,25 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
                     latency_max_us: s.base.latency_us.max,
                 });
             }
-            if interrupted {
+            if interrupted || !errors.is_empty() {
                 break 'modes;
             }
         }
         pb.finish_and_clear();
     }
-    let table = table(&a, &rows);
+    let table = super::tables::fleet(
+        &format!(
+            "{} × {} at {} Hz over {}, {} run(s), robot k starts k × {} s after robot 0; iterations to the goal (the budget if missed)",
+            a.robots,
+            a.plant.name(),
+            a.rate_hz,
+            a.to.transport,
+            a.runs,
+            a.stagger_s
+        ),
+        a.robots,
+        &rows,
+    );
     print!("{table}");
     write_json(
         &out.join("fleet.json"),
@@ -350,7 +376,7 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
             "plant": a.plant.name(), "robots": a.robots, "transport": a.to.transport,
             "rate_hz": a.rate_hz, "runs": a.runs, "stagger_s": a.stagger_s,
             "max_iterations": max_iterations, "seed": a.seed, "interrupted": interrupted,
-            "rows": rows,
+            "errors": errors, "rows": rows,
         }),
     )?;
     std::fs::write(out.join("fleet.md"), &table)?;
@@ -359,53 +385,8 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
         if interrupted { "interrupted; " } else { "" },
         out.display()
     );
-    Ok(())
-}
-
-/// Per robot index: goals reached and median iterations in each mode, and their ratio.
-fn table(a: &FleetArgs, rows: &[FleetRow]) -> String {
-    let mut t = String::new();
-    let _ = writeln!(
-        t,
-        "{} × {} at {} Hz over {}, {} run(s), robot k starts k × {} s after robot 0; iterations to the goal (the budget if missed)",
-        a.robots,
-        a.plant.name(),
-        a.rate_hz,
-        a.to.transport,
-        a.runs,
-        a.stagger_s
-    );
-    let _ = writeln!(t);
-    let _ = writeln!(
-        t,
-        "| robot | shared: reached | shared: median iterations | separate: reached | separate: median iterations | shared ÷ separate |"
-    );
-    let _ = writeln!(t, "| ---: | ---: | ---: | ---: | ---: | ---: |");
-    let stats = |m: Models, k: usize| {
-        let sel: Vec<&FleetRow> = rows
-            .iter()
-            .filter(|r| r.models == m && r.robot == k)
-            .collect();
-        let reached = sel.iter().filter(|r| r.reached).count();
-        let mut its: Vec<f64> = sel.iter().map(|r| r.iterations as f64).collect();
-        (reached, sel.len(), median(&mut its))
-    };
-    let cell = |(reached, n, med): (usize, usize, Option<f64>)| match med {
-        Some(m) => (format!("{reached}/{n}"), format!("{m:.1}")),
-        None => ("–".to_string(), "–".to_string()),
-    };
-    for k in 0..a.robots {
-        let (s, p) = (stats(Models::Shared, k), stats(Models::Separate, k));
-        let ratio = match (s.2, p.2) {
-            (Some(x), Some(y)) if y > 0.0 => format!("{:.2}", x / y),
-            _ => "–".to_string(),
-        };
-        let (s, p) = (cell(s), cell(p));
-        let _ = writeln!(
-            t,
-            "| {k} | {} | {} | {} | {} | {ratio} |",
-            s.0, s.1, p.0, p.1
-        );
+    if !errors.is_empty() {
+        bail!("the fleet stopped: {}", errors.join("; "));
     }
-    t
+    Ok(())
 }

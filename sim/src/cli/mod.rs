@@ -6,6 +6,7 @@ mod demo;
 mod fleet;
 mod stream;
 mod tables;
+mod transport;
 
 use std::path::Path;
 use std::time::Duration;

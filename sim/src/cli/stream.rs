@@ -6,15 +6,15 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use glam::DVec3;
-use lsogp_client::Client;
 use lsogp_sim::clock::period_of;
 use lsogp_sim::open_loop::open_loop;
 use lsogp_sim::output::{write_hgrm_file, write_json};
-use lsogp_sim::remote::{Remote, Transport};
+use lsogp_sim::remote::Remote;
 use lsogp_sim::runner::Until;
 use lsogp_sim::stream::{closed_loop, StreamConfig};
 use lsogp_sim::Plant;
 
+use super::transport::{with_remote, TransportArgs};
 use super::{bar, describe, secs, tables, timeout_for, wait_name, write_stream};
 
 /// `lsogp-sim stream`.
@@ -82,69 +82,6 @@ pub struct StreamArgs {
     #[arg(long)]
     no_plots: bool,
 }
-
-/// How to reach the learner service: `--transport`, and for Zenoh its endpoints.
-#[derive(clap::Args, Debug, Clone)]
-pub struct TransportArgs {
-    /// `ipc` (iceoryx2, this host) or `zenoh` (TCP; needs the feature `zenoh`).
-    #[arg(long, default_value = "ipc", value_parser = str::parse::<Transport>)]
-    pub transport: Transport,
-    /// Zenoh: an endpoint of the service to connect to, `tcp/HOST:PORT` (repeatable).
-    #[arg(long = "connect", value_name = "ENDPOINT")]
-    pub connect: Vec<String>,
-    /// Zenoh: a full Zenoh configuration (JSON5; TLS, access control, a router);
-    /// `--connect` endpoints replace its own.
-    #[arg(long, value_name = "FILE.json5")]
-    pub zenoh_config: Option<PathBuf>,
-}
-
-impl TransportArgs {
-    /// The Zenoh session settings (an error unless `--transport zenoh` has somewhere to go,
-    /// and for Zenoh settings without `--transport zenoh`).
-    pub fn endpoints(&self) -> Result<lsogp_client::Endpoints> {
-        let e = lsogp_client::Endpoints {
-            listen: Vec::new(),
-            connect: self.connect.clone(),
-            config: self.zenoh_config.clone(),
-        };
-        match self.transport {
-            Transport::Zenoh if e.is_empty() => {
-                bail!("--transport zenoh needs --connect ENDPOINT or --zenoh-config FILE")
-            }
-            Transport::Ipc if !e.is_empty() => {
-                bail!("--connect and --zenoh-config are for --transport zenoh")
-            }
-            _ => Ok(e),
-        }
-    }
-}
-
-/// Connect to `service` over `to` and call `then` with the client (one generic body for
-/// both transports).
-macro_rules! with_remote {
-    ($to:expr, $service:expr, $timeout:expr, |$c:ident| $then:expr) => {{
-        let endpoints = $to.endpoints()?;
-        match $to.transport {
-            Transport::Ipc => {
-                let $c = Client::connect($service, $timeout).with_context(|| {
-                    format!("connecting to the learner service {:?}", $service)
-                })?;
-                $then
-            }
-            #[cfg(feature = "zenoh")]
-            Transport::Zenoh => {
-                let $c = lsogp_sim::remote::connect_zenoh($service, &endpoints, $timeout)?;
-                $then
-            }
-            #[cfg(not(feature = "zenoh"))]
-            Transport::Zenoh => {
-                let _ = endpoints;
-                bail!("this lsogp-sim was built without the feature zenoh (cargo build -p lsogp-sim --features zenoh)")
-            }
-        }
-    }};
-}
-pub(crate) use with_remote;
 
 /// `lsogp-sim stream`.
 pub fn stream(a: StreamArgs) -> Result<()> {

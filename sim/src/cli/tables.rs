@@ -5,7 +5,10 @@ use std::fmt::Write as _;
 use lsogp_sim::output::LatencyUs;
 use lsogp_sim::stream::StreamSummary;
 
+use lsogp_sim::fleet::median;
+
 use super::demo::DemoRow;
+use super::fleet::{FleetRow, Models};
 
 /// One row per seed, then a summary line.
 pub(crate) fn seeds(plant: &str, rate_hz: f64, rows: &[StreamSummary]) -> String {
@@ -87,4 +90,43 @@ pub(crate) fn demo(rows: &[DemoRow]) -> String {
         );
     }
     out
+}
+
+/// Per robot index: goals reached and median iterations in each mode, and their ratio.
+pub(crate) fn fleet(title: &str, robots: usize, rows: &[FleetRow]) -> String {
+    let mut t = String::new();
+    let _ = writeln!(t, "{title}");
+    let _ = writeln!(t);
+    let _ = writeln!(
+        t,
+        "| robot | shared: reached | shared: median iterations | separate: reached | separate: median iterations | shared ÷ separate |"
+    );
+    let _ = writeln!(t, "| ---: | ---: | ---: | ---: | ---: | ---: |");
+    let stats = |m: Models, k: usize| {
+        let sel: Vec<&FleetRow> = rows
+            .iter()
+            .filter(|r| r.models == m && r.robot == k)
+            .collect();
+        let reached = sel.iter().filter(|r| r.reached).count();
+        let mut its: Vec<f64> = sel.iter().map(|r| r.iterations as f64).collect();
+        (reached, sel.len(), median(&mut its))
+    };
+    let cell = |(reached, n, med): (usize, usize, Option<f64>)| match med {
+        Some(m) => (format!("{reached}/{n}"), format!("{m:.1}")),
+        None => ("–".to_string(), "–".to_string()),
+    };
+    for k in 0..robots {
+        let (s, p) = (stats(Models::Shared, k), stats(Models::Separate, k));
+        let ratio = match (s.2, p.2) {
+            (Some(x), Some(y)) if y > 0.0 => format!("{:.2}", x / y),
+            _ => "–".to_string(),
+        };
+        let (s, p) = (cell(s), cell(p));
+        let _ = writeln!(
+            t,
+            "| {k} | {} | {} | {} | {} | {ratio} |",
+            s.0, s.1, p.0, p.1
+        );
+    }
+    t
 }
