@@ -81,6 +81,13 @@ fn zenoh_error(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Zenoh(e.to_string())
 }
 
+/// A query whose bytes are no request: an error reply with `why`, counted as a bad request.
+fn refuse(st: &mut State, q: &zenoh::query::Query, why: String) {
+    st.counters.requests = st.counters.requests.saturating_add(1);
+    st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
+    let _ = q.reply_err(why).wait();
+}
+
 impl ZenohPorts {
     /// Open the session and declare the service's ports for `name`, a model of `dy` outputs.
     pub(crate) fn open(name: &str, endpoints: &Endpoints, dy: usize) -> Result<Self, ServiceError> {
@@ -145,15 +152,14 @@ impl ZenohPorts {
             busy = true;
             let t0 = Instant::now();
             let Some(req) = q.payload().and_then(|p| decode::<Request>(&p.to_bytes())) else {
-                // Not a request: an error reply, counted as a bad request.
-                st.counters.requests = st.counters.requests.saturating_add(1);
-                st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
-                let _ = q
-                    .reply_err(format!(
+                refuse(
+                    st,
+                    &q,
+                    format!(
                         "expected a {}-byte lsogp::Request",
                         std::mem::size_of::<Request>()
-                    ))
-                    .wait();
+                    ),
+                );
                 continue;
             };
             if st.must_wait(&req) && self.held.len() < HELD_MAX {
@@ -194,16 +200,14 @@ impl ZenohPorts {
                         };
                         self.batch_job = BatchJob::start(port, st, &mut self.batch_out);
                     }
-                    None => {
-                        st.counters.requests = st.counters.requests.saturating_add(1);
-                        st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
-                        let _ = q
-                            .reply_err(format!(
-                                "expected a {}-byte lsogp::BatchHeader and n · dx f64 inputs",
-                                std::mem::size_of::<BatchHeader>()
-                            ))
-                            .wait();
-                    }
+                    None => refuse(
+                        st,
+                        &q,
+                        format!(
+                            "expected a {}-byte lsogp::BatchHeader and n · dx f64 inputs",
+                            std::mem::size_of::<BatchHeader>()
+                        ),
+                    ),
                 }
             }
         }

@@ -11,15 +11,6 @@ use std::time::Duration;
 
 use lsogp_client::{Endpoints, ZenohClient};
 
-/// A loopback port free a moment ago (the OS picks it).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
@@ -77,7 +68,7 @@ mod conformance {
 
     pub fn zenoh(_case: &str) -> Zenoh {
         let watchdog = watchdog(180);
-        let port = super::free_port();
+        let port = crate::common::free_port();
         let service = super::start(&unique("zconf"), port);
         let client = super::connect(&service.name, port, TIMEOUT.max(Duration::from_secs(10)));
         let mut z = Zenoh {
@@ -97,7 +88,7 @@ mod conformance {
 fn zenoh_and_iceoryx2_samples_land_in_one_model_and_keep_their_seqs() {
     use lsogp::{Estimate, Learner};
     let _w = common::watchdog(180);
-    let port = free_port();
+    let port = common::free_port();
     let svc = start(&lsogp_testkit::process::unique("zmix"), port);
     let mut ipc = svc.client();
     let mut z = connect(&svc.name, port, Duration::from_secs(10));
@@ -153,7 +144,7 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
     use lsogp::{Estimate, Learner};
     use lsogp_client::zenoh::lib::Wait;
     let _w = common::watchdog(180);
-    let port = free_port();
+    let port = common::free_port();
     let svc = start(&lsogp_testkit::process::unique("zbad"), port);
     let mut z = connect(&svc.name, port, Duration::from_secs(10));
     let x = [0.1; 7];
@@ -270,7 +261,7 @@ fn zenoh_bad_bytes_get_an_error_reply_or_are_counted_and_change_nothing() {
 fn zenoh_batch_equals_the_in_process_model_bit_for_bit() {
     use lsogp::{Estimate, Learner};
     let _w = common::watchdog(180);
-    let port = free_port();
+    let port = common::free_port();
     let svc = start(&lsogp_testkit::process::unique("zbatch"), port);
     let mut z = connect(&svc.name, port, Duration::from_secs(10));
     let mut ipc = svc.client();
@@ -328,7 +319,7 @@ fn zenoh_batch_equals_the_in_process_model_bit_for_bit() {
 fn zenoh_ctl_prints_what_ctl_prints_over_iceoryx2() {
     use lsogp::Learner;
     let _w = common::watchdog(180);
-    let port = free_port();
+    let port = common::free_port();
     let svc = start(&lsogp_testkit::process::unique("zctl"), port);
     let mut z = connect(&svc.name, port, Duration::from_secs(10));
     let mut seq = 0;

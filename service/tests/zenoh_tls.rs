@@ -15,14 +15,6 @@ use std::time::Duration;
 use lsogp::{Estimate, Learner};
 use lsogp_client::{ClientError, Endpoints, ZenohClient};
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn fixture(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/tls")
@@ -76,7 +68,7 @@ fn zenoh_tls_with_mutual_authentication_admits_only_the_robots_of_its_ca() {
     let _w = common::watchdog(240);
     let dir = std::env::temp_dir().join(lsogp_testkit::process::unique("ztls"));
     std::fs::create_dir_all(&dir).unwrap();
-    let port = free_port();
+    let port = common::free_port();
     let at = format!("tls/127.0.0.1:{port}");
     let service_cfg = config(
         &dir,

@@ -19,6 +19,15 @@ use lsogp_client::{Access, Client};
 pub use lsogp_testkit::process::{self, watchdog};
 use rand::{Rng, SeedableRng};
 
+/// A loopback port free a moment ago (the OS picks it).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
 /// A running service, killed and reaped on drop.
 pub struct Service {
     pub child: Child,
