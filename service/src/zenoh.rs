@@ -26,8 +26,9 @@ use crate::ServiceError;
 const SAMPLES_CHANNEL: usize = 4096;
 /// Queries waiting in the queryable's channel.
 const QUERY_CHANNEL: usize = 1024;
-/// Batch queries waiting in their queryable's channel (each up to 1024 points; one is
-/// predicted at a time, a few points per pass).
+/// Batch queries waiting (each up to 1024 points; one is predicted at a time, a few points per
+/// pass). One more is refused at once with an error reply ("busy"), counted as a bad request,
+/// rather than holding Zenoh's receiving thread (and so the link's samples and queries) back.
 const BATCH_CHANNEL: usize = 16;
 /// Queries held for their stream at most; one past this is answered `Timeout` at once.
 const HELD_MAX: usize = 1024;
@@ -50,8 +51,8 @@ impl BatchPort for ZenohBatch {
         &self.xs
     }
 
-    /// A Zenoh query does not say whether its client still waits: every batch is predicted
-    /// and answered (at most `BATCH_CHANNEL` wait; Zenoh holds further queries back).
+    /// A Zenoh query does not say whether its client still waits: every batch accepted is
+    /// predicted and answered (at most `BATCH_CHANNEL` wait; more are refused as busy).
     fn connected(&self) -> bool {
         true
     }
@@ -69,7 +70,10 @@ pub(crate) struct ZenohPorts {
     _session: zenoh::Session,
     samples: zenoh::pubsub::Subscriber<FifoChannelHandler<zenoh::sample::Sample>>,
     query: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
-    batch: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
+    _batch: zenoh::query::Queryable<()>,
+    batches: std::sync::mpsc::Receiver<zenoh::query::Query>,
+    /// Batch queries refused as busy by Zenoh's thread, not yet counted.
+    busy: std::sync::Arc<std::sync::atomic::AtomicU64>,
     held: Vec<Held>,
     out: Box<Response>,
     batch_job: Option<BatchJob<ZenohBatch>>,
@@ -102,16 +106,28 @@ impl ZenohPorts {
             .with(FifoChannel::new(QUERY_CHANNEL))
             .wait()
             .map_err(zenoh_error)?;
+        let (tx, batches) = std::sync::mpsc::sync_channel(BATCH_CHANNEL);
+        let busy = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let refused = std::sync::Arc::clone(&busy);
         let batch = session
             .declare_queryable(batch_key(name))
-            .with(FifoChannel::new(BATCH_CHANNEL))
+            .callback(move |q| {
+                if let Err(std::sync::mpsc::TrySendError::Full(q)) = tx.try_send(q) {
+                    refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let _ = q
+                        .reply_err(format!("busy: {BATCH_CHANNEL} batches are waiting"))
+                        .wait();
+                }
+            })
             .wait()
             .map_err(zenoh_error)?;
         Ok(Self {
             _session: session,
             samples,
             query,
-            batch,
+            _batch: batch,
+            batches,
+            busy,
             held: Vec::with_capacity(HELD_MAX),
             out: Box::new(Response::default()),
             batch_job: None,
@@ -180,8 +196,13 @@ impl ZenohPorts {
     /// and count as a bad request), then predict a few of its points.
     fn pump_batch(&mut self, st: &mut State) -> bool {
         let mut busy = false;
+        let refused = self.busy.swap(0, std::sync::atomic::Ordering::Relaxed);
+        if refused > 0 {
+            st.counters.requests = st.counters.requests.saturating_add(refused);
+            st.counters.bad_requests = st.counters.bad_requests.saturating_add(refused);
+        }
         if self.batch_job.is_none() {
-            if let Ok(Some(q)) = self.batch.try_recv() {
+            if let Ok(q) = self.batches.try_recv() {
                 busy = true;
                 // At most a full batch of the widest input, checked before the bytes are
                 // gathered (a larger payload gets an error reply).

@@ -316,6 +316,67 @@ fn zenoh_batch_equals_the_in_process_model_bit_for_bit() {
 }
 
 #[test]
+fn zenoh_batches_beyond_the_queue_are_refused_as_busy_and_counted() {
+    use lsogp::{Estimate, Learner};
+    use lsogp_client::zenoh::lib::Wait;
+    let _w = common::watchdog(180);
+    let port = common::free_port();
+    let svc = start(&lsogp_testkit::process::unique("zbusy"), port);
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    let mut seq = 0;
+    for (x, y) in common::samples(200, 3) {
+        seq = z.learn(&x, &y).unwrap();
+    }
+    let mut e = Estimate::new(7, 3);
+    z.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
+    let s0 = z.stats().unwrap();
+    // 100 batches of 1024 points sent at once: the service predicts one at a time (about
+    // 1024 predictions each) with 16 waiting, so most arrive to a full queue.
+    let h = lsogp_client::wire::BatchHeader {
+        version: lsogp_client::wire::PROTOCOL_VERSION,
+        n: 1024,
+        dx: 7,
+        ..Default::default()
+    };
+    let xs: Vec<f64> = (0..1024 * 7).map(|k| (k as f64 * 0.01).sin()).collect();
+    let payload = lsogp_client::zenoh::encode_batch(&h, &xs);
+    let key = lsogp_client::zenoh::batch_key(&svc.name);
+    let pending: Vec<_> = (0..100)
+        .map(|_| {
+            z.session()
+                .get(&key)
+                .payload(payload.clone())
+                .timeout(Duration::from_secs(60))
+                .wait()
+                .unwrap()
+        })
+        .collect();
+    let (mut ok, mut busy) = (0u64, 0u64);
+    for replies in pending {
+        match replies.recv().unwrap().result() {
+            Ok(sample) => {
+                let mut vals = Vec::new();
+                let bytes = sample.payload().to_bytes();
+                let h = lsogp_client::zenoh::decode_batch(&bytes, &mut vals).unwrap();
+                assert_eq!((h.status, vals.len()), (0, 1024 * 2 * 3));
+                ok += 1;
+            }
+            Err(err) => {
+                let text = String::from_utf8_lossy(&err.payload().to_bytes()).into_owned();
+                assert!(text.starts_with("busy"), "{text}");
+                busy += 1;
+            }
+        }
+    }
+    assert_eq!(ok + busy, 100);
+    // At least the 16 that fit an empty queue are answered.
+    assert!(busy > 0 && ok >= 16, "ok {ok}, busy {busy}");
+    let s1 = z.stats().unwrap();
+    assert_eq!(s1.bad_requests - s0.bad_requests, busy);
+    assert_eq!(s1.learned, 200);
+}
+
+#[test]
 fn zenoh_ctl_prints_what_ctl_prints_over_iceoryx2() {
     use lsogp::Learner;
     let _w = common::watchdog(180);

@@ -63,6 +63,43 @@ fn connect_with(name: &str, cfg: PathBuf, timeout: Duration) -> Result<ZenohClie
     )
 }
 
+/// Open a session with the config file `cfg` (if it opens) and put one sample on `name`'s
+/// samples key every 50 ms for `d` as stream `stream_id`, blocking on congestion (none
+/// dropped on the way).
+fn put_for(name: &str, cfg: PathBuf, stream_id: u64, d: Duration) {
+    use lsogp_client::zenoh::lib::Wait;
+    let e = Endpoints {
+        config: Some(cfg),
+        ..Endpoints::default()
+    };
+    let Ok(session) = e.open(false) else {
+        return;
+    };
+    let (x, y) = common::samples(1, 9)[0];
+    let mut sample = lsogp_client::wire::Sample {
+        version: lsogp_client::wire::PROTOCOL_VERSION,
+        dx: 7,
+        dy: 3,
+        stream_id,
+        ..Default::default()
+    };
+    sample.x[..7].copy_from_slice(&x);
+    sample.y[..3].copy_from_slice(&y);
+    let key = lsogp_client::zenoh::samples_key(name);
+    let end = std::time::Instant::now() + d;
+    while std::time::Instant::now() < end {
+        sample.seq += 1;
+        session
+            .put(&key, lsogp_client::zenoh::encode(&sample))
+            .congestion_control(lsogp_client::zenoh::lib::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The last puts on their way before the session closes.
+    std::thread::sleep(Duration::from_millis(300));
+}
+
 #[test]
 fn zenoh_tls_with_mutual_authentication_admits_only_the_robots_of_its_ca() {
     let _w = common::watchdog(240);
@@ -92,7 +129,7 @@ fn zenoh_tls_with_mutual_authentication_admits_only_the_robots_of_its_ca() {
         &connect,
         &robot_tls("ca.pem", Some("robot")),
     );
-    let mut robot = connect_with(&svc.name, robot_cfg, Duration::from_secs(15))
+    let mut robot = connect_with(&svc.name, robot_cfg.clone(), Duration::from_secs(8))
         .unwrap_or_else(|e| panic!("the robot with the CA's certificate: {e}"));
     let mut reference = lsogp::LocalLearner::new(lsogp::Params::arm().check().unwrap());
     let mut seq = 0;
@@ -108,6 +145,11 @@ fn zenoh_tls_with_mutual_authentication_admits_only_the_robots_of_its_ca() {
         reference.jacobian(&x, None, &mut want).unwrap();
         assert_eq!((&got.mean, &got.jacobian), (&want.mean, &want.jacobian));
     }
+    // The control for the puts below: on a session with the robot's settings they arrive.
+    let before = robot.stats().unwrap().received;
+    put_for(&svc.name, robot_cfg.clone(), 1000, Duration::from_secs(2));
+    let arrived = robot.stats().unwrap().received - before;
+    assert!(arrived > 0, "no put arrived over the accepted settings");
     // Refused: another CA trusted (the service's certificate does not verify), no client
     // certificate, a client certificate of another CA, and plain TCP on the TLS port.
     let refused = [
@@ -130,42 +172,24 @@ fn zenoh_tls_with_mutual_authentication_admits_only_the_robots_of_its_ca() {
             ),
         ),
     ];
-    for (tag, tls, endpoints) in refused {
+    for (i, (tag, tls, endpoints)) in refused.into_iter().enumerate() {
         let cfg = config(&dir, &format!("{tag}.json5"), &endpoints, &tls);
-        match connect_with(&svc.name, cfg.clone(), Duration::from_secs(3)) {
+        // As long as the accepted robot was given, so a slow handshake is not taken for a
+        // refusal.
+        match connect_with(&svc.name, cfg.clone(), Duration::from_secs(8)) {
             Err(ClientError::ServiceNotFound { .. }) => {}
             Err(e) => panic!("{tag}: expected ServiceNotFound, got {e}"),
             Ok(_) => panic!("{tag}: reached the service"),
         }
         // Samples put on a session with these settings (if it opens at all) go nowhere.
-        let e = Endpoints {
-            config: Some(cfg),
-            ..Endpoints::default()
-        };
-        if let Ok(session) = e.open(false) {
-            use lsogp_client::zenoh::lib::Wait;
-            let (x, y) = common::samples(1, 9)[0];
-            let mut sample = lsogp_client::wire::Sample {
-                version: lsogp_client::wire::PROTOCOL_VERSION,
-                dx: 7,
-                dy: 3,
-                stream_id: 99,
-                seq: 1,
-                ..Default::default()
-            };
-            sample.x[..7].copy_from_slice(&x);
-            sample.y[..3].copy_from_slice(&y);
-            let key = lsogp_client::zenoh::samples_key(&svc.name);
-            for _ in 0..5 {
-                session
-                    .put(&key, lsogp_client::zenoh::encode(&sample))
-                    .wait()
-                    .unwrap();
-            }
-            std::thread::sleep(Duration::from_millis(300));
-        }
+        put_for(&svc.name, cfg, 1001 + i as u64, Duration::from_secs(2));
     }
     let s = robot.stats().unwrap();
-    assert_eq!((s.received, s.learned), (150, 150));
+    assert_eq!(
+        s.received,
+        150 + arrived,
+        "a refused session's puts reached the model"
+    );
+    assert_eq!(s.learned, 150 + arrived);
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -119,15 +119,17 @@ impl Gate {
     }
 
     /// Arrive (`ready`: whether this robot can run) and wait for the others. Returns the
-    /// common start instant if all were ready. Every robot must arrive exactly once.
+    /// common start instant if all were ready; `None` as soon as one was not (the robots
+    /// waiting are released at once, and a robot that is not ready never waits, so a ticket
+    /// that was never handed out cannot hold anyone).
     fn arrive(&self, ready: bool) -> Option<Instant> {
         let mut s = self.state.lock().unwrap_or_else(PoisonError::into_inner);
         s.0 += 1;
         s.1 |= !ready;
-        if s.0 >= self.robots {
+        if s.0 >= self.robots || s.1 {
             self.all_in.notify_all();
         }
-        while s.0 < self.robots {
+        while s.0 < self.robots && !s.1 {
             s = self.all_in.wait(s).unwrap_or_else(PoisonError::into_inner);
         }
         let failed = s.1;
@@ -294,6 +296,27 @@ mod tests {
                 Some(_) => assert!(starts.iter().all(Option::is_none), "{fail:?}"),
             }
         }
+    }
+
+    #[test]
+    fn a_robot_that_is_not_ready_releases_the_others_even_if_one_never_comes() {
+        // Four robots, only three tickets ever handed out, one of them dropped: the two that
+        // wait are released with `None`.
+        let gate = Gate::new(4);
+        let starts: Vec<Option<Instant>> = std::thread::scope(|s| {
+            let waiting: Vec<_> = (0..2)
+                .map(|_| {
+                    let t = gate.ticket();
+                    s.spawn(move || t.arrive(true))
+                })
+                .collect();
+            drop(gate.ticket());
+            waiting
+                .into_iter()
+                .map(|h| h.join().unwrap_or(Some(Instant::now())))
+                .collect()
+        });
+        assert_eq!(starts, vec![None, None]);
     }
 
     #[test]

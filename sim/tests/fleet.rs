@@ -93,6 +93,37 @@ fn fleet_shares_one_model_or_gives_each_robot_its_own() {
     assert_eq!(table.lines().filter(|l| l.starts_with("| ")).count(), 2 + 3);
 }
 
+#[test]
+fn a_robot_that_cannot_connect_stops_the_fleet_with_its_error_written() {
+    let _w = watchdog(120);
+    let dir = temp_dir(&unique("fleetfail"));
+    let out = dir.join("out");
+    let o = Command::new(EXE)
+        .args(["fleet", "mecanum", "--robots", "3", "--models", "shared"])
+        .args([
+            "--service",
+            &unique("nobody"),
+            "--connect-timeout",
+            "1",
+            "--no-plots",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("the fleet stopped"), "{err}");
+    let j = json_file(&out.join("fleet.json"));
+    assert_eq!(j["rows"].as_array().unwrap().len(), 0, "no robot ran");
+    let errors = j["errors"].as_array().unwrap();
+    // Each robot failed to connect; none started.
+    assert_eq!(errors.len(), 3, "{errors:?}");
+    assert!(errors
+        .iter()
+        .all(|e| e.as_str().unwrap().contains("connecting")));
+}
+
 #[cfg(not(feature = "zenoh"))]
 #[test]
 fn zenoh_transport_is_refused_without_the_feature() {

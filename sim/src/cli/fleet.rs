@@ -208,7 +208,8 @@ fn one_run(
                 let (name, to) = (&svc.names[k], &svc.to[k]);
                 let rcfg = cfg.robot(run, k);
                 let stagger = cfg.stagger;
-                s.spawn(move || -> Result<RobotRun> {
+                // A thread that cannot be started drops its closure, and with it the ticket.
+                std::thread::Builder::new().spawn_scoped(s, move || -> Result<RobotRun> {
                     with_remote!(to, name, timeout, |client| {
                         let mut client = client;
                         robot(
@@ -226,9 +227,11 @@ fn one_run(
             .collect();
         handles
             .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a robot thread panicked")))
+            .map(|h| match h {
+                Ok(h) => h
+                    .join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a robot thread panicked"))),
+                Err(e) => Err(anyhow::anyhow!("cannot start a robot thread: {e}")),
             })
             .collect()
     });
@@ -303,7 +306,13 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
     let mut errors: Vec<String> = Vec::new();
     let mut interrupted = false;
     'modes: for &models in modes {
-        let svc = services(&a, models, &base, &out)?;
+        let svc = match services(&a, models, &base, &out) {
+            Ok(svc) => svc,
+            Err(e) => {
+                errors.push(format!("starting the {models:?} services: {e:#}"));
+                break 'modes;
+            }
+        };
         let mode = if models == Models::Shared {
             "shared"
         } else {
@@ -324,7 +333,7 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
                     .join(mode)
                     .join(format!("run-{run}"))
                     .join(format!("robot-{}", r.robot));
-                let s = write_stream(
+                let s = match write_stream(
                     &dir,
                     &r.result,
                     &r.cfg,
@@ -332,7 +341,13 @@ pub fn fleet(a: FleetArgs) -> Result<()> {
                     &r.service_wait,
                     a.to.transport,
                     !a.no_plots,
-                )?;
+                ) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        errors.push(format!("writing {}: {e:#}", dir.display()));
+                        continue;
+                    }
+                };
                 interrupted |= s.interrupted;
                 let g = r.cfg.goal.unwrap_or_default();
                 rows.push(FleetRow {

@@ -121,15 +121,21 @@ pub struct ServeArgs {
     /// feature `zenoh`).
     #[arg(long, value_name = "ENDPOINT")]
     zenoh_listen: Vec<String>,
+    /// Serve over Zenoh too, configured by this Zenoh config file (JSON5: TLS with the feature
+    /// `zenoh-tls`, access control, a router); `--zenoh-listen` endpoints replace its own.
+    #[arg(long, value_name = "FILE.json5")]
+    zenoh_config: Option<std::path::PathBuf>,
 }
 
 /// `lsogp-sim serve`.
 pub fn serve(a: ServeArgs) -> Result<()> {
     lsogp_service::init_logging();
-    let zenoh = (!a.zenoh_listen.is_empty()).then(|| lsogp_client::Endpoints {
+    let zenoh = lsogp_client::Endpoints {
         listen: a.zenoh_listen.clone(),
-        ..lsogp_client::Endpoints::default()
-    });
+        connect: Vec::new(),
+        config: a.zenoh_config.clone(),
+    };
+    let zenoh = (!zenoh.is_empty()).then_some(zenoh);
     lsogp_sim::demo::serve(&a.name, a.plant, a.wait, a.stop_on_eof, zenoh)
 }
 
