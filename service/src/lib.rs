@@ -18,15 +18,16 @@
 //! counted; the model is untouched.
 //!
 //! Waiting: `Spin` (busy poll with exponential backoff, then yielding), for a dedicated core;
-//! `Event` (an iceoryx2 WaitSet on the `N/wake` event service, which clients notify), near
-//! 0 % CPU when idle.
+//! `Event` (an iceoryx2 WaitSet on the `N/wake` event service, which clients notify, and,
+//! with Zenoh, on a socket pair that Zenoh's threads write to), near 0 % CPU when idle.
 //!
 //! Modules, one job each: this file opens the ports and runs the loop; `state` holds the
 //! model, the stream table and the counters and answers requests; `batch` and `ingest` the
 //! interleaved batch and ingest jobs; [`refit`] the hyperparameters fitted while serving
 //! (`--fit-after`, `ctl fit`: a reservoir, a helper thread, the swap); `snapshot` the snapshot file (written atomically,
 //! framed through serde under a CRC-32, [`SnapshotError`] when refused); [`dataset`] the
-//! samples CSV format `ctl learn --data` and `lsogp-bench replay` read. Errors keep their
+//! samples CSV format `ctl learn --data` and `lsogp-bench replay` read; `zenoh` (feature
+//! `zenoh`) the same ports over Zenoh, polled in the same pass. Errors keep their
 //! sources ([`ServiceError`]: iceoryx2's, the client library's, the snapshot's).
 
 use std::collections::HashMap;
@@ -320,24 +321,25 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // The batch being predicted.
     let mut batch_job: Option<BatchJob<batch::ActiveBatch>> = None;
     let mut pass = 0u32;
+    // Over Zenoh, an event-mode service is woken by Zenoh's threads through a socket pair
+    // whose other end its WaitSet watches (`zenoh::Waker`).
+    #[cfg(feature = "zenoh")]
+    let (waker, zenoh_wake) = match (&cfg.zenoh, cfg.wait) {
+        (Some(_), Wait::Event) => {
+            let (w, rx) = zenoh::Waker::pair()?;
+            (Some(w), Some(rx))
+        }
+        _ => (None, None),
+    };
     #[cfg(feature = "zenoh")]
     let mut zenoh_ports = match &cfg.zenoh {
         Some(e) => {
-            let z = zenoh::ZenohPorts::open(&cfg.name, e, dy)?;
+            let z = zenoh::ZenohPorts::open(&cfg.name, e, dy, waker)?;
             tracing::info!(listen = ?e.listen, connect = ?e.connect, "serving over zenoh too");
             Some(z)
         }
         None => None,
     };
-    // With Zenoh an event-mode service wakes every millisecond (Zenoh does not notify
-    // `N/wake`), so a Zenoh query waits at most about that long.
-    #[cfg(feature = "zenoh")]
-    let idle = if zenoh_ports.is_some() {
-        Duration::from_millis(1)
-    } else {
-        Duration::from_millis(10)
-    };
-    #[cfg(not(feature = "zenoh"))]
     let idle = Duration::from_millis(10);
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     // One pass over the ports: at most one sample or ingest row, then held and new requests,
@@ -475,6 +477,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 .create::<ipc::Service>()
                 .map_err(ipc)?;
             let _guard = waitset.attach_notification(&listener).map_err(ipc)?;
+            #[cfg(feature = "zenoh")]
+            let _zenoh_guard = match &zenoh_wake {
+                Some(rx) => Some(waitset.attach_notification(rx).map_err(ipc)?),
+                None => None,
+            };
             // Whether the last burst stopped with work left (then the next wait does not sleep).
             let mut more = false;
             while running() {
@@ -494,6 +501,10 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                     break;
                 }
                 let _ = listener.try_wait(|_| {});
+                #[cfg(feature = "zenoh")]
+                if let Some(rx) = &zenoh_wake {
+                    zenoh::drain(rx);
+                }
                 // Work until idle, but look at signals and snapshots at least every 10 ms (a
                 // client ingesting a log keeps the service busy for minutes).
                 let burst_end = Instant::now() + Duration::from_millis(10);

@@ -5,6 +5,12 @@
 //! its stream and timed out exactly as on `N/query`, and a batch is predicted a few points per
 //! pass as on `N/batch`; iceoryx2's path is unchanged.
 //!
+//! Zenoh delivers on its own threads: each port's callback queues what arrived (bounded; a
+//! full sample or query queue holds Zenoh's thread back, so nothing is dropped; a full batch
+//! queue refuses) and, for an event-mode service, wakes its iceoryx2 WaitSet through a
+//! [`Waker`] (a byte on a socket pair whose other end the WaitSet watches), so a Zenoh
+//! message is handled as soon as it comes, as an iceoryx2 one is after `N/wake`.
+//!
 //! Unlike the iceoryx2 path, Zenoh allocates for every message it carries (its buffers, a
 //! reply's bytes); the model's work in between does not.
 
@@ -14,17 +20,20 @@ use lsogp_client::wire::{BatchHeader, Request, Response, Sample, MAX_BATCH, MAX_
 use lsogp_client::zenoh::{
     batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
 };
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
+use std::sync::{Arc, Mutex, PoisonError};
+
+use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use zenoh::Wait;
 
 use crate::batch::{BatchJob, BatchPort};
 use crate::state::State;
 use crate::ServiceError;
 
-/// Samples waiting in the subscriber's channel; a full channel holds Zenoh's reception
-/// back (the publishers block), so none is dropped.
+/// Samples waiting in the subscriber's queue; a full queue holds Zenoh's reception back (the
+/// publishers block), so none is dropped.
 const SAMPLES_CHANNEL: usize = 4096;
-/// Queries waiting in the queryable's channel.
+/// Queries waiting in the queryable's queue (a full one holds Zenoh's reception back).
 const QUERY_CHANNEL: usize = 1024;
 /// Batch queries waiting (each up to 1024 points; one is predicted at a time, a few points per
 /// pass). One more is refused at once with an error reply ("busy"), counted as a bad request,
@@ -65,13 +74,43 @@ impl BatchPort for ZenohBatch {
     }
 }
 
+/// Wakes an event-mode service from Zenoh's threads: one byte on a socket pair whose other
+/// end ([`Waker::pair`]) the service's iceoryx2 WaitSet watches.
+pub(crate) struct Waker(Mutex<StreamingSocket>);
+
+impl Waker {
+    /// A waker and the socket to attach to the WaitSet (drain it with [`drain`]).
+    pub(crate) fn pair() -> Result<(Arc<Self>, StreamingSocket), ServiceError> {
+        let (tx, rx) = StreamingSocket::create_pair()
+            .map_err(|e| ServiceError::Zenoh(format!("the Zenoh waker's socket pair: {e:?}")))?;
+        Ok((Arc::new(Self(Mutex::new(tx))), rx))
+    }
+
+    /// Wake the service (a full socket buffer means a wake-up is already pending).
+    fn wake(&self) {
+        let _ = self
+            .0
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .try_send(&[1]);
+    }
+}
+
+/// Read every pending wake-up byte from the WaitSet's end of the pair.
+pub(crate) fn drain(rx: &StreamingSocket) {
+    let mut buf = [0u8; 256];
+    while matches!(rx.try_receive(&mut buf), Ok(n) if n > 0) {}
+}
+
 /// The service's Zenoh session and ports, and the queries held for their stream.
 pub(crate) struct ZenohPorts {
     _session: zenoh::Session,
-    samples: zenoh::pubsub::Subscriber<FifoChannelHandler<zenoh::sample::Sample>>,
-    query: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
+    _samples: zenoh::pubsub::Subscriber<()>,
+    samples: Receiver<zenoh::sample::Sample>,
+    _query: zenoh::query::Queryable<()>,
+    queries: Receiver<zenoh::query::Query>,
     _batch: zenoh::query::Queryable<()>,
-    batches: std::sync::mpsc::Receiver<zenoh::query::Query>,
+    batches: Receiver<zenoh::query::Query>,
     /// Batch queries refused as busy by Zenoh's thread, not yet counted.
     busy: std::sync::Arc<std::sync::atomic::AtomicU64>,
     held: Vec<Held>,
@@ -93,38 +132,66 @@ fn refuse(st: &mut State, q: &zenoh::query::Query, why: String) {
 }
 
 impl ZenohPorts {
-    /// Open the session and declare the service's ports for `name`, a model of `dy` outputs.
-    pub(crate) fn open(name: &str, endpoints: &Endpoints, dy: usize) -> Result<Self, ServiceError> {
+    /// Open the session and declare the service's ports for `name`, a model of `dy` outputs;
+    /// every message that arrives wakes `waker` (an event-mode service's), if given.
+    pub(crate) fn open(
+        name: &str,
+        endpoints: &Endpoints,
+        dy: usize,
+        waker: Option<Arc<Waker>>,
+    ) -> Result<Self, ServiceError> {
         let session = endpoints.open(true).map_err(zenoh_error)?;
-        let samples = session
+        let wake = move || {
+            if let Some(w) = &waker {
+                w.wake();
+            }
+        };
+        let (tx, samples) = sync_channel(SAMPLES_CHANNEL);
+        let w = wake.clone();
+        let samples_port = session
             .declare_subscriber(samples_key(name))
-            .with(FifoChannel::new(SAMPLES_CHANNEL))
+            .callback(move |s| {
+                // Blocks while the queue is full (the service is behind): nothing is dropped.
+                if tx.send(s).is_ok() {
+                    w();
+                }
+            })
             .wait()
             .map_err(zenoh_error)?;
+        let (tx, queries) = sync_channel(QUERY_CHANNEL);
+        let w = wake.clone();
         let query = session
             .declare_queryable(query_key(name))
-            .with(FifoChannel::new(QUERY_CHANNEL))
+            .callback(move |q| {
+                if tx.send(q).is_ok() {
+                    w();
+                }
+            })
             .wait()
             .map_err(zenoh_error)?;
-        let (tx, batches) = std::sync::mpsc::sync_channel(BATCH_CHANNEL);
-        let busy = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let refused = std::sync::Arc::clone(&busy);
+        let (tx, batches) = sync_channel(BATCH_CHANNEL);
+        let busy = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let refused = Arc::clone(&busy);
         let batch = session
             .declare_queryable(batch_key(name))
-            .callback(move |q| {
-                if let Err(std::sync::mpsc::TrySendError::Full(q)) = tx.try_send(q) {
+            .callback(move |q| match tx.try_send(q) {
+                Ok(()) => wake(),
+                Err(TrySendError::Full(q)) => {
                     refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let _ = q
                         .reply_err(format!("busy: {BATCH_CHANNEL} batches are waiting"))
                         .wait();
                 }
+                Err(TrySendError::Disconnected(_)) => {}
             })
             .wait()
             .map_err(zenoh_error)?;
         Ok(Self {
             _session: session,
+            _samples: samples_port,
             samples,
-            query,
+            _query: query,
+            queries,
             _batch: batch,
             batches,
             busy,
@@ -140,7 +207,7 @@ impl ZenohPorts {
     /// was done.
     pub(crate) fn pump(&mut self, st: &mut State) -> bool {
         let mut busy = false;
-        if let Ok(Some(s)) = self.samples.try_recv() {
+        if let Ok(s) = self.samples.try_recv() {
             busy = true;
             match decode::<Sample>(&s.payload().to_bytes()) {
                 Some(sample) => st.on_sample(&sample),
@@ -164,7 +231,7 @@ impl ZenohPorts {
                 i += 1;
             }
         }
-        while let Ok(Some(q)) = self.query.try_recv() {
+        while let Ok(q) = self.queries.try_recv() {
             busy = true;
             let t0 = Instant::now();
             let Some(req) = q.payload().and_then(|p| decode::<Request>(&p.to_bytes())) else {
