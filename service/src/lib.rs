@@ -324,16 +324,14 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // Over Zenoh, an event-mode service is woken by Zenoh's threads through a socket pair
     // whose other end its WaitSet watches (`zenoh::Waker`).
     #[cfg(feature = "zenoh")]
-    let (waker, zenoh_wake) = match (&cfg.zenoh, cfg.wait) {
-        (Some(_), Wait::Event) => {
-            let (w, rx) = zenoh::Waker::pair()?;
-            (Some(w), Some(rx))
-        }
-        _ => (None, None),
+    let zenoh_wake = match (&cfg.zenoh, cfg.wait) {
+        (Some(_), Wait::Event) => Some(zenoh::Waker::pair()?),
+        _ => None,
     };
     #[cfg(feature = "zenoh")]
     let mut zenoh_ports = match &cfg.zenoh {
         Some(e) => {
+            let waker = zenoh_wake.as_ref().map(|(w, _)| std::sync::Arc::clone(w));
             let z = zenoh::ZenohPorts::open(&cfg.name, e, dy, waker)?;
             tracing::info!(listen = ?e.listen, connect = ?e.connect, "serving over zenoh too");
             Some(z)
@@ -479,7 +477,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             let _guard = waitset.attach_notification(&listener).map_err(ipc)?;
             #[cfg(feature = "zenoh")]
             let _zenoh_guard = match &zenoh_wake {
-                Some(rx) => Some(waitset.attach_notification(rx).map_err(ipc)?),
+                Some((_, rx)) => Some(waitset.attach_notification(rx).map_err(ipc)?),
                 None => None,
             };
             // Whether the last burst stopped with work left (then the next wait does not sleep).
@@ -502,8 +500,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 }
                 let _ = listener.try_wait(|_| {});
                 #[cfg(feature = "zenoh")]
-                if let Some(rx) = &zenoh_wake {
-                    zenoh::drain(rx);
+                if let Some((w, rx)) = &zenoh_wake {
+                    w.drain(rx);
                 }
                 // Work until idle, but look at signals and snapshots at least every 10 ms (a
                 // client ingesting a log keeps the service busy for minutes).

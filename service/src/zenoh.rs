@@ -20,6 +20,7 @@ use lsogp_client::wire::{BatchHeader, Request, Response, Sample, MAX_BATCH, MAX_
 use lsogp_client::zenoh::{
     batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
 };
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
 use std::sync::{Arc, Mutex, PoisonError};
 
@@ -76,46 +77,64 @@ impl BatchPort for ZenohBatch {
 
 /// Wakes an event-mode service from Zenoh's threads: one byte on a socket pair whose other
 /// end ([`Waker::pair`]) the service's iceoryx2 WaitSet watches.
-pub(crate) struct Waker(Mutex<StreamingSocket>);
+/// Only the first message after the service last looked writes a byte (`pending`).
+pub(crate) struct Waker {
+    socket: Mutex<StreamingSocket>,
+    pending: AtomicBool,
+}
 
 impl Waker {
-    /// A waker and the socket to attach to the WaitSet (drain it with [`drain`]).
+    /// A waker and the socket to attach to the WaitSet (empty it with [`Waker::drain`]).
     pub(crate) fn pair() -> Result<(Arc<Self>, StreamingSocket), ServiceError> {
         let (tx, rx) = StreamingSocket::create_pair()
             .map_err(|e| ServiceError::Zenoh(format!("the Zenoh waker's socket pair: {e:?}")))?;
-        Ok((Arc::new(Self(Mutex::new(tx))), rx))
+        let w = Self {
+            socket: Mutex::new(tx),
+            pending: AtomicBool::new(false),
+        };
+        Ok((Arc::new(w), rx))
     }
 
-    /// Wake the service (a full socket buffer means a wake-up is already pending).
+    /// Wake the service, called after a message was queued (nothing to do if a wake-up is
+    /// pending; a full socket buffer means one is).
     fn wake(&self) {
-        let _ = self
-            .0
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .try_send(&[1]);
+        if !self.pending.swap(true, Ordering::AcqRel) {
+            let _ = self
+                .socket
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .try_send(&[1]);
+        }
     }
-}
 
-/// Read every pending wake-up byte from the WaitSet's end of the pair.
-pub(crate) fn drain(rx: &StreamingSocket) {
-    let mut buf = [0u8; 256];
-    while matches!(rx.try_receive(&mut buf), Ok(n) if n > 0) {}
+    /// Before the service looks at its queues: clear the pending flag, then read every
+    /// wake-up byte (a message queued after this writes a new one, so none is missed).
+    pub(crate) fn drain(&self, rx: &StreamingSocket) {
+        self.pending.store(false, Ordering::Release);
+        let mut buf = [0u8; 256];
+        while matches!(rx.try_receive(&mut buf), Ok(n) if n > 0) {}
+    }
 }
 
 /// The service's Zenoh session and ports, and the queries held for their stream.
+///
+/// Fields drop in this order: the held queries and the batch (their final replies go out
+/// while the session is open), then the queues (a callback blocked on a full one returns),
+/// then the ports, and the session last (its close waits for Zenoh's receiving tasks, which
+/// a blocked callback would hold up).
 pub(crate) struct ZenohPorts {
-    _session: zenoh::Session,
-    _samples: zenoh::pubsub::Subscriber<()>,
+    held: Vec<Held>,
+    batch_job: Option<BatchJob<ZenohBatch>>,
     samples: Receiver<zenoh::sample::Sample>,
-    _query: zenoh::query::Queryable<()>,
     queries: Receiver<zenoh::query::Query>,
-    _batch: zenoh::query::Queryable<()>,
     batches: Receiver<zenoh::query::Query>,
+    _samples: zenoh::pubsub::Subscriber<()>,
+    _query: zenoh::query::Queryable<()>,
+    _batch: zenoh::query::Queryable<()>,
+    _session: zenoh::Session,
     /// Batch queries refused as busy by Zenoh's thread, not yet counted.
     busy: std::sync::Arc<std::sync::atomic::AtomicU64>,
-    held: Vec<Held>,
     out: Box<Response>,
-    batch_job: Option<BatchJob<ZenohBatch>>,
     /// One batch answer (`MAX_BATCH · 2 · d_y` values).
     batch_out: Vec<f64>,
 }
@@ -177,7 +196,7 @@ impl ZenohPorts {
             .callback(move |q| match tx.try_send(q) {
                 Ok(()) => wake(),
                 Err(TrySendError::Full(q)) => {
-                    refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    refused.fetch_add(1, Ordering::Relaxed);
                     let _ = q
                         .reply_err(format!("busy: {BATCH_CHANNEL} batches are waiting"))
                         .wait();
@@ -207,6 +226,12 @@ impl ZenohPorts {
     /// was done.
     pub(crate) fn pump(&mut self, st: &mut State) -> bool {
         let mut busy = false;
+        // Batches refused as busy since the last pass count before any query of this one.
+        let refused = self.busy.swap(0, Ordering::Relaxed);
+        if refused > 0 {
+            st.counters.requests = st.counters.requests.saturating_add(refused);
+            st.counters.bad_requests = st.counters.bad_requests.saturating_add(refused);
+        }
         if let Ok(s) = self.samples.try_recv() {
             busy = true;
             match decode::<Sample>(&s.payload().to_bytes()) {
@@ -263,11 +288,6 @@ impl ZenohPorts {
     /// and count as a bad request), then predict a few of its points.
     fn pump_batch(&mut self, st: &mut State) -> bool {
         let mut busy = false;
-        let refused = self.busy.swap(0, std::sync::atomic::Ordering::Relaxed);
-        if refused > 0 {
-            st.counters.requests = st.counters.requests.saturating_add(refused);
-            st.counters.bad_requests = st.counters.bad_requests.saturating_add(refused);
-        }
         if self.batch_job.is_none() {
             if let Ok(q) = self.batches.try_recv() {
                 busy = true;

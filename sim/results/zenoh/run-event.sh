@@ -13,5 +13,5 @@ sleep 1
 $sim stream mecanum --service zw-$$ --transport zenoh --connect "tcp/127.0.0.1:$p" --rate-hz 100 --seeds 20 --no-plots --out $out/mecanum-100hz-zenoh-woken | tee $out/mecanum-100hz-zenoh-woken.md
 $sim stream mecanum --service zw-$$ --rate-hz 100 --seeds 20 --no-plots --out $out/mecanum-100hz-ipc-woken | tee $out/mecanum-100hz-ipc-woken.md
 kill -TERM $svc; wait $svc || true
-find $out/mecanum-100hz-*-woken -name iterations.csv -delete
-find $out/mecanum-100hz-*-woken -name "*.hgrm" -delete
+# batch.json has every seed's summary; the per-seed folders are left out for size.
+rm -rf $out/mecanum-100hz-*-woken/seed-*
