@@ -21,7 +21,7 @@ use lsogp_client::zenoh::{
     batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use iceoryx2_bb_posix::socket_pair::StreamingSocket;
@@ -116,6 +116,19 @@ impl Waker {
     }
 }
 
+/// A port's callback: queue what arrived, blocking while the queue is full (the service is
+/// behind: nothing is dropped, Zenoh's reception waits), then wake the service.
+fn enqueue<T: Send + 'static>(
+    tx: SyncSender<T>,
+    wake: impl Fn() + Send + Sync + 'static,
+) -> impl Fn(T) + Send + Sync + 'static {
+    move |m| {
+        if tx.send(m).is_ok() {
+            wake();
+        }
+    }
+}
+
 /// The service's Zenoh session and ports, and the queries held for their stream.
 ///
 /// Fields drop in this order: the held queries and the batch (their final replies go out
@@ -166,26 +179,15 @@ impl ZenohPorts {
             }
         };
         let (tx, samples) = sync_channel(SAMPLES_CHANNEL);
-        let w = wake.clone();
         let samples_port = session
             .declare_subscriber(samples_key(name))
-            .callback(move |s| {
-                // Blocks while the queue is full (the service is behind): nothing is dropped.
-                if tx.send(s).is_ok() {
-                    w();
-                }
-            })
+            .callback(enqueue(tx, wake.clone()))
             .wait()
             .map_err(zenoh_error)?;
         let (tx, queries) = sync_channel(QUERY_CHANNEL);
-        let w = wake.clone();
         let query = session
             .declare_queryable(query_key(name))
-            .callback(move |q| {
-                if tx.send(q).is_ok() {
-                    w();
-                }
-            })
+            .callback(enqueue(tx, wake.clone()))
             .wait()
             .map_err(zenoh_error)?;
         let (tx, batches) = sync_channel(BATCH_CHANNEL);
