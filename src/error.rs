@@ -87,6 +87,26 @@ pub enum ParamError {
         /// The limit, [`crate::params::MAX_LEAF_BYTES`].
         limit: u64,
     },
+    /// A memory budget smaller than one full leaf.
+    #[error(
+        "max-basis-points = {max_basis_points} is below one full leaf (r-max = {r_max}); give at \
+         least r-max, or 0 for no budget"
+    )]
+    BudgetTooSmall {
+        /// The budget given.
+        max_basis_points: usize,
+        /// The leaf size it must hold.
+        r_max: usize,
+    },
+    /// A memory budget for the paper's tree, which has no rule to make room.
+    #[error(
+        "max-basis-points = {max_basis_points} needs topology = \"split\" or \"single\": the \
+         paper's tree (topology = \"tree\") has no rule to make room at a budget"
+    )]
+    BudgetTopology {
+        /// The budget given.
+        max_basis_points: usize,
+    },
     /// An integer structural parameter is out of its allowed range.
     #[error("parameter `{name}` must be in {min}..={max}, got {got}")]
     OutOfRange {

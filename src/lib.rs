@@ -86,11 +86,12 @@ pub use learner::{
     ErrorKind, Estimate, Learner, LearnerError, LocalLearner, ModelSize, QueryTiming,
 };
 pub use params::{
-    ChildInit, Forgetting, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
+    ChildInit, Forgetting, Params, Precision, PredictionMode, Reclaim, SplitDirection, Topology,
+    ValidParams,
 };
 pub use prior::{FnPrior, PriorMean, WithPrior};
 pub use sogp::LeafCounters;
-pub use tree::{Cut, LeafView, LearnOutcome, Lsogp, Stats, Surprise, Workspace};
+pub use tree::{Budget, Cut, LeafView, LearnOutcome, Lsogp, Stats, Surprise, Workspace};
 
 #[doc(hidden)]
 pub mod __bench {

@@ -182,6 +182,48 @@ impl std::str::FromStr for Forgetting {
     }
 }
 
+/// How a model at its memory budget ([`Params::max_basis_points`]) makes room for new
+/// regions. See [`crate::tree`] ("The memory budget").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
+pub enum Reclaim {
+    /// Merge the coldest pair of sibling leaves (the two children of one cut, least recently
+    /// learned) back into one: the warmer of the two learns the other's points, one per
+    /// operation, each with the other's posterior mean there as its target, while the other
+    /// gives them up by Eqs. 13–19 (so it keeps answering, with what they taught projected
+    /// onto what is left); then the cut goes. The merged leaf covers both regions with at
+    /// most `r_max` points: the region stays known, more coarsely. The default.
+    #[default]
+    Merge,
+    /// Drop the colder leaf of the coldest pair of sibling leaves and its cut: its sibling
+    /// answers for its region from then on, with what it knows from the overlap.
+    Evict,
+}
+
+impl std::fmt::Display for Reclaim {
+    /// The command-line and TOML spelling.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Merge => "merge",
+            Self::Evict => "evict",
+        })
+    }
+}
+
+impl std::str::FromStr for Reclaim {
+    type Err = String;
+
+    /// `merge` or `evict`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "merge" => Ok(Self::Merge),
+            "evict" => Ok(Self::Evict),
+            _ => Err(format!("expected `merge` or `evict`, got {s:?}")),
+        }
+    }
+}
+
 /// Unchecked learner parameters. Fill in, then call [`Params::check`].
 ///
 /// Defaults (via [`Params::new`]) follow the paper's Table I: `P = I`, `s² = 1`, `ν = 0.01`,
@@ -270,6 +312,19 @@ pub struct Params {
     /// Samples over which the long-run surprise is averaged (at least `surprise_window`).
     /// Default 1000.
     pub surprise_reference: u32,
+    /// The memory budget: the most basis points the whole model may hold, over all its
+    /// leaves and a split being built ([`Topology::Split`] and [`Topology::Single`]); 0 (the
+    /// default) bounds nothing but `r_max` per leaf. At the budget the model keeps learning
+    /// new regions by making room as [`Params::reclaim`] says, and it also keeps its leaves at
+    /// most `max(1, 2·max_basis_points / r_max)`, so its memory is bounded by the budget:
+    /// [`crate::Lsogp::memory_bound`] gives the bytes. At least `r_max` (one full leaf);
+    /// below `3·r_max + 2` a model never splits (a split reserves room for two children).
+    /// The library's default is unbounded, as the paper's model is: a model learned for a
+    /// bounded time or in a bounded space needs none, and a budget is a trade of accuracy
+    /// for memory that only the user can size; `lsogp-service` sets one by default.
+    pub max_basis_points: usize,
+    /// How the model makes room at [`Params::max_basis_points`]. Default [`Reclaim::Merge`].
+    pub reclaim: Reclaim,
 }
 
 impl Default for Params {
@@ -306,6 +361,8 @@ impl Params {
             surprise_threshold: 4.0,
             surprise_window: 20,
             surprise_reference: 1000,
+            max_basis_points: 0,
+            reclaim: Reclaim::Merge,
         }
     }
 
@@ -409,6 +466,19 @@ impl Params {
                 interval: "(1, ∞)",
                 value: p.surprise_threshold,
             });
+        }
+        if p.max_basis_points > 0 {
+            if p.max_basis_points < p.r_max {
+                return Err(ParamError::BudgetTooSmall {
+                    max_basis_points: p.max_basis_points,
+                    r_max: p.r_max,
+                });
+            }
+            if p.topology == Topology::Tree {
+                return Err(ParamError::BudgetTopology {
+                    max_basis_points: p.max_basis_points,
+                });
+            }
         }
         let kernel = Kernel::new(p.input_dim, &p.precision, p.signal_var)?;
         let noise_var: Vec<f64> = (0..p.output_dim)

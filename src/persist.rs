@@ -21,9 +21,10 @@ use crate::sogp::Surprise;
 use crate::sogp::{LeafCounters, Sogp};
 use crate::tree::{Gate, Lsogp, Node, NodeKind, SplitJob, NO_PARENT};
 
-/// Snapshot format version written by this build (3: forgetting's parameters, every leaf's
-/// surprise and the model's; version 2 snapshots still restore).
-pub const FORMAT_VERSION: u32 = 3;
+/// Snapshot format version written by this build (4: the memory budget's parameters, every
+/// leaf's last sample, the merge being run and the budget's counters; 3: forgetting's
+/// parameters, every leaf's surprise and the model's; versions 2 and 3 still restore).
+pub const FORMAT_VERSION: u32 = 4;
 const MAGIC: [u8; 5] = *b"LSOGP";
 
 #[derive(Serialize, Deserialize)]
@@ -82,11 +83,21 @@ struct LeafBase {
     counters: LeafCounters,
 }
 
+/// A leaf as format 3 wrote it.
+#[derive(Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct LeafReprV3 {
+    base: LeafBase,
+    surprise: Surprise,
+}
+
+/// A leaf: format 4 adds the sample count at its last sample.
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 struct LeafRepr {
     base: LeafBase,
     surprise: Surprise,
+    last: u64,
 }
 
 impl From<LeafBase> for LeafRepr {
@@ -94,6 +105,17 @@ impl From<LeafBase> for LeafRepr {
         Self {
             base,
             surprise: Surprise::default(),
+            last: 0,
+        }
+    }
+}
+
+impl From<LeafReprV3> for LeafRepr {
+    fn from(l: LeafReprV3) -> Self {
+        Self {
+            base: l.base,
+            surprise: l.surprise,
+            last: 0,
         }
     }
 }
@@ -101,9 +123,100 @@ impl From<LeafBase> for LeafRepr {
 /// What format 3 adds at the end of the body.
 #[derive(Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
+struct ExtraV3 {
+    surprise: Surprise,
+    forgotten: u64,
+}
+
+/// What the body ends with: format 3's, then the memory budget's merge being run (`(cut
+/// node, absorbing node, emptied leaf, its node)`) and counters.
+#[derive(Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
 struct Extra {
     surprise: Surprise,
     forgotten: u64,
+    merge: Option<(u32, u32, u32, u32)>,
+    reclaimed: u64,
+    reclaimed_points: u64,
+}
+
+impl From<ExtraV3> for Extra {
+    fn from(e: ExtraV3) -> Self {
+        Self {
+            surprise: e.surprise,
+            forgotten: e.forgotten,
+            ..Self::default()
+        }
+    }
+}
+
+impl From<()> for Extra {
+    fn from((): ()) -> Self {
+        Self::default()
+    }
+}
+
+/// The parameters as format 3 wrote them (before the memory budget's).
+#[derive(Deserialize)]
+#[serde(rename_all = "kebab-case")]
+struct ParamsV3 {
+    input_dim: usize,
+    output_dim: usize,
+    precision: Precision,
+    signal_var: f64,
+    noise_std: Vec<f64>,
+    nu: f64,
+    r_max: usize,
+    max_children: usize,
+    prune_after: usize,
+    prediction: PredictionMode,
+    topology: Topology,
+    min_residual: f64,
+    health_every: u32,
+    rebuild_drift: f64,
+    split_direction: SplitDirection,
+    child_init: ChildInit,
+    overlap: f64,
+    split_budget: usize,
+    forgetting: crate::params::Forgetting,
+    forget_step: f64,
+    forget_lambda: f64,
+    surprise_threshold: f64,
+    surprise_window: u32,
+    surprise_reference: u32,
+}
+
+impl From<ParamsV3> for Params {
+    /// No memory budget, as format 3's models had.
+    fn from(p: ParamsV3) -> Self {
+        Self {
+            input_dim: p.input_dim,
+            output_dim: p.output_dim,
+            precision: p.precision,
+            signal_var: p.signal_var,
+            noise_std: p.noise_std,
+            nu: p.nu,
+            r_max: p.r_max,
+            max_children: p.max_children,
+            prune_after: p.prune_after,
+            prediction: p.prediction,
+            topology: p.topology,
+            min_residual: p.min_residual,
+            health_every: p.health_every,
+            rebuild_drift: p.rebuild_drift,
+            split_direction: p.split_direction,
+            child_init: p.child_init,
+            overlap: p.overlap,
+            split_budget: p.split_budget,
+            forgetting: p.forgetting,
+            forget_step: p.forget_step,
+            forget_lambda: p.forget_lambda,
+            surprise_threshold: p.surprise_threshold,
+            surprise_window: p.surprise_window,
+            surprise_reference: p.surprise_reference,
+            ..Params::new(p.input_dim, p.output_dim)
+        }
+    }
 }
 
 /// The parameters as format 2 wrote them (before forgetting's).
@@ -168,8 +281,9 @@ struct RepairRepr {
     streak: u32,
 }
 
-/// The body: format 3 is `Body<Params, LeafRepr, Extra>`, format 2
-/// `Body<ParamsV2, LeafBase, ()>` (a unit encodes as nothing).
+/// The body: format 4 is `Body<Params, LeafRepr, Extra>`, format 3
+/// `Body<ParamsV3, LeafReprV3, ExtraV3>`, format 2 `Body<ParamsV2, LeafBase, ()>` (a unit
+/// encodes as nothing).
 #[derive(Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 struct Body<P, L, E> {
@@ -192,13 +306,16 @@ struct Body<P, L, E> {
     extra: E,
 }
 
-type BodyV3 = Body<Params, LeafRepr, Extra>;
+type BodyV4 = Body<Params, LeafRepr, Extra>;
+type BodyV3 = Body<ParamsV3, LeafReprV3, ExtraV3>;
 type BodyV2 = Body<ParamsV2, LeafBase, ()>;
 
-impl From<BodyV2> for BodyV3 {
-    fn from(b: BodyV2) -> Self {
-        let leaves = |v: Vec<LeafBase>| v.into_iter().map(LeafRepr::from).collect();
-        Self {
+impl<P: Into<Params>, L: Into<LeafRepr>, E: Into<Extra>> Body<P, L, E> {
+    /// An earlier format's body as format 4's.
+    fn upgrade(self) -> BodyV4 {
+        let b = self;
+        let leaves = |v: Vec<L>| v.into_iter().map(Into::into).collect();
+        Body {
             params: b.params.into(),
             nodes: b.nodes,
             leaves: leaves(b.leaves),
@@ -223,7 +340,7 @@ impl From<BodyV2> for BodyV3 {
                 copying: j.copying,
             }),
             retired: b.retired,
-            extra: Extra::default(),
+            extra: b.extra.into(),
         }
     }
 }
@@ -278,6 +395,7 @@ fn leaf_repr(l: &Sogp) -> LeafRepr {
     LeafRepr {
         base,
         surprise: l.surprise,
+        last: l.last,
     }
 }
 
@@ -287,7 +405,11 @@ fn leaf_from(
     (dx, dy, no): (usize, usize, usize),
     cap_limit: usize,
 ) -> Result<Sogp, RestoreError> {
-    let LeafRepr { base: l, surprise } = repr;
+    let LeafRepr {
+        base: l,
+        surprise,
+        last,
+    } = repr;
     if !surprise_ok(&surprise) {
         return Err(RestoreError::Corrupt("leaf surprise"));
     }
@@ -324,6 +446,7 @@ fn leaf_from(
     s.baseline_generation = l.baseline_generation;
     s.counters = l.counters;
     s.surprise = surprise;
+    s.last = last;
     Ok(s)
 }
 
@@ -336,7 +459,7 @@ fn surprise_ok(s: &Surprise) -> bool {
 }
 
 impl Lsogp {
-    fn to_body(&self) -> BodyV3 {
+    fn to_body(&self) -> BodyV4 {
         let nodes = self
             .nodes
             .iter()
@@ -355,7 +478,7 @@ impl Lsogp {
                 },
             })
             .collect();
-        let leaves = self.leaves.iter().map(leaf_repr).collect();
+        let leaves = self.leaves.iter().map(|l| leaf_repr(l)).collect();
         Body {
             params: self.params.params().clone(),
             nodes,
@@ -400,18 +523,23 @@ impl Lsogp {
                 threshold: j.threshold,
                 half_width: j.half_width,
                 dir: self.job_dir.clone(),
-                children: j.children.iter().map(leaf_repr).collect(),
+                children: j.children.iter().map(|l| leaf_repr(l)).collect(),
                 next: j.next,
                 copying: j.copying,
             }),
             extra: Extra {
                 surprise: self.surprise,
                 forgotten: self.forgotten,
+                merge: self
+                    .merge
+                    .map(|j| (j.node, j.keep_node, j.drop, j.drop_node)),
+                reclaimed: self.reclaimed,
+                reclaimed_points: self.reclaimed_points,
             },
         }
     }
 
-    fn from_body(b: BodyV3) -> Result<Self, RestoreError> {
+    fn from_body(b: BodyV4) -> Result<Self, RestoreError> {
         use RestoreError::Corrupt;
         if !surprise_ok(&b.extra.surprise) {
             return Err(Corrupt("model surprise"));
@@ -543,7 +671,7 @@ impl Lsogp {
                         node: j.node,
                         threshold: j.threshold,
                         half_width: j.half_width,
-                        children: [left?, right?],
+                        children: [left?.into(), right?.into()],
                         next: j.next,
                         copying: j.copying,
                     },
@@ -553,7 +681,7 @@ impl Lsogp {
         };
         let mut m = Lsogp::new(params);
         m.nodes = nodes;
-        m.leaves = leaves;
+        m.leaves = leaves.into_iter().map(crate::tree::Leaf::from).collect();
         m.sum = b.sum;
         m.centre = b.centre;
         m.count = b.count;
@@ -575,6 +703,31 @@ impl Lsogp {
         m.retired = b.retired;
         m.surprise = b.extra.surprise;
         m.forgotten = b.extra.forgotten;
+        m.reclaimed = b.extra.reclaimed;
+        m.reclaimed_points = b.extra.reclaimed_points;
+        if let Some((node, keep_node, drop, drop_node)) = b.extra.merge {
+            // The cut's two children must be the nodes named, the emptied one the leaf named,
+            // and no split may run.
+            let gate = match m.nodes.get(node as usize).map(|n| &n.kind) {
+                Some(NodeKind::Gate(g)) => m.gates.get(*g as usize).copied(),
+                _ => None,
+            };
+            let leaf_at = |n: u32| m.nodes.get(n as usize).map(|n| &n.kind);
+            let ok = gate.is_some_and(|g| {
+                let pair = [g.left, g.right];
+                pair.contains(&keep_node) && pair.contains(&drop_node) && keep_node != drop_node
+            }) && leaf_at(drop_node) == Some(&NodeKind::Leaf(drop))
+                && job.is_none();
+            if !ok {
+                return Err(Corrupt("merge job"));
+            }
+            m.merge = Some(crate::tree::MergeJob {
+                node,
+                keep_node,
+                drop,
+                drop_node,
+            });
+        }
         if let Some((job, dir)) = job {
             m.job = Some(job);
             m.job_dir = dir;
@@ -605,8 +758,8 @@ impl Lsogp {
         };
         m.repair = Repair {
             job,
-            l: rp.l,
-            x: rp.x,
+            l: rp.l.into(),
+            x: rp.x.into(),
             installed: rp.installed,
             abandoned: rp.abandoned,
             streak: rp.streak,
@@ -659,9 +812,14 @@ impl Lsogp {
             return Err(RestoreError::Format("bad magic".into()));
         }
         let format = |e: postcard::Error| RestoreError::Format(e.to_string());
-        let body: BodyV3 = match h.version {
+        let body: BodyV4 = match h.version {
             FORMAT_VERSION => postcard::from_bytes(rest).map_err(format)?,
-            2 => postcard::from_bytes::<BodyV2>(rest).map_err(format)?.into(),
+            3 => postcard::from_bytes::<BodyV3>(rest)
+                .map_err(format)?
+                .upgrade(),
+            2 => postcard::from_bytes::<BodyV2>(rest)
+                .map_err(format)?
+                .upgrade(),
             got => {
                 return Err(RestoreError::Version {
                     expected: FORMAT_VERSION,
@@ -691,9 +849,14 @@ impl Lsogp {
         }
         let format = |e: serde_json::Error| RestoreError::Format(e.to_string());
         let text = env.model.get();
-        let body: BodyV3 = match env.version {
+        let body: BodyV4 = match env.version {
             FORMAT_VERSION => serde_json::from_str(text).map_err(format)?,
-            2 => serde_json::from_str::<BodyV2>(text).map_err(format)?.into(),
+            3 => serde_json::from_str::<BodyV3>(text)
+                .map_err(format)?
+                .upgrade(),
+            2 => serde_json::from_str::<BodyV2>(text)
+                .map_err(format)?
+                .upgrade(),
             got => {
                 return Err(RestoreError::Version {
                     expected: FORMAT_VERSION,

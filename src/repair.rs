@@ -17,6 +17,8 @@
 //! steps: after `s ≤ 3` abandons a job takes about `(R/4)/2ˢ` calls). One job runs at a time for the whole tree, so the
 //! extra memory is two `r_max²` buffers, grown together with the largest leaf.
 
+use std::sync::Arc;
+
 use crate::kernel::Kernel;
 use crate::linalg::{cholesky_column, gram_lower_row, invert_lower_row};
 use crate::sogp::Sogp;
@@ -59,10 +61,11 @@ impl Job {
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Repair {
     pub job: Option<Job>,
-    /// `L`, then `Q`'s lower triangle, compact `r × r`.
-    pub l: Vec<f64>,
-    /// `X = L⁻¹`, compact `r × r`.
-    pub x: Vec<f64>,
+    /// `L`, then `Q`'s lower triangle, compact `r × r` (shared copy-on-write with copies of
+    /// the model, as the leaves are: `tree/cow.rs`).
+    pub l: Arc<Vec<f64>>,
+    /// `X = L⁻¹`, compact `r × r` (shared as `l` is).
+    pub x: Arc<Vec<f64>>,
     /// Repairs installed, and abandoned (basis changed or `K` not positive definite).
     pub installed: u64,
     /// See `installed`.
@@ -101,8 +104,8 @@ impl Repair {
     /// Grow the buffers to hold an `cap × cap` block (called when a leaf grows).
     pub fn reserve(&mut self, cap: usize) {
         if self.l.len() < cap * cap {
-            self.l.resize(cap * cap, 0.0);
-            self.x.resize(cap * cap, 0.0);
+            Arc::make_mut(&mut self.l).resize(cap * cap, 0.0);
+            Arc::make_mut(&mut self.x).resize(cap * cap, 0.0);
         }
     }
 
@@ -121,7 +124,7 @@ impl Repair {
     }
 
     /// Advance the running job by about `2R²` multiply-adds; install `Q` when done.
-    pub fn step(&mut self, leaves: &mut [Sogp], kern: &Kernel) {
+    pub fn step(&mut self, leaves: &mut [crate::tree::Leaf], kern: &Kernel) {
         let Some(job) = self.job.as_mut() else {
             return;
         };
@@ -144,7 +147,8 @@ impl Repair {
                     let j = job.next;
                     // Column j of L: L[i][j] for i ≥ j.
                     let pj = s.point(j);
-                    if !cholesky_column(&mut self.l, r, j, |i| kern.eval_metric(s.point(i), pj)) {
+                    let l = Arc::make_mut(&mut self.l);
+                    if !cholesky_column(l, r, j, |i| kern.eval_metric(s.point(i), pj)) {
                         self.job = None;
                         self.abandoned += 1;
                         return;
@@ -154,14 +158,14 @@ impl Repair {
                 }
                 Phase::Invert => {
                     let i = job.next;
-                    invert_lower_row(&self.l, &mut self.x, r, i);
+                    invert_lower_row(&self.l, Arc::make_mut(&mut self.x).as_mut_slice(), r, i);
                     spent += i * i / 2 + r;
                     job.advance(Phase::Product);
                 }
                 Phase::Product => {
                     // Lower row i of Q = XᵀX, over L (no longer needed).
                     let i = job.next;
-                    gram_lower_row(&self.x, r, i, &mut self.l[i * r..]);
+                    gram_lower_row(&self.x, r, i, &mut Arc::make_mut(&mut self.l)[i * r..]);
                     spent += (r - i) * (i + 1) + r;
                     job.next += 1;
                     if job.next == r {

@@ -195,6 +195,9 @@ pub(crate) struct Sogp {
     pub counters: LeafCounters,
     /// Surprise at the samples learned, and forgetting.
     pub surprise: Surprise,
+    /// The model's sample count when this leaf last learned a sample (how cold it is: the
+    /// memory budget merges the coldest leaves first).
+    pub last: u64,
 }
 
 impl PartialEq for Sogp {
@@ -220,6 +223,7 @@ impl PartialEq for Sogp {
             && self.baseline.to_bits() == o.baseline.to_bits()
             && self.baseline_generation == o.baseline_generation
             && self.surprise == o.surprise
+            && self.last == o.last
             && bits(&self.z[..self.r * self.dx]) == bits(&o.z[..o.r * o.dx])
             && bits(&self.alpha[..self.r * self.dy]) == bits(&o.alpha[..o.r * o.dy])
             && bits(&self.y[..self.r * self.dy]) == bits(&o.y[..o.r * o.dy])
@@ -250,6 +254,7 @@ impl Sogp {
             baseline_generation: 0,
             counters: LeafCounters::default(),
             surprise: Surprise::default(),
+            last: 0,
         }
     }
 
@@ -659,6 +664,7 @@ impl Sogp {
         self.baseline_generation = 0;
         self.counters = LeafCounters::default();
         self.surprise = Surprise::default();
+        self.last = 0;
     }
 
     /// [`Sogp::clear`] for a child of `parent`'s split: it goes on judging surprise from its
@@ -669,6 +675,7 @@ impl Sogp {
             forgets: 0,
             ..parent.surprise
         };
+        self.last = parent.last;
     }
 
     /// Grow the buffers (keeping the points held) to a capacity of at least `n`, up to the
@@ -753,6 +760,19 @@ impl Sogp {
         self.y.resize(cap * self.dy, 0.0);
         self.q.resize(cap * cap, 0.0);
         self.omega.resize(self.n_omega * cap * cap, 0.0);
+    }
+
+    /// The posterior mean at basis point `i` (Eq. 2, `μ = k_iᵀα`) into `out[..d_y]`, with
+    /// `k` (`R` entries) as scratch.
+    pub fn mean_at_point(&self, kern: &Kernel, i: usize, k: &mut [f64], out: &mut [f64]) {
+        let dy = self.dy;
+        self.kernel_vector(kern, self.point(i), k);
+        out[..dy].fill(0.0);
+        for (m, &km) in k[..self.r].iter().enumerate() {
+            for (o, &a) in out[..dy].iter_mut().zip(&self.alpha[m * dy..(m + 1) * dy]) {
+                *o += km * a;
+            }
+        }
     }
 
     /// The observed target of basis point `i`.

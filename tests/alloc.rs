@@ -4,6 +4,7 @@
 
 use crate::common::*;
 use lsogp::{LearnOutcome, Lsogp, Params, PredictionMode, Topology, Workspace};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 #[global_allocator]
@@ -231,5 +232,68 @@ fn learning_through_a_change_with_forgetting_never_allocates_once_leaves_are_res
             s.forgetting_steps > m.leaf_count() as u64,
             "{forgetting:?}: no step"
         );
+    }
+}
+
+#[test]
+fn learning_at_the_memory_budget_never_allocates_once_leaves_are_reserved() {
+    // Splits and merges take turns at the budget: every buffer comes from and goes back to the
+    // pool, and the arenas keep their capacity.
+    for reclaim in [lsogp::Reclaim::Merge, lsogp::Reclaim::Evict] {
+        let (r_max, n) = (40, 800);
+        let p = Params {
+            topology: Topology::Split,
+            r_max,
+            prune_after: r_max / 2,
+            max_basis_points: n,
+            reclaim,
+            ..Params::new(7, 3)
+        };
+        let mut m = Lsogp::new(p.check().unwrap());
+        let mut r = rng(17);
+        m.reserve_leaves(2 * n / r_max + 2);
+        // Regions far apart, so that the budget is reached and merges run.
+        let mut stream = |m: &mut Lsogp, regions: usize| {
+            let mut reclaimed = 0;
+            for _ in 0..regions {
+                let centre = uniform(&mut r, 7, 20.0);
+                for _ in 0..300 {
+                    let x: Vec<f64> = centre
+                        .iter()
+                        .map(|c| c + r.random_range(-1.0..1.0))
+                        .collect();
+                    let y = smooth(&x, 3);
+                    m.learn(&x, &y).unwrap();
+                }
+                reclaimed = m.stats().budget.reclaimed;
+            }
+            reclaimed
+        };
+        let warm = stream(&mut m, 40);
+        assert!(warm > 0, "{reclaim:?}: the budget was never reached");
+        // The stream's samples are drawn ahead, so only learning is counted.
+        let mut samples = Vec::new();
+        for _ in 0..20 {
+            let centre = uniform(&mut r, 7, 20.0);
+            for _ in 0..300 {
+                let x: Vec<f64> = centre
+                    .iter()
+                    .map(|c| c + r.random_range(-1.0..1.0))
+                    .collect();
+                let y = smooth(&x, 3);
+                samples.push((x, y));
+            }
+        }
+        let start = allocs();
+        for (x, y) in &samples {
+            m.learn(x, y).unwrap();
+        }
+        let n_alloc = allocs() - start;
+        let after = m.stats().budget.reclaimed;
+        assert_eq!(
+            n_alloc, 0,
+            "{reclaim:?}: learn at the budget allocated {n_alloc} times"
+        );
+        assert!(after > warm, "{reclaim:?}: no room made while counted");
     }
 }

@@ -81,7 +81,7 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
     assert!(matches!(
         Lsogp::from_bytes(&v1),
         Err(RestoreError::Version {
-            expected: 3,
+            expected: 4,
             got: 1
         })
     ));
@@ -91,11 +91,11 @@ fn restore_refuses_other_dimensions_versions_and_garbage() {
         Lsogp::from_bytes(&bad_magic),
         Err(RestoreError::Format(_))
     ));
-    let json = m.to_json().replacen("\"version\":3", "\"version\":9", 1);
+    let json = m.to_json().replacen("\"version\":4", "\"version\":9", 1);
     assert!(matches!(
         Lsogp::from_json(&json),
         Err(RestoreError::Version {
-            expected: 3,
+            expected: 4,
             got: 9
         })
     ));
@@ -181,4 +181,44 @@ fn format_2_snapshots_restore_and_answer_as_a_model_learned_today() {
     feed(&mut a, &mut rng(13), 300, 2.0, 0.02);
     feed(&mut b, &mut rng(13), 300, 2.0, 0.02);
     assert_same_answers(&a, &b, 6);
+}
+
+#[test]
+fn format_3_snapshots_restore_and_answer_as_a_model_learned_today() {
+    // Written by the build before the memory budget (commit 4a20d2c): the split tree with
+    // forgetting (auto) in the middle of a split, after 601 samples of a smooth 3 → 2 target.
+    use rand::{Rng, SeedableRng};
+    let old = Lsogp::from_bytes(include_bytes!("fixtures/v3-split.bin")).unwrap();
+    assert!(old.split_in_progress());
+    let p = Params {
+        r_max: 20,
+        prune_after: 10,
+        forgetting: lsogp::Forgetting::Auto,
+        ..Params::new(3, 2)
+    };
+    let mut today = Lsogp::new(p.check().unwrap());
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let mut sample = move || {
+        let x: Vec<f64> = (0..3).map(|_| r.random_range(-2.0..2.0)).collect();
+        let y = vec![
+            x[0].sin() * x[1],
+            (x[2] * 0.7).cos() + 0.02 * r.random_range(-1.0..1.0),
+        ];
+        (x, y)
+    };
+    for _ in 0..601 {
+        let (x, y) = sample();
+        today.learn(&x, &y).unwrap();
+    }
+    // No budget, as format 3's models had.
+    assert_eq!(old.params(), today.params());
+    assert_eq!(old.params().params().max_basis_points, 0);
+    assert_same_answers(&old, &today, 7);
+    let (mut a, mut b) = (old, today);
+    for _ in 0..400 {
+        let (x, y) = sample();
+        a.learn(&x, &y).unwrap();
+        b.learn(&x, &y).unwrap();
+    }
+    assert_same_answers(&a, &b, 8);
 }

@@ -4,6 +4,7 @@
 mod alloc;
 mod autotraits;
 mod bad_input;
+mod budget;
 mod common;
 mod conformance;
 mod drift;

@@ -61,6 +61,10 @@ pub struct Args {
     /// library's).
     #[arg(long)]
     pub prune_after: Option<usize>,
+    /// Memory budget of the split and single learners in basis points (0 or absent:
+    /// unbounded; the paper's tree takes none). Must hold one full leaf (`r_max`).
+    #[arg(long, value_name = "N")]
+    pub max_basis_points: Option<usize>,
     /// Held-out points.
     #[arg(long, default_value_t = 1000)]
     pub test_points: usize,
@@ -240,6 +244,10 @@ fn learners(a: &Args, base: &Params) -> Result<Vec<Learner>> {
         let p = Params {
             topology: t,
             prediction: rules[0].1,
+            max_basis_points: match t {
+                Topology::Tree => 0,
+                _ => a.max_basis_points.unwrap_or(0),
+            },
             ..base.clone()
         };
         out.push((Lsogp::new(p.check()?), rules));

@@ -54,6 +54,10 @@ pub struct Args {
     /// nearest].
     #[arg(long, value_parser = str::parse::<PredictionMode>)]
     predict: Option<PredictionMode>,
+    /// Memory budget of the model in basis points (0: unbounded) [default: unbounded]. Needs
+    /// `--topology split` or `single`.
+    #[arg(long, value_name = "N")]
+    max_basis_points: Option<usize>,
     /// Model topology: `tree` (the paper's Algorithm 2), `split` or `single` [default: tree].
     #[arg(long, value_parser = str::parse::<Topology>)]
     topology: Option<Topology>,
@@ -126,6 +130,9 @@ fn params_of(a: &Args, dx: usize, dy: usize) -> Result<Params> {
     }
     if let Some(v) = a.nu {
         p.nu = v;
+    }
+    if let Some(v) = a.max_basis_points {
+        p.max_basis_points = v;
     }
     if let Some(v) = a.r_max {
         p.r_max = v;

@@ -106,6 +106,7 @@ pub fn run(a: &Args) -> Result<()> {
         nu: None,
         prune_after: None,
         mixture_k: 4,
+        max_basis_points: None,
         test_points: 1000,
         fit_points: None,
         fit_only: false,

@@ -24,7 +24,12 @@
 //!   (calls cut by a kill are `interrupted_by_kill`).
 //! - RSS of the service every second (`rss_kib`: start after `--warmup` s, max, end), the
 //!   model's basis points beside it, and p50/p99/max per call kind; `soak.png` plots RSS and
-//!   the per-second worst predict/jacobian latency over time, with the restarts marked.
+//!   the per-second worst predict/jacobian latency over time, with the restarts marked, and
+//!   `soak-model.png` the basis points (`basis_points`: start, max, end, and the budget)
+//!   beside the RSS; `rss_at` gives RSS at 10 minutes, 1 hour and the end.
+//! - `snapshot_stall_us`: the learning thread's work per snapshot (p50, p99, max), from each
+//!   service instance's own figures read before its kill (see `stall_summary`).
+//! - `--max-basis-points N` is handed to the service (default: the service's default budget).
 
 use std::collections::HashMap;
 use std::os::unix::process::CommandExt;
@@ -72,6 +77,10 @@ pub struct Args {
     /// Path of the lsogp-service binary (default: next to this executable).
     #[arg(long)]
     pub service: Option<PathBuf>,
+    /// The service's memory budget in basis points (`--max-basis-points`; 0: unbounded;
+    /// default: the service's own default).
+    #[arg(long, value_name = "N")]
+    pub max_basis_points: Option<usize>,
 }
 
 /// What the threads share with the supervisor.
@@ -288,6 +297,13 @@ struct Instance {
     dropped: u64,
     duplicates: u64,
     learned_total: u64,
+    /// Snapshots written and the learning thread's work per snapshot (ns).
+    snapshots: u64,
+    stall_p50_ns: u64,
+    stall_p99_ns: u64,
+    stall_max_ns: u64,
+    max_basis_points: u64,
+    reclaimed: u64,
 }
 
 fn counters(c: &mut Client) -> Result<Instance, ClientError> {
@@ -299,6 +315,12 @@ fn counters(c: &mut Client) -> Result<Instance, ClientError> {
         dropped: s.dropped,
         duplicates: s.duplicates,
         learned_total: c.last_response().learned_total,
+        snapshots: s.snapshots,
+        stall_p50_ns: s.snapshot_stall_p50_ns,
+        stall_p99_ns: s.snapshot_stall_p99_ns,
+        stall_max_ns: s.snapshot_stall_max_ns,
+        max_basis_points: s.max_basis_points,
+        reclaimed: s.reclaimed,
     })
 }
 
@@ -317,6 +339,43 @@ fn model_heap(ctl: &mut Client, snap: &std::path::Path) -> Result<u64> {
     // The rename is atomic: once the file changed it is complete.
     let (model, _) = lsogp_service::read_snapshot_with_streams(snap, 7, 3)?;
     Ok(model.stats().heap_bytes as u64)
+}
+
+/// RSS at 10 minutes, 1 hour and the end (the sample nearest each, KiB), and the end's
+/// growth over the 10-minute figure.
+fn rss_at(rss: &[(f64, u64, u64)]) -> serde_json::Value {
+    let near = |t: f64| {
+        rss.iter()
+            .filter(|r| r.0 >= t - 5.0)
+            .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()))
+            .filter(|r| (r.0 - t).abs() <= 5.0)
+            .map(|r| r.1)
+    };
+    let (ten, hour, end) = (near(600.0), near(3600.0), rss.last().map(|r| r.1));
+    serde_json::json!({
+        "10min_kib": ten, "1h_kib": hour, "end_kib": end,
+        "end_over_10min": match (ten, end) {
+            (Some(t), Some(e)) if t > 0 => Some(e as f64 / t as f64 - 1.0),
+            _ => None,
+        },
+    })
+}
+
+/// The learning thread's work per snapshot over the instances: each instance's service
+/// reports its own median, 99th percentile and maximum (its histogram dies with it), so
+/// `p50` is the median of the instances' medians, `p99` the largest of their 99th
+/// percentiles (an upper bound of the run's) and `max` the largest of their maxima.
+fn stall_summary(instances: &[Instance]) -> serde_json::Value {
+    let with: Vec<&Instance> = instances.iter().filter(|i| i.snapshots > 0).collect();
+    let mut p50: Vec<u64> = with.iter().map(|i| i.stall_p50_ns).collect();
+    p50.sort_unstable();
+    let us = |ns: u64| ns as f64 / 1e3;
+    serde_json::json!({
+        "snapshots": with.iter().map(|i| i.snapshots).sum::<u64>(),
+        "p50": p50.get(p50.len() / 2).copied().map(us),
+        "p99": with.iter().map(|i| i.stall_p99_ns).max().map(us),
+        "max": with.iter().map(|i| i.stall_max_ns).max().map(us),
+    })
 }
 
 /// The probe point and the answer at it.
@@ -343,6 +402,11 @@ pub fn run(a: &Args) -> Result<()> {
             .arg("--snapshot")
             .arg(&snap)
             .args(["--snapshot-every", &a.snapshot_every.to_string()])
+            .args(
+                a.max_basis_points
+                    .map(|n| vec!["--max-basis-points".to_string(), n.to_string()])
+                    .unwrap_or_default(),
+            )
             .stdout(Stdio::null())
             .stderr(log)
             // Its own process group: Ctrl-C in the terminal stops this harness (which then
@@ -543,7 +607,15 @@ pub fn run(a: &Args) -> Result<()> {
         "answered": qt.sent + bt.sent,
         "rss_kib": {"start": rss_start, "max": rss_max, "end": rss_end},
         "rss_growth_after_warmup": if rss_start > 0 { rss_end as f64 / rss_start as f64 - 1.0 } else { 0.0 },
-        "basis_points": {"start": after.first().map_or(0, |r| r.2), "end": rss.last().map_or(0, |r| r.2)},
+        "basis_points": {
+            "start": after.first().map_or(0, |r| r.2),
+            "max": rss.iter().map(|r| r.2).max().unwrap_or(0),
+            "end": rss.last().map_or(0, |r| r.2),
+            "budget": instances.last().map_or(0, |i| i.max_basis_points),
+        },
+        "rss_at": rss_at(&rss),
+        "snapshot_stall_us": stall_summary(&instances),
+        "reclaimed": sum(|i| i.reclaimed),
         // RSS and the model's own heap, at the end of the warm-up and at the end: how much of
         // the RSS growth is the model growing with the data.
         "model_heap_kib": heap.iter().map(|h| serde_json::json!({
@@ -557,6 +629,8 @@ pub fn run(a: &Args) -> Result<()> {
         "instances": instances.iter().map(|i| serde_json::json!({
             "received": i.received, "learned": i.learned, "dropped": i.dropped,
             "duplicates": i.duplicates, "learned_total": i.learned_total,
+            "snapshots": i.snapshots, "snapshot_stall_max_us": i.stall_max_ns as f64 / 1e3,
+            "reclaimed": i.reclaimed,
         })).collect::<Vec<_>>(),
     });
     std::fs::write(
@@ -577,6 +651,14 @@ pub fn run(a: &Args) -> Result<()> {
         "lsogp-bench soak: service RSS and the worst predict/jacobian of each second",
         ("RSS, MiB", &rss_series),
         ("worst call per second, µs", &qt.worst),
+        &restarts_at,
+    )?;
+    let points: Vec<(f64, f64)> = rss.iter().map(|r| (r.0, r.2 as f64)).collect();
+    lsogp_sim::plot::timeline(
+        &a.out.join("soak-model.png"),
+        "lsogp-bench soak: the model's basis points and the service RSS",
+        ("basis points", &points),
+        ("RSS, MiB", &rss_series),
         &restarts_at,
     )?;
     drop(svc);

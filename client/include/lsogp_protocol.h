@@ -34,7 +34,7 @@
 extern "C" {
 #endif
 
-#define LSOGP_PROTOCOL_VERSION 4u
+#define LSOGP_PROTOCOL_VERSION 5u
 #define LSOGP_MAX_DX 32
 #define LSOGP_MAX_DY 8
 #define LSOGP_MAX_BATCH 1024
@@ -99,7 +99,7 @@ typedef struct lsogp_Request {
     double x[LSOGP_MAX_DX];
 } lsogp_Request;
 
-/* Service counters and the model's surprise gauge (200 bytes). */
+/* Service counters and the model's surprise gauge (256 bytes). */
 typedef struct lsogp_WireStats {
     uint64_t received;
     uint64_t learned;
@@ -126,9 +126,16 @@ typedef struct lsogp_WireStats {
     uint64_t surprised_leaves;  /* stats only: leaves whose recent surprise is high */
     uint64_t forgetting_steps;  /* stats only: back-to-prior steps of single leaves */
     uint64_t model_forgets;     /* stats only: model-wide back-to-prior steps */
+    uint64_t max_basis_points;  /* the model's memory budget (0: unbounded) */
+    uint64_t reclaimed;         /* stats only: times room was made at the budget */
+    uint64_t reclaimed_points;  /* stats only: basis points given up for room */
+    uint64_t snapshots;         /* snapshots written */
+    uint64_t snapshot_stall_p50_ns; /* learning-thread work per snapshot, median */
+    uint64_t snapshot_stall_p99_ns; /* the same, 99th percentile */
+    uint64_t snapshot_stall_max_ns; /* the same, maximum */
 } lsogp_WireStats;
 
-/* The answer to an lsogp_Request (4488 bytes). */
+/* The answer to an lsogp_Request (4544 bytes). */
 typedef struct lsogp_Response {
     uint32_t version;
     uint32_t status; /* LSOGP_STATUS_* */
@@ -191,11 +198,11 @@ LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, x) == 40, "lsogp_Sample.x at 40");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, y) == 296, "lsogp_Sample.y at 296");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_Request) == 296, "lsogp_Request is 296 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Request, x) == 40, "lsogp_Request.x at 40");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 200, "lsogp_WireStats is 200 bytes");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 256, "lsogp_WireStats is 256 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, mean) == 48, "lsogp_Response.mean at 48");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, stats) == 4272, "lsogp_Response.stats at 4272");
-LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4472, "lsogp_Response.held_ns at 4472");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4488, "lsogp_Response is 4488 bytes");
+LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4528, "lsogp_Response.held_ns at 4528");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4544, "lsogp_Response is 4544 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_BatchHeader) == 40, "lsogp_BatchHeader is 40 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_IngestHeader) == 80, "lsogp_IngestHeader is 80 bytes");
 

@@ -8,7 +8,7 @@ use iceoryx2::prelude::*;
 /// [`Status::BadVersion`] (requests) or counted as rejected (samples); a client built for
 /// another version whose payload sizes differ (version 2's `Response` was 4416 bytes, version
 /// 3's 4432) cannot open the services at all (iceoryx2 compares the type details).
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 /// Largest input dimension on the wire.
 pub const MAX_DX: usize = 32;
 /// Largest output dimension on the wire.
@@ -471,6 +471,23 @@ pub struct WireStats {
     pub forgetting_steps: u64,
     /// Model-wide back-to-prior steps so far.
     pub model_forgets: u64,
+    /// The model's memory budget in basis points (`max-basis-points`; 0: unbounded).
+    pub max_basis_points: u64,
+    /// How many times the model made room at its budget (a cold leaf merged into its
+    /// sibling or evicted; stats responses only).
+    pub reclaimed: u64,
+    /// Basis points given up to make room, in total (stats responses only).
+    pub reclaimed_points: u64,
+    /// Snapshots written (durable on disk) since the service started.
+    pub snapshots: u64,
+    /// The learning thread's work per snapshot (the copy-on-write copy of the model, the
+    /// stream table and the reservoir; encoding and writing happen on a helper thread):
+    /// median over the snapshots so far, ns.
+    pub snapshot_stall_p50_ns: u64,
+    /// 99th percentile of the same, ns.
+    pub snapshot_stall_p99_ns: u64,
+    /// Maximum of the same, ns.
+    pub snapshot_stall_max_ns: u64,
 }
 
 /// The answer to a [`Request`].
@@ -565,7 +582,7 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 25 * 8);
+        assert_eq!(size_of::<WireStats>(), 32 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(IngestHeader, stream_id), 24);
         assert_eq!(offset_of!(IngestHeader, first_seq), 32);
@@ -575,15 +592,15 @@ mod layout {
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8
         );
         assert_eq!(
             offset_of!(Response, learn_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8 + 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8 + 8
         );
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 25 * 8 + 16
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8 + 16
         );
     }
 }

@@ -45,7 +45,8 @@ fn program() -> (BTreeMap<String, usize>, String) {
             depth, uptime_ns, input_dim, output_dim, request_p50_ns, request_p99_ns,
             request_max_ns, wait_mode, duplicates, evicted_streams, surprise_recent,
             surprise_long, surprise_last, surprise_worst_leaf, surprised_leaves,
-            forgetting_steps, model_forgets,
+            forgetting_steps, model_forgets, max_basis_points, reclaimed, reclaimed_points,
+            snapshots, snapshot_stall_p50_ns, snapshot_stall_p99_ns, snapshot_stall_max_ns,
         }
         Response {
             version, status, kind, dx, dy, text_len, learned_total, stream_seq, server_ns, mean,

@@ -42,6 +42,7 @@ mod ingest;
 pub mod refit;
 mod snapshot;
 mod state;
+mod writer;
 #[cfg(feature = "zenoh")]
 mod zenoh;
 
@@ -87,6 +88,12 @@ pub struct Config {
     /// refuses `Some` at start).
     pub zenoh: Option<lsogp_client::Endpoints>,
 }
+
+/// The service's default memory budget (`--max-basis-points`): 35 000 basis points. At
+/// `r_max = 200` a model keeps at most `2 · 35 000 / 200 = 350` leaves, each a preallocated
+/// buffer of 662 496 bytes for the arm preset (`d_x = 7`, `d_y = 3`), so the model stays
+/// under about 222 MiB (`Lsogp::memory_bound`); the library's own default is unbounded.
+pub const DEFAULT_MAX_BASIS_POINTS: usize = 35_000;
 
 /// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
 pub const DEFAULT_MAX_STREAMS: usize = 4096;
@@ -140,6 +147,15 @@ pub enum ServiceError {
     /// a service built without the feature `zenoh`.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// A helper thread (the snapshot writer) could not be started.
+    #[error("cannot start the {name} thread: {source}")]
+    Thread {
+        /// Which thread.
+        name: &'static str,
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 fn ipc<E: std::error::Error + Send + Sync + 'static>(e: E) -> ServiceError {
@@ -270,6 +286,17 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 reservoir.restore(saved);
             }
             tracing::info!(path = %path.display(), learned = r.model.learned(), leaves = r.model.leaf_count(), fitted = r.fitted, reservoir = reservoir.len(), "restored snapshot");
+            let (saved, asked) = (
+                r.model.params().params().max_basis_points,
+                cfg.params.params().max_basis_points,
+            );
+            if saved != asked {
+                tracing::warn!(
+                    snapshot = saved,
+                    configured = asked,
+                    "the restored model keeps the memory budget (max-basis-points) it was saved with, not the configured one"
+                );
+            }
             (r.model, r.streams, r.fitted)
         }
         _ => (Lsogp::new(cfg.params.clone()), HashMap::new(), false),
@@ -294,7 +321,16 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         counters: Counters::default(),
         started: Instant::now(),
         snapshot: cfg.snapshot.clone(),
-        writer: None,
+        writer: match &cfg.snapshot {
+            Some(path) => Some(writer::Writer::start(path.clone()).map_err(|source| {
+                ServiceError::Thread {
+                    name: "snapshot writer",
+                    source,
+                }
+            })?),
+            None => None,
+        },
+        snapshot_stall_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
         wait_mode: cfg.wait.to_wire(),
         gap_log: GapLog::default(),

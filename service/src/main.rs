@@ -33,6 +33,14 @@ struct ServeArgs {
     /// `r-max`, `max-children`, `prune-after`, `prediction`, …; see service/README.md).
     #[arg(long)]
     config: Option<std::path::PathBuf>,
+    /// Memory budget of the model in basis points (every leaf's together): at the budget the
+    /// model makes room by merging its coldest leaf into its sibling (TOML `reclaim`), so it
+    /// keeps learning new regions in bounded memory. 0: unbounded. Default: the TOML's
+    /// `max-basis-points` if it sets one, else 35 000 (at `r_max = 200` and the arm preset,
+    /// a model of at most about 222 MiB; see service/README.md); the paper's tree
+    /// (`topology = "tree"`) takes no budget.
+    #[arg(long, value_name = "N")]
+    max_basis_points: Option<usize>,
     /// Waiting strategy: `event` sleeps on an iceoryx2 WaitSet until a client notifies (near
     /// 0 % CPU idle); `spin` busy-polls (lowest latency, takes a core).
     #[arg(long, default_value = "event")]
@@ -278,6 +286,22 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
     Ok(())
 }
 
+/// The model's budget: `--max-basis-points` if given, else the TOML's if it sets one, else
+/// [`lsogp_service::DEFAULT_MAX_BASIS_POINTS`] (none on the paper's tree, which takes none).
+fn resolve_budget(params: &Params, flag: Option<usize>, in_toml: bool) -> usize {
+    match flag {
+        Some(n) => n,
+        None if in_toml => params.max_basis_points,
+        None if params.topology == lsogp::Topology::Tree => {
+            tracing::warn!(
+                "the paper's tree (topology \"tree\") takes no memory budget: the model's memory grows with the regions it visits"
+            );
+            0
+        }
+        None => lsogp_service::DEFAULT_MAX_BASIS_POINTS,
+    }
+}
+
 /// `ctl stats`'s JSON (the same over every transport).
 fn stats_json(s: &lsogp_client::wire::WireStats) -> serde_json::Value {
     serde_json::json!({
@@ -299,6 +323,20 @@ fn stats_json(s: &lsogp_client::wire::WireStats) -> serde_json::Value {
             "surprised_leaves": s.surprised_leaves,
             "forgetting_steps": s.forgetting_steps,
             "model_forgets": s.model_forgets,
+        },
+        "budget": {
+            "max_basis_points": s.max_basis_points,
+            "basis_points": s.basis_points,
+            "reclaimed": s.reclaimed,
+            "reclaimed_points": s.reclaimed_points,
+        },
+        "snapshots": {
+            "written": s.snapshots,
+            "stall_us": {
+                "p50": s.snapshot_stall_p50_ns as f64 / 1e3,
+                "p99": s.snapshot_stall_p99_ns as f64 / 1e3,
+                "max": s.snapshot_stall_max_ns as f64 / 1e3,
+            },
         },
     })
 }
@@ -371,20 +409,23 @@ fn main() -> Result<()> {
         return ctl(&name, Duration::from_millis(timeout_ms), op);
     }
     let a = cli.serve;
-    let params = match &a.config {
+    let (mut params, budget_in_toml) = match &a.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
-            toml::from_str::<Params>(&text)
-                .with_context(|| format!("{}: not a valid learner configuration", path.display()))?
+            let p = toml::from_str::<Params>(&text).with_context(|| {
+                format!("{}: not a valid learner configuration", path.display())
+            })?;
+            let keys = toml::from_str::<toml::Table>(&text).unwrap_or_default();
+            (p, keys.contains_key("max-basis-points"))
         }
         None => match a.preset {
-            Preset::Mecanum => Params::mecanum(),
-            Preset::Arm => Params::arm(),
+            Preset::Mecanum => (Params::mecanum(), false),
+            Preset::Arm => (Params::arm(), false),
         },
-    }
-    .check()
-    .context("invalid learner parameters")?;
+    };
+    params.max_basis_points = resolve_budget(&params, a.max_basis_points, budget_in_toml);
+    let params = params.check().context("invalid learner parameters")?;
     if a.fit_after.is_some() && a.reservoir < 2 {
         bail!("--fit-after needs a reservoir of at least 2 samples (--reservoir)");
     }

@@ -2,8 +2,8 @@
 //! reservoir of raw samples, the fit and the rebuild on a helper thread, and the swap.
 //!
 //! One refit:
-//! 1. **Start** (the main loop, once): the reservoir's rows are copied (one memory copy) and
-//!    handed to a helper thread with the parameters in force. From then on every sample the
+//! 1. **Start** (the main loop, once): a view of the reservoir's rows (one pointer copy per
+//!    chunk of rows; the rows are gathered on the helper) is handed to a helper thread with the parameters in force. From then on every sample the
 //!    model learns is also queued on a bounded backlog (a channel allocated with the
 //!    reservoir when the service starts, so a refit's start touches no new memory; `try_send`,
 //!    never blocking).
@@ -69,15 +69,24 @@ impl Default for FitConfig {
     }
 }
 
+/// Rows per copy-on-write chunk of a [`Reservoir`] (at `d_x + d_y = 10`, 20 KiB).
+const CHUNK_ROWS: usize = 256;
+
 /// A bounded uniform sample of the raw samples learned: the first `cap` are kept, then the
 /// `k`-th replaces a random kept one with probability `cap / k` (Algorithm R). Allocated once;
-/// offering a sample copies it and never allocates.
+/// offering a sample copies it and allocates nothing unless a snapshot or a refit starting
+/// still holds the chunk it goes into.
+///
+/// The rows live in reference-counted chunks of [`CHUNK_ROWS`], so a snapshot or a refit's
+/// start takes a [`ReservoirView`] (one pointer copy per chunk) instead of copying the rows
+/// on the learning thread; a chunk written while a view holds it is copied once, on that
+/// write.
 #[derive(Debug)]
 pub(crate) struct Reservoir {
     dx: usize,
     dy: usize,
     cap: usize,
-    rows: Vec<f64>,
+    chunks: Vec<Arc<Vec<f64>>>,
     len: usize,
     seen: u64,
     rng: u64,
@@ -87,11 +96,15 @@ pub(crate) struct Reservoir {
 
 impl Reservoir {
     pub(crate) fn new(dx: usize, dy: usize, cap: usize) -> Self {
+        let w = dx + dy;
+        let chunks = (0..cap.div_ceil(CHUNK_ROWS))
+            .map(|c| Arc::new(vec![0.0; (cap - c * CHUNK_ROWS).min(CHUNK_ROWS) * w]))
+            .collect();
         Self {
             dx,
             dy,
             cap,
-            rows: vec![0.0; cap * (dx + dy)],
+            chunks,
             len: 0,
             seen: 0,
             rng: 0x853c_49e6_748f_ea9b,
@@ -115,7 +128,11 @@ impl Reservoir {
             j as usize
         };
         let w = self.dx + self.dy;
-        let row = &mut self.rows[slot * w..(slot + 1) * w];
+        let Some(chunk) = self.chunks.get_mut(slot / CHUNK_ROWS) else {
+            return;
+        };
+        let i = slot % CHUNK_ROWS;
+        let row = &mut Arc::make_mut(chunk)[i * w..(i + 1) * w];
         row[..self.dx].copy_from_slice(x);
         row[self.dx..].copy_from_slice(y);
     }
@@ -135,24 +152,77 @@ impl Reservoir {
         self.seen = 0;
     }
 
-    /// What a snapshot keeps: the rows kept (`dx + dy` each), the samples offered and the
-    /// draw's state.
-    pub(crate) fn to_saved(&self) -> SavedReservoir {
-        SavedReservoir {
-            rows: self.rows[..self.len * (self.dx + self.dy)].to_vec(),
+    /// The rows kept as they are now, in O(chunks) pointer copies (what a snapshot and a
+    /// refit's start take on the learning thread; the rows are read on their own threads).
+    pub(crate) fn view(&self) -> ReservoirView {
+        ReservoirView {
+            chunks: self.chunks[..self.len.div_ceil(CHUNK_ROWS)].to_vec(),
+            len: self.len,
+            width: self.dx + self.dy,
             seen: self.seen,
             rng: self.rng,
         }
+    }
+
+    /// Chunks a view still shares (written next, each is copied once).
+    #[cfg(test)]
+    pub(crate) fn shared_chunks(&self) -> usize {
+        self.chunks
+            .iter()
+            .filter(|c| Arc::strong_count(c) > 1)
+            .count()
     }
 
     /// Take back what a snapshot kept (rows beyond this reservoir's capacity are dropped).
     pub(crate) fn restore(&mut self, saved: &SavedReservoir) {
         let w = self.dx + self.dy;
         let n = (saved.rows.len() / w.max(1)).min(self.cap);
-        self.rows[..n * w].copy_from_slice(&saved.rows[..n * w]);
+        for (c, chunk) in self.chunks.iter_mut().enumerate() {
+            let first = c * CHUNK_ROWS;
+            if first >= n {
+                break;
+            }
+            let rows = (n - first).min(CHUNK_ROWS);
+            Arc::make_mut(chunk)[..rows * w]
+                .copy_from_slice(&saved.rows[first * w..(first + rows) * w]);
+        }
         self.len = n;
         self.seen = saved.seen.max(n as u64);
         self.rng = saved.rng;
+    }
+}
+
+/// The rows of a [`Reservoir`] at one moment, sharing its chunks (see [`Reservoir::view`]).
+#[derive(Debug, Clone)]
+pub(crate) struct ReservoirView {
+    chunks: Vec<Arc<Vec<f64>>>,
+    len: usize,
+    width: usize,
+    seen: u64,
+    rng: u64,
+}
+
+impl ReservoirView {
+    /// The rows kept, `d_x + d_y` values each, in one vector (a copy: call it off the
+    /// learning thread).
+    pub(crate) fn rows(&self) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.len * self.width);
+        let mut left = self.len;
+        for chunk in &self.chunks {
+            let take = left.min(CHUNK_ROWS);
+            out.extend_from_slice(&chunk[..take * self.width]);
+            left -= take;
+        }
+        out
+    }
+
+    /// What a snapshot keeps: the rows kept, the samples offered and the draw's state.
+    pub(crate) fn to_saved(&self) -> SavedReservoir {
+        SavedReservoir {
+            rows: self.rows(),
+            seen: self.seen,
+            rng: self.rng,
+        }
     }
 }
 
@@ -256,8 +326,9 @@ impl Refit {
         };
         // What an abandoned refit left queued.
         while backlog_rx.try_recv().is_ok() {}
-        let (dx, dy, w) = (reservoir.dx, reservoir.dy, reservoir.dx + reservoir.dy);
-        let rows = reservoir.rows[..reservoir.len * w].to_vec();
+        let (dx, dy) = (reservoir.dx, reservoir.dy);
+        // The rows are gathered on the helper thread: the learning thread copies pointers.
+        let view = reservoir.view();
         let (result_tx, result) = bounded(1);
         let (retire, retire_rx) = bounded::<Box<Rebuilt>>(1);
         let abort = Arc::new(AtomicBool::new(false));
@@ -266,6 +337,8 @@ impl Refit {
             .name("lsogp-fit".into())
             .spawn(move || {
                 lower_priority();
+                let rows = view.rows();
+                drop(view); // the reservoir's chunks are its own again
                 let out = rebuild(&rows, dx, dy, &base, &settings, &queue, &stop);
                 let ok = out.is_ok();
                 if result_tx.send(out).is_ok() && ok {
@@ -445,14 +518,14 @@ mod tests {
             r.offer(&[i as f64], &[0.0]);
         }
         assert_eq!((r.len(), r.seen()), (100, 100));
-        let kept: Vec<f64> = r.rows.chunks(2).map(|c| c[0]).collect();
+        let kept: Vec<f64> = r.view().rows().chunks(2).map(|c| c[0]).collect();
         assert_eq!(kept, (0..100).map(f64::from).collect::<Vec<_>>());
         for i in 100..10_000 {
             r.offer(&[i as f64], &[0.0]);
         }
         assert_eq!((r.len(), r.seen()), (100, 10_000));
         // A uniform sample of 0..10⁴: about 10 % below 1000, and its mean near 5000.
-        let kept: Vec<f64> = r.rows.chunks(2).map(|c| c[0]).collect();
+        let kept: Vec<f64> = r.view().rows().chunks(2).map(|c| c[0]).collect();
         let early = kept.iter().filter(|&&v| v < 1000.0).count();
         let mean = kept.iter().sum::<f64>() / kept.len() as f64;
         assert!((2..=25).contains(&early), "{early} of 100 below 1000");
@@ -462,5 +535,31 @@ mod tests {
         let mut none = Reservoir::new(1, 1, 0);
         none.offer(&[1.0], &[1.0]);
         assert_eq!((none.len(), none.seen()), (0, 1));
+    }
+
+    #[test]
+    fn a_view_keeps_the_rows_of_its_moment_while_the_reservoir_goes_on() {
+        // 1000 rows span four chunks, the last one partly.
+        let mut r = Reservoir::new(2, 1, 1000);
+        for i in 0..700 {
+            r.offer(&[i as f64, -(i as f64)], &[0.5 * i as f64]);
+        }
+        let view = r.view();
+        let then = view.rows();
+        assert_eq!(then.len(), 700 * 3);
+        assert_eq!(&then[699 * 3..], &[699.0, -699.0, 349.5]);
+        for i in 700..50_000 {
+            r.offer(&[i as f64, 0.0], &[1.0]);
+        }
+        assert_eq!(view.rows(), then, "a view changed under later offers");
+        let saved = view.to_saved();
+        assert_eq!((saved.seen, saved.rows.len()), (700, 2100));
+        // Restoring the saved rows gives the same rows back, in a reservoir of any capacity.
+        let mut back = Reservoir::new(2, 1, 1000);
+        back.restore(&saved);
+        assert_eq!(back.view().rows(), then);
+        let mut small = Reservoir::new(2, 1, 300);
+        small.restore(&saved);
+        assert_eq!(small.view().rows(), then[..900].to_vec());
     }
 }

@@ -143,13 +143,13 @@ pub(crate) struct Restored {
 /// `fitted` flag and the reservoir) in postcard.
 pub(crate) fn encode_snapshot(
     model: &Lsogp,
-    streams: &HashMap<u64, Stream>,
+    streams: &[(u64, u64)],
     fitted: bool,
     reservoir: Option<&SavedReservoir>,
 ) -> Result<Vec<u8>, SnapshotError> {
     let contents = Contents {
         model: std::borrow::Cow::Owned(model.to_bytes()),
-        streams: streams.iter().map(|(id, st)| (*id, st.seq)).collect(),
+        streams: streams.to_vec(),
         fitted,
         reservoir: reservoir.cloned(),
     };
@@ -159,6 +159,11 @@ pub(crate) fn encode_snapshot(
     let crc = crc32fast::hash(&out[12..]);
     out[8..12].copy_from_slice(&crc.to_le_bytes());
     Ok(out)
+}
+
+/// `(stream_id, highest seq processed)` per stream: what a snapshot keeps of the table.
+pub(crate) fn stream_pairs(streams: &HashMap<u64, Stream>) -> Vec<(u64, u64)> {
+    streams.iter().map(|(id, st)| (*id, st.seq)).collect()
 }
 
 fn stream_table(pairs: impl IntoIterator<Item = (u64, u64)>) -> HashMap<u64, Stream> {
@@ -329,8 +334,12 @@ pub(crate) mod tests {
             rng: 77,
         };
         for (fitted, reservoir) in [(false, None), (true, Some(&saved))] {
-            let r = decode_snapshot(&encode_snapshot(&m, &s, fitted, reservoir).unwrap(), 2, 1)
-                .unwrap();
+            let r = decode_snapshot(
+                &encode_snapshot(&m, &stream_pairs(&s), fitted, reservoir).unwrap(),
+                2,
+                1,
+            )
+            .unwrap();
             assert!(r.model == m);
             assert_eq!(r.streams.len(), 2);
             assert_eq!(r.streams[&7].seq, 30);
@@ -370,7 +379,7 @@ pub(crate) mod tests {
             seen: 3,
             rng: 5,
         };
-        let good = encode_snapshot(&m, &s, true, Some(&saved)).unwrap();
+        let good = encode_snapshot(&m, &stream_pairs(&s), true, Some(&saved)).unwrap();
         for i in 0..good.len() {
             for mask in [0x01u8, 0x80, 0xFF] {
                 let mut bad = good.clone();

@@ -64,10 +64,13 @@ pub struct Stats {
     pub repairs_installed: u64,
     /// Amortised rebuilds abandoned because the leaf's basis changed meanwhile.
     pub repairs_abandoned: u64,
-    /// Heap bytes held by the model.
+    /// Heap bytes held by the model: its leaves, a split's children being built, the spare
+    /// leaf buffers it keeps for reuse, the repair buffers and the tree's arenas.
     pub heap_bytes: usize,
     /// The surprise gauge, model-wide and per leaf (summarised).
     pub surprise: Surprise,
+    /// The memory budget: its size, the points held and how often room was made.
+    pub budget: super::Budget,
 }
 
 impl Lsogp {
@@ -100,6 +103,12 @@ impl Lsogp {
             residual = crate::linalg::nan_max(residual, l.last_residual);
             heap += l.heap_bytes();
         }
+        // The children of a split being built and the spare buffers are held too.
+        let spare = self.job.iter().flat_map(|j| j.children.iter());
+        heap += spare
+            .chain(self.pool.iter())
+            .map(|l| l.heap_bytes())
+            .sum::<usize>();
         heap += 8 * (self.sum.capacity() + self.centre.capacity() + self.count.capacity());
         heap += self.nodes.capacity() * std::mem::size_of::<Node>();
         for n in &self.nodes {
@@ -122,6 +131,7 @@ impl Lsogp {
             repairs_abandoned: self.repair.abandoned,
             heap_bytes: heap + 8 * (self.repair.l.capacity() + self.repair.x.capacity()),
             surprise: self.surprise(),
+            budget: self.budget(),
         }
     }
 
@@ -189,11 +199,19 @@ impl Lsogp {
         done
     }
 
-    /// Every basis point of `leaf` (at `node`) lies on its side of every cut above it.
+    /// Every basis point of `leaf` (at `node`) lies on its side of every cut above it (but the
+    /// cut a merge is dissolving, for the leaf that absorbs the other side's points).
     fn check_sides(&self, node: usize, leaf: &Sogp) -> Result<(), String> {
         let mut child = node;
         let mut a = self.nodes[node].parent;
+        // The leaves of the subtree absorbing a merged leaf learn its points on its side.
+        let merging = self.merge.map(|j| j.node);
         while a != NO_PARENT {
+            if merging == Some(a) && self.merge.is_some_and(|j| j.keep_node as usize == child) {
+                child = a as usize;
+                a = self.nodes[a as usize].parent;
+                continue;
+            }
             if let NodeKind::Gate(g) = self.nodes[a as usize].kind {
                 let gate = self.gates[g as usize];
                 let side = usize::from(gate.right as usize == child);
@@ -257,6 +275,37 @@ impl Lsogp {
         for (i, l) in self.leaves.iter().enumerate() {
             if l.r > limit {
                 return Err(format!("leaf {i} holds {} > r_max = {limit} points", l.r));
+            }
+        }
+        if let Some(j) = &self.merge {
+            let named = |n: u32, l: u32| {
+                matches!(self.nodes.get(n as usize).map(|n| &n.kind),
+                    Some(NodeKind::Leaf(x)) if *x == l)
+            };
+            let gate = match self.nodes.get(j.node as usize).map(|n| &n.kind) {
+                Some(NodeKind::Gate(g)) => self.gates.get(*g as usize),
+                _ => None,
+            };
+            let children = gate.is_some_and(|g| {
+                [g.left, g.right].contains(&j.keep_node) && [g.left, g.right].contains(&j.drop_node)
+            });
+            if !(children && j.keep_node != j.drop_node && named(j.drop_node, j.drop)) {
+                return Err(format!("merge job {j:?} does not match the tree"));
+            }
+            if self.job.is_some() {
+                return Err("a split and a merge run at once".into());
+            }
+        }
+        let n = p.max_basis_points;
+        if n > 0 {
+            let held = self.points_held();
+            if held > n {
+                return Err(format!("{held} basis points held > max_basis_points = {n}"));
+            }
+            let leaves = self.leaves.len();
+            let limit = (2 * n / p.r_max).max(1);
+            if leaves > limit {
+                return Err(format!("{leaves} leaves > the budget's {limit}"));
             }
         }
         // Recompute subtree sums bottom-up by visiting each leaf's ancestors.
@@ -377,6 +426,11 @@ impl LeafView<'_> {
     /// The observed target of each basis point, `R × d_y` row-major.
     pub fn targets(&self) -> Vec<f64> {
         self.leaf.y[..self.leaf.r * self.leaf.dy].to_vec()
+    }
+    /// The model's sample count when this leaf last learned a sample (the memory budget
+    /// merges the leaves with the oldest first).
+    pub fn last_learned(&self) -> u64 {
+        self.leaf.last
     }
     /// The leaf's counters.
     pub fn counters(&self) -> LeafCounters {

@@ -53,12 +53,18 @@ use crate::repair::Repair;
 use crate::sogp::{LearnScratch, Sogp};
 
 mod blend;
+mod budget;
+mod cow;
 mod gate;
 mod inspect;
 mod mixture;
 mod predict;
 mod split;
 
+pub use budget::Budget;
+#[cfg(feature = "serde")]
+pub(crate) use budget::MergeJob;
+pub(crate) use cow::Leaf;
 #[cfg(feature = "serde")]
 pub(crate) use gate::Gate;
 pub use inspect::{Cut, LeafView, Stats, Surprise};
@@ -111,7 +117,8 @@ pub enum LearnOutcome {
 pub struct Lsogp {
     pub(crate) params: ValidParams,
     pub(crate) nodes: Vec<Node>,
-    pub(crate) leaves: Vec<Sogp>,
+    /// The local models, shared copy-on-write with copies of the model (`cow.rs`).
+    pub(crate) leaves: Vec<Leaf>,
     /// Per node: sum of its subtree's basis points (`d_x` each, metric coordinates).
     pub(crate) sum: Vec<f64>,
     /// Per node: centre = sum / count.
@@ -137,12 +144,22 @@ pub struct Lsogp {
     pub(crate) surprise: crate::sogp::Surprise,
     /// Back-to-prior steps of single leaves, model-wide ones included.
     pub(crate) forgotten: u64,
+    /// The memory budget's merge being run (`budget.rs`), merges completed and the points
+    /// they moved.
+    pub(crate) merge: Option<budget::MergeJob>,
+    /// See `merge`.
+    pub(crate) reclaimed: u64,
+    /// See `merge`.
+    pub(crate) reclaimed_points: u64,
     /// Spare leaf buffers (not model state).
-    pool: Vec<Sogp>,
+    pub(crate) pool: Vec<Leaf>,
     split_scratch: split::SplitScratch,
     scratch: LearnScratch,
     zq: Vec<f64>,
     removed: Vec<f64>,
+    /// A merge's point and target (`d_x`, `d_y`).
+    zq_merge: Vec<f64>,
+    y_merge: Vec<f64>,
 }
 
 impl Clone for Lsogp {
@@ -166,11 +183,16 @@ impl Clone for Lsogp {
             retired: self.retired,
             surprise: self.surprise,
             forgotten: self.forgotten,
+            merge: self.merge,
+            reclaimed: self.reclaimed,
+            reclaimed_points: self.reclaimed_points,
             pool: Vec::new(),
             split_scratch: self.split_scratch.clone(),
             scratch: self.scratch.clone(),
             zq: self.zq.clone(),
             removed: self.removed.clone(),
+            zq_merge: self.zq_merge.clone(),
+            y_merge: self.y_merge.clone(),
         }
     }
 }
@@ -195,6 +217,9 @@ impl PartialEq for Lsogp {
             && self.retired == o.retired
             && self.surprise == o.surprise
             && self.forgotten == o.forgotten
+            && self.merge == o.merge
+            && self.reclaimed == o.reclaimed
+            && self.reclaimed_points == o.reclaimed_points
     }
 }
 
@@ -212,7 +237,7 @@ impl Lsogp {
                 parent: NO_PARENT,
                 kind: NodeKind::Leaf(0),
             }],
-            leaves: vec![root],
+            leaves: vec![Leaf::from(root)],
             sum: vec![0.0; dx],
             centre: vec![0.0; dx],
             count: vec![0],
@@ -228,6 +253,11 @@ impl Lsogp {
             retired: crate::sogp::LeafCounters::default(),
             surprise: crate::sogp::Surprise::default(),
             forgotten: 0,
+            merge: None,
+            reclaimed: 0,
+            reclaimed_points: 0,
+            zq_merge: vec![0.0; dx],
+            y_merge: vec![0.0; dy],
             pool: Vec::with_capacity(4),
             split_scratch: split::SplitScratch::new(cap, dx),
             params,
@@ -489,7 +519,7 @@ impl Lsogp {
             &mut self.scratch,
         );
         let new_leaf = self.leaves.len() as u32;
-        self.leaves.push(fresh);
+        self.leaves.push(Leaf::from(fresh));
         let parent = self.nodes[leaf_node].parent;
         let has_room = parent != NO_PARENT
             && matches!(&self.nodes[parent as usize].kind,

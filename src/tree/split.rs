@@ -74,7 +74,7 @@ pub(crate) struct SplitJob {
     /// The cut's `o`.
     pub half_width: f64,
     /// Left and right child.
-    pub children: [Sogp; 2],
+    pub children: [super::Leaf; 2],
     /// [`ChildInit::Rebuild`]: the next point of `P` each child considers.
     pub next: [usize; 2],
     /// [`ChildInit::Project`]: the children are still being copied from `P` (each holds `P`'s
@@ -120,7 +120,7 @@ impl SplitScratch {
 
 /// What a leaf does with a significant datum when it is full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum WhenFull {
+pub(super) enum WhenFull {
     /// Leave the leaf untouched and report [`Step::Full`] (the caller starts a split).
     Report,
     /// Add, then remove the least significant point (counted in `forced`).
@@ -131,7 +131,7 @@ enum WhenFull {
 
 /// What [`learn_into`] did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Step {
+pub(super) enum Step {
     Added,
     Projected,
     /// Significant at a full leaf under [`WhenFull::Report`]; the assessment is in the scratch.
@@ -140,14 +140,14 @@ enum Step {
 }
 
 /// The model's fixed parts that learning reads.
-struct Ctx<'a> {
-    kern: &'a Kernel,
-    nv: &'a [f64],
-    p: &'a Params,
+pub(super) struct Ctx<'a> {
+    pub(super) kern: &'a Kernel,
+    pub(super) nv: &'a [f64],
+    pub(super) p: &'a Params,
 }
 
 impl<'a> Ctx<'a> {
-    fn of(params: &'a ValidParams) -> Self {
+    pub(super) fn of(params: &'a ValidParams) -> Self {
         Self {
             kern: &params.kernel,
             nv: &params.noise_var,
@@ -156,30 +156,68 @@ impl<'a> Ctx<'a> {
     }
 }
 
-/// Learn `(zq, y)` into `leaf` by Algorithm 1 (module docs). `readd` adds whenever the
-/// residual allows (rebuilding a child's exact GP) and never prunes. `changed(z, ±1)` is
-/// told of every basis point added or removed.
+/// What a datum fed to [`learn_into`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Feed {
+    /// A sample: added if significant (`e > ν`), its surprise observed.
+    Sample,
+    /// A parent's stored point rebuilding a child's exact GP ([`ChildInit::Rebuild`]): added
+    /// whenever the residual allows; not a sample, not a surprise, never pruned.
+    Replay,
+    /// A point a merge moves into the leaf that absorbs its sibling (`budget.rs`): added if
+    /// significant, else projected, as a sample; not a surprise, never pruned.
+    Transfer,
+}
+
+/// How [`learn_into`] learns a datum.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct How {
+    /// What the datum is.
+    pub feed: Feed,
+    /// What a full leaf does with a significant datum.
+    pub when_full: WhenFull,
+    /// The size at which the leaf counts as full: `r_max`, or its size now when the model's
+    /// memory budget allows no point more (`budget.rs`).
+    pub full_at: usize,
+    /// Prune (Eq. 13) after learning a sample (a splitting parent keeps its basis).
+    pub prune: bool,
+}
+
+impl How {
+    /// A sample, full at `r_max`.
+    pub(super) fn sample(p: &Params, when_full: WhenFull, prune: bool) -> Self {
+        Self {
+            feed: Feed::Sample,
+            when_full,
+            full_at: p.r_max,
+            prune,
+        }
+    }
+}
+
+/// Learn `(zq, y)` into `leaf` by Algorithm 1 (module docs), as `how` says. `changed(z, ±1)`
+/// is told of every basis point added or removed; `cost_spent` grows by the `O(R²)`
+/// operations spent.
 #[allow(clippy::too_many_arguments)]
-fn learn_into(
+pub(super) fn learn_into(
     leaf: &mut Sogp,
     cx: &Ctx<'_>,
     sc: &mut LearnScratch,
     removed: &mut [f64],
     zq: &[f64],
     y: &[f64],
-    when_full: WhenFull,
-    readd: bool,
-    prune: bool,
+    how: How,
     cost_spent: &mut usize,
     mut changed: impl FnMut(&[f64], f64),
 ) -> Step {
     let ops = cost_spent;
     let p = cx.p;
+    let observe = how.feed == Feed::Sample;
     let cost = |leaf: &Sogp| leaf.r.max(1) * leaf.r.max(1);
     *ops += cost(leaf);
     if leaf.r == 0 {
         let a = leaf.init_with(cx.kern, cx.nv, zq, y, sc);
-        if !readd {
+        if observe {
             sc.z2 = a.z2;
             leaf.after_learning(a.z2, p, false, sc);
         }
@@ -195,15 +233,16 @@ fn learn_into(
             return Step::Skipped;
         }
     }
-    // A rebuilt child replays its parent's points: not a sample, not a surprise.
-    if !readd {
+    // A rebuilt child replays its parent's points, a merge moves a leaf's: not samples, not
+    // surprises.
+    if observe {
         sc.z2 = a.z2;
     }
     let room = a.gamma >= p.min_residual * a.kxx;
-    let significant = room && (readd || a.e > p.nu);
+    let significant = room && (how.feed == Feed::Replay || a.e > p.nu);
     *ops += cost(leaf);
-    let step = if significant && leaf.r >= p.r_max {
-        match when_full {
+    let step = if significant && leaf.r >= how.full_at {
+        match how.when_full {
             WhenFull::Report => {
                 // The sample goes to the children of a split (or, if the leaf has no cut, back
                 // here under `Force`, which observes it a second time: rare).
@@ -234,7 +273,7 @@ fn learn_into(
         leaf.project(sc);
         Step::Projected
     };
-    if prune && !readd {
+    if how.prune && observe {
         // Pruning (Eq. 13), as in the tree: at most twice, only above prune_after points.
         for _ in 0..2 {
             if leaf.r <= p.prune_after.max(1) {
@@ -251,9 +290,9 @@ fn learn_into(
             }
         }
     }
-    if !readd {
+    if observe {
         // A splitting parent (prune = false) keeps its state: its children copy it.
-        leaf.after_learning(a.z2, p, prune, sc);
+        leaf.after_learning(a.z2, p, how.prune, sc);
     }
     step
 }
@@ -278,24 +317,33 @@ impl Lsogp {
                 chosen = node;
             }
         });
-        let (outcome, spent) = self.learn_split_leaf(chosen, zq, y);
+        // A leaf being merged away gives its samples to the leaf that absorbs it.
+        let chosen = self.merge_redirect(chosen, zq);
+        let (outcome, spent, blocked) = self.learn_split_leaf(chosen, zq, y);
+        if blocked {
+            // The budget kept a leaf from growing or splitting: make room.
+            self.start_reclaim();
+        }
         // The build takes what the call's budget leaves, and at least one operation.
         let p = self.params.params();
         let left = (p.split_budget * p.r_max * p.r_max)
             .saturating_sub(spent)
             .max(1);
-        self.advance_split(left);
+        if self.merge.is_some() {
+            self.advance_merge(left);
+        } else {
+            self.advance_split(left);
+        }
         self.repair.step(&mut self.leaves, &self.params.kernel);
         outcome
     }
 
-    /// The learner leaf (at `node`) learns the sample; returns the outcome and the `O(R²)`
-    /// operations spent (the leaf's, and feeding the children of a split being built).
-    fn learn_split_leaf(&mut self, node: usize, zq: &[f64], y: &[f64]) -> (LearnOutcome, usize) {
-        let Some(NodeKind::Leaf(li)) = self.nodes.get(node).map(|n| &n.kind) else {
-            return (LearnOutcome::Skipped, 0);
-        };
-        let li = *li as usize;
+    /// How the learner leaf `li` takes a sample: what it does when full (split, project as a
+    /// splitting parent, or replace its least significant point) and at what size it is
+    /// full; and whether the memory budget is what keeps it from growing.
+    fn learner_how(&self, li: usize) -> (How, bool) {
+        let p = self.params.params();
+        let leaf = &self.leaves[li];
         let is_parent = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
         // While a split is being built, the splitting leaf projects (its children mirror it)
         // and another full leaf adds a significant datum and drops its least significant
@@ -303,23 +351,49 @@ impl Lsogp {
         // Under `Forgetting::Auto`, a leaf that forgot within the last `surprise_reference`
         // samples replaces its least significant point instead of splitting: its old points
         // carry what it forgot, and splitting it would only spread the new data thinner.
-        let p = self.params.params();
-        let leaf = &self.leaves[li];
         let recently_forgot = p.forgetting == crate::Forgetting::Auto
             && leaf.surprise.forgets > 0
             && leaf.surprise.since < u64::from(p.surprise_reference);
-        let when_full = if self.job.is_none() && !recently_forgot {
-            WhenFull::Report
-        } else if self.job.is_none() {
-            WhenFull::Force
-        } else if is_parent {
+        let idle = self.job.is_none() && self.merge.is_none() && !recently_forgot;
+        let fits = self.split_fits();
+        let when_full = if is_parent {
             WhenFull::Project
+        } else if idle && fits {
+            WhenFull::Report
         } else {
             WhenFull::Force
         };
+        // With fewer than 2 points free, the leaf is full at the size it has.
+        let tight = self.budget_tight();
+        let full_at = if tight { leaf.r.min(p.r_max) } else { p.r_max };
+        let how = How {
+            full_at,
+            ..How::sample(p, when_full, !is_parent)
+        };
+        (how, tight || (idle && !fits))
+    }
+
+    /// The learner leaf (at `node`) learns the sample; returns the outcome, the `O(R²)`
+    /// operations spent (the leaf's, and feeding the children of a split being built) and
+    /// whether the memory budget made a full leaf replace a point instead of growing or
+    /// splitting.
+    fn learn_split_leaf(
+        &mut self,
+        node: usize,
+        zq: &[f64],
+        y: &[f64],
+    ) -> (LearnOutcome, usize, bool) {
+        let Some(NodeKind::Leaf(li)) = self.nodes.get(node).map(|n| &n.kind) else {
+            return (LearnOutcome::Skipped, 0, false);
+        };
+        let li = *li as usize;
+        let is_parent = self.job.as_ref().is_some_and(|j| j.leaf as usize == li);
+        let (how, budget_bound) = self.learner_how(li);
         let mut spent = 0;
         let rebuilds_before = self.leaves[li].counters.rebuilds;
-        let mut step = self.learn_leaf(node, li, zq, y, when_full, !is_parent, &mut spent);
+        let forced_before = self.leaves[li].counters.forced;
+        self.leaves[li].last = self.learned;
+        let mut step = self.learn_leaf(node, li, zq, y, how, &mut spent);
         let mut started = false;
         if step == Step::Full {
             if self.start_split(node, li) {
@@ -330,9 +404,11 @@ impl Lsogp {
                 started = true;
             } else {
                 // No usable cut (the points do not spread): keep the leaf bounded instead.
-                step = self.learn_leaf(node, li, zq, y, WhenFull::Force, true, &mut spent);
+                let how = How::sample(self.params.params(), WhenFull::Force, true);
+                step = self.learn_leaf(node, li, zq, y, how, &mut spent);
             }
         }
+        let blocked = budget_bound && self.leaves[li].counters.forced > forced_before;
         // The sample's surprise is the learner leaf's, whatever the children make of it.
         let z2 = self.scratch.z2;
         let copying = self.job.as_ref().is_some_and(|j| j.copying);
@@ -374,19 +450,17 @@ impl Lsogp {
             Step::Projected | Step::Full => LearnOutcome::Projected,
             Step::Skipped => LearnOutcome::Skipped,
         };
-        (outcome, fed)
+        (outcome, fed, blocked)
     }
 
     /// Tree leaf `li` (at `node`) learns `(zq, y)` by [`learn_into`], the node sums following.
-    #[allow(clippy::too_many_arguments)]
     fn learn_leaf(
         &mut self,
         node: usize,
         li: usize,
         zq: &[f64],
         y: &[f64],
-        when_full: WhenFull,
-        prune: bool,
+        how: How,
         spent: &mut usize,
     ) -> Step {
         let cx = Ctx::of(&self.params);
@@ -403,9 +477,7 @@ impl Lsogp {
             &mut self.removed,
             zq,
             y,
-            when_full,
-            false,
-            prune,
+            how,
             spent,
             |z, sign| path_add(nodes, count, sum, centre, node, z, sign),
         )
@@ -442,9 +514,7 @@ impl Lsogp {
             &mut self.removed,
             zq,
             y,
-            WhenFull::Project,
-            false,
-            true,
+            How::sample(cx.p, WhenFull::Project, true),
             &mut ops,
             |_, _| {},
         );
@@ -463,7 +533,7 @@ impl Lsogp {
         let mut take = || {
             self.pool
                 .pop()
-                .unwrap_or_else(|| Sogp::empty(dx, dy, no, cap_limit))
+                .unwrap_or_else(|| super::Leaf::from(Sogp::empty(dx, dy, no, cap_limit)))
         };
         let mut children = [take(), take()];
         for child in &mut children {
@@ -674,9 +744,12 @@ impl Lsogp {
                             &mut self.removed,
                             parent.point(i),
                             parent.target(i),
-                            WhenFull::Force,
-                            true,
-                            false,
+                            How {
+                                feed: Feed::Replay,
+                                when_full: WhenFull::Force,
+                                full_at: cx.p.r_max,
+                                prune: false,
+                            },
                             &mut spent,
                             |_, _| {},
                         );
@@ -701,10 +774,12 @@ impl Lsogp {
         let right_li = self.leaves.len() as u32;
         let ln = self.push_node(node as u32, NodeKind::Leaf(li as u32));
         let rn = self.push_node(node as u32, NodeKind::Leaf(right_li));
-        let mut old = std::mem::replace(&mut self.leaves[li], left);
+        let old = std::mem::replace(&mut self.leaves[li], left);
         self.retired.absorb(&old.counters);
-        old.clear();
-        self.pool.push(old);
+        // Its buffers go back to the pool, unless a copy of the model still holds them.
+        if let Some(spare) = old.into_spare() {
+            self.pool.push(spare);
+        }
         self.leaves.push(right);
         let g = self.gates.len() as u32;
         self.gates.push(Gate {
@@ -812,7 +887,7 @@ impl Lsogp {
         while self.pool.len() < n + 1 {
             let mut s = Sogp::empty(dx, dy, no, cap);
             s.reset_with_cap(cap);
-            self.pool.push(s);
+            self.pool.push(super::Leaf::from(s));
         }
         self.leaves.reserve(n);
         self.nodes.reserve(2 * n);

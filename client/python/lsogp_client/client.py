@@ -506,7 +506,11 @@ class Client:
         and the model's surprise gauge (``surprise_recent``, ``surprise_long``,
         ``surprise_last``, ``surprise_worst_leaf``: floats, the mean squared standardised
         residual of the samples learned, about 1 for a calibrated model and high while it is
-        wrong; ``surprised_leaves``, ``forgetting_steps``, ``model_forgets``: ints)."""
+        wrong; ``surprised_leaves``, ``forgetting_steps``, ``model_forgets``: ints), the memory
+        budget (``max_basis_points``, 0 unbounded; ``reclaimed``: times the model made room at
+        it; ``reclaimed_points``) and the snapshots (``snapshots`` written;
+        ``snapshot_stall_p50_ns``, ``snapshot_stall_p99_ns``, ``snapshot_stall_max_ns``: the
+        learning thread's work per snapshot)."""
         r = self._call(wire.KIND_STATS)
         return {
             name: (float if kind is ctypes.c_double else int)(getattr(r.stats, name))

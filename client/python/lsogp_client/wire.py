@@ -1,4 +1,4 @@
-"""The wire types of client/PROTOCOL.md (protocol version 4) as ctypes structures.
+"""The wire types of client/PROTOCOL.md (protocol version 5) as ctypes structures.
 
 Layouts equal the Rust ``#[repr(C)]`` types in client/src/wire.rs (checked by the tests), and
 ``type_name()`` returns the same names, which iceoryx2 matches when a service is opened.
@@ -6,7 +6,7 @@ Layouts equal the Rust ``#[repr(C)]`` types in client/src/wire.rs (checked by th
 
 import ctypes
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 MAX_DX = 32
 MAX_DY = 8
 MAX_BATCH = 1024
@@ -90,7 +90,7 @@ class Request(_Wire):
 
 
 class WireStats(_Wire):
-    """Service counters and the surprise gauge (200 bytes)."""
+    """Service counters and the surprise gauge, the memory budget and the snapshots (256 bytes)."""
 
     _fields_ = [
         (name, ctypes.c_uint64)
@@ -122,13 +122,24 @@ class WireStats(_Wire):
         ("surprised_leaves", ctypes.c_uint64),
         ("forgetting_steps", ctypes.c_uint64),
         ("model_forgets", ctypes.c_uint64),
+    ] + [
+        (name, ctypes.c_uint64)
+        for name in (
+            "max_basis_points",
+            "reclaimed",
+            "reclaimed_points",
+            "snapshots",
+            "snapshot_stall_p50_ns",
+            "snapshot_stall_p99_ns",
+            "snapshot_stall_max_ns",
+        )
     ]
 
     _type_name_ = "lsogp::WireStats"
 
 
 class Response(_Wire):
-    """The answer to a :class:`Request` (4488 bytes)."""
+    """The answer to a :class:`Request` (4544 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),

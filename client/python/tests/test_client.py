@@ -41,15 +41,16 @@ class Layouts(unittest.TestCase):
         self.assertEqual(ctypes.sizeof(wire.Request), 296)
         self.assertEqual(wire.Request.wait_ns.offset, 32)
         self.assertEqual(wire.Request.x.offset, 40)
-        self.assertEqual(ctypes.sizeof(wire.WireStats), 200)
+        self.assertEqual(ctypes.sizeof(wire.WireStats), 256)
         self.assertEqual(wire.WireStats.surprise_recent.offset, 144)
         self.assertEqual(wire.WireStats.model_forgets.offset, 192)
+        self.assertEqual(wire.WireStats.snapshot_stall_max_ns.offset, 248)
         self.assertEqual(wire.Response.mean.offset, 48)
         self.assertEqual(wire.Response.jacobian.offset, 176)
         self.assertEqual(wire.Response.var_grad.offset, 2224)
         self.assertEqual(wire.Response.stats.offset, 4272)
-        self.assertEqual(wire.Response.held_ns.offset, 4472)
-        self.assertEqual(ctypes.sizeof(wire.Response), 4488)
+        self.assertEqual(wire.Response.held_ns.offset, 4528)
+        self.assertEqual(ctypes.sizeof(wire.Response), 4544)
         self.assertEqual(ctypes.sizeof(wire.BatchHeader), 40)
         self.assertEqual(wire.BatchHeader.server_ns.offset, 32)
         self.assertEqual(ctypes.sizeof(wire.IngestHeader), 80)
@@ -85,6 +86,10 @@ class Conformance(unittest.TestCase):
             self.assertGreater(mine["surprise_recent"], 0.0)
             for key in ("surprised_leaves", "forgetting_steps", "model_forgets"):
                 self.assertEqual(mine[key], rust["surprise"][key], key)
+            # The memory budget: the service's default, and the same figures as ctl's.
+            self.assertGreater(mine["max_basis_points"], 0)
+            for key in ("max_basis_points", "basis_points", "reclaimed", "reclaimed_points"):
+                self.assertEqual(mine[key], rust["budget"][key], key)
             qs = rng.uniform(-1.5, 1.5, (12, 7))
             for q in qs:
                 text = ",".join(repr(float(v)) for v in q)

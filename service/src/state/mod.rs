@@ -9,7 +9,8 @@ use lsogp::{Lsogp, Workspace};
 use lsogp_client::wire::{Kind, Request, Response, Sample, Status, WireStats, PROTOCOL_VERSION};
 
 use crate::refit::{FitConfig, Refit, Reservoir};
-use crate::snapshot::{encode_snapshot, write_atomically};
+use crate::snapshot::stream_pairs;
+use crate::writer::{Job, Writer};
 
 mod fitting;
 
@@ -67,7 +68,10 @@ pub(crate) struct State {
     pub(crate) counters: Counters,
     pub(crate) started: Instant,
     pub(crate) snapshot: Option<PathBuf>,
-    pub(crate) writer: Option<std::thread::JoinHandle<()>>,
+    /// The snapshot writer thread (with a snapshot path).
+    pub(crate) writer: Option<Writer>,
+    /// The learning thread's work per snapshot, ns (allocated once).
+    pub(crate) snapshot_stall_ns: hdrhistogram::Histogram<u64>,
     /// Service-side request times, ns (allocated once; recording does not allocate).
     pub(crate) request_ns: hdrhistogram::Histogram<u64>,
     /// 0 spin, 1 event (reported to clients).
@@ -143,43 +147,46 @@ impl GapLog {
 }
 
 impl State {
-    /// Snapshot from a copy of the model: the copy is taken here (a memory copy), encoding and
-    /// the atomic write happen on a helper thread, so learning does not stall on the disk.
-    /// Returns `false` when no snapshot path is configured.
+    /// Snapshot the model as it is now: a copy-on-write copy of it, the stream table and a
+    /// view of the reservoir go to the writer thread, which encodes and writes them (see
+    /// [`crate::writer`]), so learning does not stall on the encoding or the disk. With
+    /// `wait`, returns once the file is durable (shutdown). Returns `false` when no snapshot
+    /// path is configured or the snapshot failed; `true` when one was written (`wait`), is
+    /// being written or was skipped because the previous one still is.
     pub(crate) fn snapshot(&mut self, wait: bool) -> bool {
-        let Some(path) = self.snapshot.clone() else {
+        let Some(writer) = &self.writer else {
             return false;
         };
-        if let Some(w) = self.writer.take() {
-            if !w.is_finished() && !wait {
-                self.writer = Some(w);
-                return true; // the previous one is still being written
-            }
-            let _ = w.join();
+        if writer.busy() && !wait {
+            return true; // the previous one is still being written
         }
-        let model = self.model.clone();
-        let streams = self.streams.clone();
-        let fitted = self.fitted;
-        let reservoir = self.reservoir.to_saved();
-        let handle = std::thread::spawn(move || {
-            let written =
-                encode_snapshot(&model, &streams, fitted, Some(&reservoir)).and_then(|bytes| {
-                    write_atomically(&path, &bytes)?;
-                    Ok(bytes.len())
-                });
-            match written {
-                Ok(bytes) => {
-                    tracing::info!(path = %path.display(), bytes, learned = model.learned(), "snapshot written")
-                }
-                Err(e) => tracing::error!(path = %path.display(), error = %e, "snapshot failed"),
-            }
-        });
-        if wait {
-            let _ = handle.join();
+        let t0 = Instant::now();
+        let (done, result) = if wait {
+            let (tx, rx) = crossbeam_channel::bounded(1);
+            (Some(tx), Some(rx))
         } else {
-            self.writer = Some(handle);
+            (None, None)
+        };
+        let job = Job {
+            model: self.model.clone(),
+            streams: stream_pairs(&self.streams),
+            fitted: self.fitted,
+            reservoir: Some(self.reservoir.view()),
+            done,
+        };
+        // The stall: the copies above (at shutdown, waiting for a write in progress is not).
+        let ns = t0.elapsed().as_nanos() as u64;
+        if wait {
+            writer.wait_idle();
         }
-        true
+        let t1 = Instant::now();
+        let submitted = writer.submit(job);
+        let ns = ns + t1.elapsed().as_nanos() as u64;
+        self.snapshot_stall_ns.saturating_record(ns.max(1));
+        match result {
+            Some(rx) => submitted && rx.recv().unwrap_or(false),
+            None => submitted,
+        }
     }
 
     /// The service counters without the model's (which cost a walk over the tree): what every
@@ -199,6 +206,8 @@ impl State {
             wait_mode: self.wait_mode,
             duplicates: c.duplicates,
             evicted_streams: c.evicted_streams,
+            max_basis_points: self.model.params().params().max_basis_points as u64,
+            snapshots: self.writer.as_ref().map_or(0, Writer::written),
             ..WireStats::default()
         }
     }
@@ -220,6 +229,11 @@ impl State {
             surprised_leaves: st.surprise.surprised_leaves as u64,
             forgetting_steps: st.surprise.forgetting_steps,
             model_forgets: st.surprise.model_forgets,
+            reclaimed: st.budget.reclaimed,
+            reclaimed_points: st.budget.reclaimed_points,
+            snapshot_stall_p50_ns: self.snapshot_stall_ns.value_at_quantile(0.5),
+            snapshot_stall_p99_ns: self.snapshot_stall_ns.value_at_quantile(0.99),
+            snapshot_stall_max_ns: self.snapshot_stall_ns.max(),
             ..self.counters_only()
         }
     }

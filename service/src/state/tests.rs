@@ -17,6 +17,7 @@ fn state() -> State {
         started: Instant::now(),
         snapshot: None,
         writer: None,
+        snapshot_stall_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap(),
         request_ns: hdrhistogram::Histogram::new_with_bounds(1, 60_000_000_000, 3).unwrap(),
         wait_mode: 0,
         gap_log: GapLog::default(),
@@ -263,6 +264,13 @@ fn keeping_samples_for_a_refit_does_not_allocate() {
         st.learn_row(0, 0, Some((&x, &y)));
     }
     st.start_refit().unwrap();
+    // The refit's helper gathers the rows from a view of the reservoir; until it has, a
+    // write copies the chunk it lands in once. Once it has, keeping samples allocates nothing.
+    let end = Instant::now() + Duration::from_secs(20);
+    while st.reservoir.shared_chunks() > 0 {
+        assert!(Instant::now() < end, "the refit never took its rows");
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let before = lsogp_testkit::alloc::allocs();
     for i in 200..1200 {
         let (x, y) = row(i);
