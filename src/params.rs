@@ -188,16 +188,17 @@ impl std::str::FromStr for Forgetting {
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(rename_all = "kebab-case"))]
 pub enum Reclaim {
-    /// Merge the coldest pair of sibling leaves (the two children of one cut, least recently
-    /// learned) back into one: the warmer of the two learns the other's points, one per
-    /// operation, each with the other's posterior mean there as its target, while the other
-    /// gives them up by Eqs. 13–19 (so it keeps answering, with what they taught projected
-    /// onto what is left); then the cut goes. The merged leaf covers both regions with at
-    /// most `r_max` points: the region stays known, more coarsely. The default.
+    /// Merge the coldest leaf `D` (the one whose last sample is oldest) into its sibling `S`
+    /// across the cut above it (a leaf or a whole subtree): `D` gives up its least
+    /// significant point by Eqs. 13–19, one per sample learned (so it keeps answering, with
+    /// what the point taught projected onto what is left), and the leaf of `S` the point
+    /// routes to learns it with `D`'s posterior mean there as its target; samples reaching
+    /// `D` meanwhile go to `S`. Once `D` is empty the cut goes and `S` takes its parent's
+    /// place: the region stays known, more coarsely. The default.
     #[default]
     Merge,
-    /// Drop the colder leaf of the coldest pair of sibling leaves and its cut: its sibling
-    /// answers for its region from then on, with what it knows from the overlap.
+    /// Drop the coldest leaf and its cut at once: its sibling answers for its region from
+    /// then on, with what it knows from the overlap.
     Evict,
 }
 

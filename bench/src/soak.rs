@@ -29,7 +29,13 @@
 //!   beside the RSS; `rss_at` gives RSS at 10 minutes, 1 hour and the end.
 //! - `snapshot_stall_us`: the learning thread's work per snapshot (p50, p99, max), from each
 //!   service instance's own figures read before its kill (see `stall_summary`).
-//! - `--max-basis-points N` is handed to the service (default: the service's default budget).
+//! - `--max-basis-points N` is handed to the service (default: the service's default budget);
+//!   `--journal-fsync POLICY` and `--no-journal` the journal's settings. With a journal the
+//!   probe's expected answer is the snapshot's model with the journal's later records learned
+//!   again (`lsogp_service::journal::recovered_model`), and `lost_to_kill` splits into
+//!   `lost_acknowledged` (samples up to the last seq each stream had acknowledged, once a
+//!   second, through a `min_learned_seq` answer) and `lost_unacknowledged`; a stream's loss at
+//!   a restart is measured from what the restarted service says it restored of it.
 
 use std::collections::HashMap;
 use std::os::unix::process::CommandExt;
@@ -81,6 +87,14 @@ pub struct Args {
     /// default: the service's own default).
     #[arg(long, value_name = "N")]
     pub max_basis_points: Option<usize>,
+    /// The service's journal policy (`--journal-fsync`: `always`, `interval:MS`, `never`;
+    /// default: the service's, `interval:100`).
+    #[arg(long, value_name = "POLICY", conflicts_with = "no_journal")]
+    pub journal_fsync: Option<String>,
+    /// Run the service without its journal (`--no-journal`): a kill loses what was learned
+    /// since the last snapshot.
+    #[arg(long)]
+    pub no_journal: bool,
 }
 
 /// What the threads share with the supervisor.
@@ -90,8 +104,11 @@ struct Shared {
     /// Incremented at every kill and every restart: a call whose epoch changed was cut.
     epoch: AtomicU64,
     stop: AtomicBool,
-    /// Each stream's id and its first seq published after each restart.
-    streams: Mutex<HashMap<u64, Vec<u64>>>,
+    /// Each stream's id and, after each restart, the restarted service's progress of the
+    /// stream (the seq it restored) and the stream's first seq published to it.
+    streams: Mutex<HashMap<u64, Vec<(u64, u64)>>>,
+    /// Each stream's highest seq acknowledged (a `min_learned_seq` answer).
+    acked: Mutex<HashMap<u64, u64>>,
 }
 
 /// Per-thread results.
@@ -166,7 +183,8 @@ fn streamer(
     // seq against the restored snapshot's gives the samples lost to the kill), also when this
     // thread slept through the whole restart.
     let mut last_epoch = 0u64;
-    paced(&sh, hz, t0, |_, _| {
+    let mut est = Estimate::new(7, 3);
+    paced(&sh, hz, t0, |k, _| {
         let (x, y) = traj.next_sample();
         // `up` first: the supervisor moves the epoch to even before it sets `up` again, so
         // a stream that sees `up` also sees the restarted service's epoch.
@@ -175,17 +193,34 @@ fn streamer(
             return Ok(());
         }
         let epoch = sh.epoch.load(Ordering::Acquire);
+        // The first sample to a restarted service: what it restored of this stream first
+        // (the samples between that and this one were lost to the kill).
+        let restart = epoch != last_epoch && epoch % 2 == 0;
+        let restored = if restart {
+            c.predict(&x, Some(0), &mut est)
+                .map(|()| c.last_response().stream_seq)
+                .ok()
+        } else {
+            None
+        };
         let t = Instant::now();
         match c.learn(&x, &y) {
             Ok(seq) => {
                 record(&mut h, t.elapsed());
                 tally.sent += 1;
-                if epoch != last_epoch && epoch % 2 == 0 {
-                    if let Ok(mut m) = sh.streams.lock() {
-                        m.entry(c.stream_id()).or_default().push(seq);
+                if restart {
+                    if let (Ok(mut m), Some(r)) = (sh.streams.lock(), restored) {
+                        m.entry(c.stream_id()).or_default().push((r, seq));
                     }
                 }
                 last_epoch = epoch;
+                // Once a second, an acknowledgement: answered once the service has learned
+                // the stream up to `seq` and journaled it durably.
+                if k % 1000 == 999 && c.predict(&x, Some(seq), &mut est).is_ok() {
+                    if let Ok(mut m) = sh.acked.lock() {
+                        m.insert(c.stream_id(), seq);
+                    }
+                }
             }
             Err(e) => {
                 tally.unanswered += 1;
@@ -328,7 +363,12 @@ fn counters(c: &mut Client) -> Result<Instance, ClientError> {
 /// (what the model holds, to set the RSS beside).
 fn model_heap(ctl: &mut Client, snap: &std::path::Path) -> Result<u64> {
     let before = std::fs::metadata(snap).and_then(|m| m.modified()).ok();
-    ctl.snapshot()?;
+    // Answered once the file is durable: a large model takes seconds.
+    let saved = ctl.timeout();
+    ctl.set_timeout(Duration::from_secs(60));
+    let asked = ctl.snapshot();
+    ctl.set_timeout(saved);
+    asked?;
     let end = Instant::now() + Duration::from_secs(20);
     while std::fs::metadata(snap).and_then(|m| m.modified()).ok() == before {
         if Instant::now() > end {
@@ -395,6 +435,10 @@ pub fn run(a: &Args) -> Result<()> {
     let name = format!("lsogp-soak-{}", std::process::id());
     let snap = a.out.join("soak.snap");
     let _ = std::fs::remove_file(&snap);
+    let journal_dir = (!a.no_journal).then(|| a.out.join("soak.snap.journal"));
+    if let Some(d) = &journal_dir {
+        let _ = std::fs::remove_dir_all(d);
+    }
     let spawn = |k: usize| -> Result<Svc> {
         let log = std::fs::File::create(a.out.join("logs").join(format!("service-{k}.log")))?;
         let child = Command::new(&exe)
@@ -407,6 +451,12 @@ pub fn run(a: &Args) -> Result<()> {
                     .map(|n| vec!["--max-basis-points".to_string(), n.to_string()])
                     .unwrap_or_default(),
             )
+            .args(
+                a.journal_fsync
+                    .iter()
+                    .flat_map(|p| ["--journal-fsync".to_string(), p.clone()]),
+            )
+            .args(a.no_journal.then_some("--no-journal"))
             .stdout(Stdio::null())
             .stderr(log)
             // Its own process group: Ctrl-C in the terminal stops this harness (which then
@@ -424,6 +474,7 @@ pub fn run(a: &Args) -> Result<()> {
         epoch: AtomicU64::new(0),
         stop: AtomicBool::new(false),
         streams: Mutex::new(HashMap::new()),
+        acked: Mutex::new(HashMap::new()),
     });
     let t0 = Instant::now();
     let streamers: Vec<_> = (0..2)
@@ -445,7 +496,7 @@ pub fn run(a: &Args) -> Result<()> {
     let mut rss: Vec<(f64, u64, u64)> = Vec::new();
     let mut restarts_at: Vec<f64> = Vec::new();
     let (mut probe_checks, mut probe_mismatches) = (0u64, 0u64);
-    let (mut restart_gaps, mut unmeasured_gaps) = (0u64, 0u64);
+    let (mut restart_gaps, mut unmeasured_gaps, mut lost_acked) = (0u64, 0u64, 0u64);
     let mut next_restart =
         (a.restart_every > 0.0).then(|| Duration::from_secs_f64(a.restart_every));
     let end = Duration::from_secs_f64(a.duration);
@@ -475,15 +526,25 @@ pub fn run(a: &Args) -> Result<()> {
             next_restart = next_restart.map(|t| t + Duration::from_secs_f64(a.restart_every));
             // The counters of this instance, then SIGKILL in the middle of the traffic.
             let last = counters(&mut ctl).context("stats before the kill")?;
+            let acked_at_kill = sh
+                .acked
+                .lock()
+                .map_err(|_| anyhow::anyhow!("poisoned"))?
+                .clone();
             sh.up.store(false, Ordering::Release);
             sh.epoch.fetch_add(1, Ordering::AcqRel);
             let _ = svc.0.kill();
             let _ = svc.0.wait();
             instances.push(last);
             restarts_at.push(t0.elapsed().as_secs_f64());
-            // The answer recorded at the snapshot: the file's model, in this process.
-            let (model, streams) = lsogp_service::read_snapshot_with_streams(&snap, 7, 3)
-                .context("the snapshot after the kill")?;
+            // The answer the restarted service must give: the snapshot file's model, with the
+            // journal's records after it learned again (with a journal), in this process.
+            let model = match &journal_dir {
+                Some(dir) => lsogp_service::journal::recovered_model(&snap, dir, 7, 3)
+                    .context("the snapshot and journal after the kill")?,
+                None => lsogp_service::read_snapshot(&snap, 7, 3)
+                    .context("the snapshot after the kill")?,
+            };
             let mut local = lsogp::LocalLearner::from_model(model);
             local.predict(&PROBE, None, &mut est)?;
             let want = bits(&est);
@@ -504,8 +565,8 @@ pub fn run(a: &Args) -> Result<()> {
                 probe_mismatches += 1;
                 eprintln!("soak: probe mismatch after restart {}", instances.len());
             }
-            // Every stream's first seq after the restart is compared with the snapshot's.
-            let restored: HashMap<u64, u64> = streams.into_iter().collect();
+            // Every stream's first seq after the restart is compared with what the restarted
+            // service restored of it.
             let mark: HashMap<u64, usize> = sh
                 .streams
                 .lock()
@@ -519,13 +580,15 @@ pub fn run(a: &Args) -> Result<()> {
             let wait_end = Instant::now() + Duration::from_secs(10);
             loop {
                 let m = sh.streams.lock().map_err(|_| anyhow::anyhow!("poisoned"))?;
-                let seen = |id: &u64, v: &Vec<u64>| v.len() > mark.get(id).copied().unwrap_or(0);
+                let seen =
+                    |id: &u64, v: &Vec<(u64, u64)>| v.len() > mark.get(id).copied().unwrap_or(0);
                 if m.iter().all(|(id, v)| seen(id, v)) || Instant::now() > wait_end {
                     for (id, v) in m.iter() {
                         match v.get(mark.get(id).copied().unwrap_or(0)) {
-                            Some(first) => {
-                                let base = restored.get(id).copied().unwrap_or(0);
+                            Some(&(base, first)) => {
                                 restart_gaps += first.saturating_sub(base + 1);
+                                let acked = acked_at_kill.get(id).copied().unwrap_or(0);
+                                lost_acked += acked.saturating_sub(base);
                             }
                             None => unmeasured_gaps += 1,
                         }
@@ -577,6 +640,24 @@ pub fn run(a: &Args) -> Result<()> {
             "max_us": h.max() as f64 / 1e3,
         })
     };
+    let instances_json: Vec<serde_json::Value> = instances
+        .iter()
+        .map(|i| {
+            serde_json::json!({
+                "received": i.received, "learned": i.learned, "dropped": i.dropped,
+                "duplicates": i.duplicates, "learned_total": i.learned_total,
+                "snapshots": i.snapshots, "snapshot_stall_max_us": i.stall_max_ns as f64 / 1e3,
+                "reclaimed": i.reclaimed,
+            })
+        })
+        .collect();
+    let journal_label = if a.no_journal {
+        "none".to_string()
+    } else {
+        a.journal_fsync
+            .clone()
+            .unwrap_or_else(|| "interval:100".into())
+    };
     let summary = serde_json::json!({
         "duration_s": t0.elapsed().as_secs_f64(),
         "machine": crate::report::machine(),
@@ -591,6 +672,11 @@ pub fn run(a: &Args) -> Result<()> {
         // Signed: a negative value would mean the restart gaps were over-counted.
         "dropped": service_dropped as i64 - restart_gaps as i64,
         "lost_to_kill": restart_gaps,
+        // Of those, samples the killed service had acknowledged (must be 0 with a journal)
+        // and samples never acknowledged.
+        "lost_acknowledged": lost_acked,
+        "lost_unacknowledged": restart_gaps.saturating_sub(lost_acked),
+        "journal": journal_label,
         "restart_gaps_unmeasured": unmeasured_gaps,
         "publish_errors": tallies.iter().map(|t| t.unanswered).sum::<u64>(),
         "service_dropped_raw": service_dropped,
@@ -626,12 +712,7 @@ pub fn run(a: &Args) -> Result<()> {
             "learn_publish": lat(&learn_h), "predict": lat(&hp), "jacobian": lat(&hj),
             "batch_100": lat(&hb),
         },
-        "instances": instances.iter().map(|i| serde_json::json!({
-            "received": i.received, "learned": i.learned, "dropped": i.dropped,
-            "duplicates": i.duplicates, "learned_total": i.learned_total,
-            "snapshots": i.snapshots, "snapshot_stall_max_us": i.stall_max_ns as f64 / 1e3,
-            "reclaimed": i.reclaimed,
-        })).collect::<Vec<_>>(),
+        "instances": instances_json,
     });
     std::fs::write(
         a.out.join("summary.json"),
@@ -663,6 +744,9 @@ pub fn run(a: &Args) -> Result<()> {
     )?;
     drop(svc);
     let _ = std::fs::remove_file(&snap);
+    if let Some(d) = &journal_dir {
+        let _ = std::fs::remove_dir_all(d);
+    }
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }

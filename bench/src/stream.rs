@@ -196,6 +196,8 @@ struct Run {
     final_nmse: Vec<(String, f64)>,
     /// Bytes the budget bounds the model to (`Lsogp::memory_bound`).
     memory_bound: Option<usize>,
+    /// Basis points held after the last sample.
+    final_basis_points: usize,
 }
 
 /// The samples and held-out sets of one stream.
@@ -389,6 +391,7 @@ fn run_model(a: &Args, label: &str, params: Params, s: &Samples) -> Result<Run> 
         learn_us_all: all,
         final_nmse,
         memory_bound: m.memory_bound(),
+        final_basis_points: m.points_held(),
     })
 }
 
@@ -434,7 +437,7 @@ pub fn run(a: Args) -> Result<()> {
     let samples = Samples::new(&a)?;
     let base = base_params(&a);
     let mut runs = vec![run_model(&a, "unbounded", base.clone(), &samples)?];
-    let unbounded_points = runs[0].checkpoints.last().map_or(0, |c| c.basis_points);
+    let unbounded_points = runs[0].final_basis_points;
     let budget = match (a.max_basis_points, a.budget_fraction) {
         (Some(n), _) => Some(n),
         (None, Some(f)) => Some(((unbounded_points as f64 * f) as usize).max(a.r_max)),

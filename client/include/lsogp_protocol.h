@@ -99,7 +99,7 @@ typedef struct lsogp_Request {
     double x[LSOGP_MAX_DX];
 } lsogp_Request;
 
-/* Service counters and the model's surprise gauge (256 bytes). */
+/* Service counters and the model's surprise gauge (296 bytes). */
 typedef struct lsogp_WireStats {
     uint64_t received;
     uint64_t learned;
@@ -130,12 +130,17 @@ typedef struct lsogp_WireStats {
     uint64_t reclaimed;         /* stats only: times room was made at the budget */
     uint64_t reclaimed_points;  /* stats only: basis points given up for room */
     uint64_t snapshots;         /* snapshots written */
-    uint64_t snapshot_stall_p50_ns; /* learning-thread work per snapshot, median */
+    uint64_t snapshot_stall_p50_ns; /* stats only: learning-thread work per snapshot, median */
     uint64_t snapshot_stall_p99_ns; /* the same, 99th percentile */
     uint64_t snapshot_stall_max_ns; /* the same, maximum */
+    uint64_t journal_bytes;     /* the sample journal's live segments (0: none) */
+    uint64_t journal_records;   /* journal records since the last durable snapshot */
+    uint64_t journal_fsyncs;    /* stats only: journal flushes so far */
+    uint64_t journal_fsync_p99_ns;   /* stats only: flush time, 99th percentile */
+    uint64_t journal_since_fsync_ns; /* stats only: since the last flush (UINT64_MAX: none) */
 } lsogp_WireStats;
 
-/* The answer to an lsogp_Request (4544 bytes). */
+/* The answer to an lsogp_Request (4584 bytes). */
 typedef struct lsogp_Response {
     uint32_t version;
     uint32_t status; /* LSOGP_STATUS_* */
@@ -198,11 +203,11 @@ LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, x) == 40, "lsogp_Sample.x at 40");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Sample, y) == 296, "lsogp_Sample.y at 296");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_Request) == 296, "lsogp_Request is 296 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Request, x) == 40, "lsogp_Request.x at 40");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 256, "lsogp_WireStats is 256 bytes");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_WireStats) == 296, "lsogp_WireStats is 296 bytes");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, mean) == 48, "lsogp_Response.mean at 48");
 LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, stats) == 4272, "lsogp_Response.stats at 4272");
-LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4528, "lsogp_Response.held_ns at 4528");
-LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4544, "lsogp_Response is 4544 bytes");
+LSOGP_STATIC_ASSERT(offsetof(lsogp_Response, held_ns) == 4568, "lsogp_Response.held_ns at 4568");
+LSOGP_STATIC_ASSERT(sizeof(lsogp_Response) == 4584, "lsogp_Response is 4584 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_BatchHeader) == 40, "lsogp_BatchHeader is 40 bytes");
 LSOGP_STATIC_ASSERT(sizeof(lsogp_IngestHeader) == 80, "lsogp_IngestHeader is 80 bytes");
 

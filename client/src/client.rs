@@ -322,7 +322,10 @@ impl Client {
     }
 
     /// Ask the service to write a snapshot now, once every sample this client sent has been
-    /// processed (the file is written from a copy on a service thread shortly after).
+    /// processed (and, with the service's journal, is durable there). `Ok` means the file is
+    /// durable: written, fsynced and renamed; a write that fails is
+    /// [`ClientError::Rejected`] with [`Status::Failed`]. The call's timeout must cover the
+    /// write (a model of hundreds of MB takes seconds).
     pub fn snapshot(&mut self) -> Result<(), ClientError> {
         let seq = self.seq;
         self.call(Kind::Snapshot, &[], (seq > 0).then_some(seq))

@@ -482,12 +482,23 @@ pub struct WireStats {
     pub snapshots: u64,
     /// The learning thread's work per snapshot (the copy-on-write copy of the model, the
     /// stream table and the reservoir; encoding and writing happen on a helper thread):
-    /// median over the snapshots so far, ns.
+    /// median over the snapshots so far, ns (stats responses only, as the next two).
     pub snapshot_stall_p50_ns: u64,
     /// 99th percentile of the same, ns.
     pub snapshot_stall_p99_ns: u64,
     /// Maximum of the same, ns.
     pub snapshot_stall_max_ns: u64,
+    /// Bytes of the sample journal's live segments (0: no journal).
+    pub journal_bytes: u64,
+    /// Journal records appended since the position the last durable snapshot covers.
+    pub journal_records: u64,
+    /// Journal flushes (`fdatasync`) so far (stats responses only).
+    pub journal_fsyncs: u64,
+    /// 99th percentile of the journal's flush time, ns (stats responses only).
+    pub journal_fsync_p99_ns: u64,
+    /// Time since the journal's last flush ended, ns (`u64::MAX`: none yet; stats responses
+    /// only).
+    pub journal_since_fsync_ns: u64,
 }
 
 /// The answer to a [`Request`].
@@ -582,7 +593,7 @@ mod layout {
             offset_of!(Response, stats),
             48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY
         );
-        assert_eq!(size_of::<WireStats>(), 32 * 8);
+        assert_eq!(size_of::<WireStats>(), 37 * 8);
         assert_eq!(size_of::<BatchHeader>(), 40);
         assert_eq!(offset_of!(IngestHeader, stream_id), 24);
         assert_eq!(offset_of!(IngestHeader, first_seq), 32);
@@ -592,15 +603,15 @@ mod layout {
         assert_eq!(offset_of!(BatchHeader, learned_total), 24);
         assert_eq!(
             offset_of!(Response, held_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 37 * 8
         );
         assert_eq!(
             offset_of!(Response, learn_ns),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8 + 8
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 37 * 8 + 8
         );
         assert_eq!(
             size_of::<Response>(),
-            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 32 * 8 + 16
+            48 + 16 * MAX_DY + 16 * MAX_DX * MAX_DY + 37 * 8 + 16
         );
     }
 }

@@ -47,6 +47,8 @@ fn program() -> (BTreeMap<String, usize>, String) {
             surprise_long, surprise_last, surprise_worst_leaf, surprised_leaves,
             forgetting_steps, model_forgets, max_basis_points, reclaimed, reclaimed_points,
             snapshots, snapshot_stall_p50_ns, snapshot_stall_p99_ns, snapshot_stall_max_ns,
+            journal_bytes, journal_records, journal_fsyncs, journal_fsync_p99_ns,
+            journal_since_fsync_ns,
         }
         Response {
             version, status, kind, dx, dy, text_len, learned_total, stream_seq, server_ns, mean,

@@ -23,6 +23,8 @@ pub(crate) struct IngestJob {
     /// The answer, filled as the rows are processed.
     answer: IngestHeader,
     received: Instant,
+    /// The journal position after its last row: the answer waits until it is durable.
+    mark: u64,
 }
 
 impl IngestJob {
@@ -61,6 +63,7 @@ impl IngestJob {
             next: 0,
             answer,
             received,
+            mark: 0,
         };
         if status == Status::Ok {
             Some(job)
@@ -80,6 +83,8 @@ impl IngestJob {
             let row = &self.active.payload()[i * (dx + dy)..(i + 1) * (dx + dy)];
             let seq = self.answer.first_seq.saturating_add(i as u64);
             let out = st.learn_row(self.answer.stream_id, seq, Some(row.split_at(dx)));
+            // Everything journaled up to this row (a duplicate's first copy included).
+            self.mark = st.last_lsn;
             let a = &mut self.answer;
             match out {
                 Row::Learned => a.learned += 1,
@@ -89,6 +94,17 @@ impl IngestJob {
             self.next += 1;
         }
         self.next >= n
+    }
+
+    /// The journal position its acknowledgement waits for (0: nothing).
+    pub(crate) fn mark(&self) -> u64 {
+        self.mark
+    }
+
+    /// Answer `Failed`: the rows were processed but the journal could not make them durable.
+    pub(crate) fn fail(mut self, st: &mut State) {
+        self.answer.status = Status::Failed as u32;
+        self.finish(st);
     }
 
     /// Count the request and send the answer (a client that gave up has gone: the send fails

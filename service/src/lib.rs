@@ -39,14 +39,18 @@ use std::time::{Duration, Instant};
 mod batch;
 pub mod dataset;
 mod ingest;
+pub mod journal;
 pub mod refit;
+mod restore;
 mod snapshot;
 mod state;
+mod wake;
 mod writer;
 #[cfg(feature = "zenoh")]
 mod zenoh;
 
 pub use refit::{FitConfig, RefitError};
+pub use restore::{ConfigMismatch, OnMismatch};
 
 pub use snapshot::{
     read_snapshot, read_snapshot_with_streams, remove_stale_temporaries, write_atomically,
@@ -87,6 +91,36 @@ pub struct Config {
     /// `lsogp/N/batch` on a session with these endpoints; `None`, iceoryx2 only (a build without the feature
     /// refuses `Some` at start).
     pub zenoh: Option<lsogp_client::Endpoints>,
+    /// The sample journal (module [`journal`]); `None`: none.
+    pub journal: Option<JournalConfig>,
+    /// With parameters from a `--config` file: what to do when a restored snapshot's differ
+    /// (`None`: parameters from a preset; the snapshot's stay).
+    pub on_mismatch: Option<OnMismatch>,
+}
+
+/// Where and how the service journals its samples (`--journal`, `--journal-fsync`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JournalConfig {
+    /// The journal's folder (by default `SNAPSHOT.journal` beside the snapshot).
+    pub dir: PathBuf,
+    /// When records are flushed to disk, and so when acknowledgements are sent.
+    pub fsync: journal::Fsync,
+    /// Keep the valid prefix of a corrupt journal and move the rest aside instead of refusing
+    /// to start (`--journal-recover`).
+    pub recover: bool,
+}
+
+impl JournalConfig {
+    /// The default journal beside snapshot `path`: `PATH.journal`, `interval:100`.
+    pub fn beside(path: &std::path::Path) -> Self {
+        let mut dir = path.as_os_str().to_owned();
+        dir.push(".journal");
+        Self {
+            dir: dir.into(),
+            fsync: journal::DEFAULT_FSYNC,
+            recover: false,
+        }
+    }
 }
 
 /// The service's default memory budget (`--max-basis-points`): 35 000 basis points. At
@@ -147,6 +181,12 @@ pub enum ServiceError {
     /// a service built without the feature `zenoh`.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The restored snapshot's parameters differ from `--config`'s.
+    #[error(transparent)]
+    ConfigMismatch(#[from] ConfigMismatch),
+    /// The journal could not be opened or read back.
+    #[error("{0}")]
+    Journal(#[from] journal::JournalError),
     /// A helper thread (the snapshot writer) could not be started.
     #[error("cannot start the {name} thread: {source}")]
     Thread {
@@ -156,6 +196,18 @@ pub enum ServiceError {
         #[source]
         source: std::io::Error,
     },
+}
+
+/// How long a request may be held: its own `wait_ns` (at most 60 s), or for a snapshot
+/// request without one, 60 s (it is answered once the snapshot is durable).
+pub(crate) fn hold_limit(r: &lsogp_client::wire::Request) -> Duration {
+    let snapshot = r.kind == lsogp_client::wire::Kind::Snapshot as u32;
+    let ns = if snapshot && r.wait_ns == 0 {
+        60_000_000_000
+    } else {
+        r.wait_ns.min(60_000_000_000)
+    };
+    Duration::from_nanos(ns)
 }
 
 fn ipc<E: std::error::Error + Send + Sync + 'static>(e: E) -> ServiceError {
@@ -279,24 +331,18 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     }
     let mut evicted_at_restore = 0u64;
     let mut reservoir = refit::Reservoir::new(dx, dy, cfg.fit.reservoir);
+    // The journal position the restored snapshot covers: 0 without a snapshot, `None` for a
+    // snapshot that records none.
+    let (mut journal_from, mut rebuilt) = (Some(0), false);
     let (model, mut streams, fitted) = match &cfg.snapshot {
         Some(path) if path.exists() => {
-            let r = snapshot::read_with_streams(path, dx, dy)?;
+            let mut r = snapshot::read_with_streams(path, dx, dy)?;
             if let Some(saved) = &r.reservoir {
                 reservoir.restore(saved);
             }
+            rebuilt = restore::reconcile(&mut r, &cfg.params, cfg.on_mismatch, &reservoir)?;
             tracing::info!(path = %path.display(), learned = r.model.learned(), leaves = r.model.leaf_count(), fitted = r.fitted, reservoir = reservoir.len(), "restored snapshot");
-            let (saved, asked) = (
-                r.model.params().params().max_basis_points,
-                cfg.params.params().max_basis_points,
-            );
-            if saved != asked {
-                tracing::warn!(
-                    snapshot = saved,
-                    configured = asked,
-                    "the restored model keeps the memory budget (max-basis-points) it was saved with, not the configured one"
-                );
-            }
+            journal_from = r.journal_lsn;
             (r.model, r.streams, r.fitted)
         }
         _ => (Lsogp::new(cfg.params.clone()), HashMap::new(), false),
@@ -342,26 +388,41 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         auto_fit_started: false,
         ended: None,
         params_json,
+        journal: None,
+        replaying: false,
+        last_lsn: 0,
+        snapshot_wanted: false,
     };
     st.counters.evicted_streams = evicted_at_restore;
+    if let Some(jc) = &cfg.journal {
+        let (journal, records) =
+            journal::Journal::open(&jc.dir, dx, dy, journal_from, jc.fsync, jc.recover)?;
+        st.replay_journal(records);
+        tracing::info!(dir = %jc.dir.display(), fsync = %jc.fsync, next = journal.next_lsn(), "journal open");
+        st.journal = Some(journal);
+    }
+    // A model rebuilt under --config becomes the journal's base at once.
+    st.snapshot_wanted = rebuilt;
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     // Room for every request that can be held, twice over (a client that gave up frees its
     // slot before the service's deadline for it passes), from the service's own limits (an
     // existing service keeps those it was created with), so holding one never allocates.
-    let mut deferred: Vec<(ActiveReq, Instant, Instant)> = Vec::with_capacity(
+    let mut deferred: Vec<(ActiveReq, Instant, Instant, u64)> = Vec::with_capacity(
         2 * query.static_config().max_clients() * wire::settings::QUERY_MAX_ACTIVE_REQUESTS,
     );
     let mut port_errors = 0u64;
     // The ingest request being learned, and the pass count (its share of the passes).
     let mut job: Option<IngestJob> = None;
+    // Ingests learned whose acknowledgement waits for the journal to make them durable.
+    let mut acks: Vec<IngestJob> = Vec::with_capacity(64);
     // The batch being predicted.
     let mut batch_job: Option<BatchJob<batch::ActiveBatch>> = None;
     let mut pass = 0u32;
     // Over Zenoh, an event-mode service is woken by Zenoh's threads through a socket pair
-    // whose other end its WaitSet watches (`zenoh::Waker`).
+    // whose other end its WaitSet watches (`wake::Waker`).
     #[cfg(feature = "zenoh")]
     let zenoh_wake = match (&cfg.zenoh, cfg.wait) {
-        (Some(_), Wait::Event) => Some(zenoh::Waker::pair()?),
+        (Some(_), Wait::Event) => Some(wake::Waker::pair()?),
         _ => None,
     };
     #[cfg(feature = "zenoh")]
@@ -378,95 +439,118 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     tracing::info!(name = %cfg.name, dx, dy, "lsogp-service ready");
     // One pass over the ports: at most one sample or ingest row, then held and new requests,
     // then up to four points of a batch. Returns whether anything was done.
-    let mut pump = |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant)>| -> bool {
-        let mut busy = false;
-        if job.is_none() {
-            if let Some(active) = take(ingest_server.receive(), &mut port_errors, "ingest") {
-                job = IngestJob::start(active, st);
+    let mut pump =
+        |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant, u64)>| -> bool {
+            let mut busy = false;
+            if job.is_none() {
+                if let Some(active) = take(ingest_server.receive(), &mut port_errors, "ingest") {
+                    job = IngestJob::start(active, st);
+                    busy = true;
+                }
+            }
+            // Port errors (a peer that died mid-operation, a connection being torn down) must not
+            // stop the service: count them and go on. A waiting sample comes first (`N/samples`
+            // is the path that loses data when it falls behind; an ingest's client waits for its
+            // answer), but every 8th pass learns an ingest row, so an ingest is never starved.
+            let mut learned_one = false;
+            pass = pass.wrapping_add(1);
+            let ingest_first = job.is_some() && pass % 8 == 0;
+            if !ingest_first {
+                if let Some(sample) = take(subscriber.receive(), &mut port_errors, "samples") {
+                    st.on_sample(sample.payload());
+                    learned_one = true;
+                }
+            }
+            // While a refit's new model catches up, ingest rows wait (samples do not): each pass
+            // then shrinks the backlog by one.
+            if !learned_one && !st.catching_up() {
+                if let Some(j) = job.as_mut() {
+                    if j.step(st) {
+                        if let Some(done) = job.take() {
+                            // Acknowledged once its rows are durable in the journal.
+                            if st.durable_through(done.mark()) {
+                                done.finish(st);
+                            } else {
+                                acks.push(done);
+                            }
+                        }
+                    }
+                    learned_one = true;
+                }
+            }
+            // Ingest acknowledgements waiting for the journal.
+            let mut k = 0;
+            while k < acks.len() {
+                if st.durable_through(acks[k].mark()) {
+                    acks.swap_remove(k).finish(st);
+                    busy = true;
+                } else if st.journal_failed() {
+                    // Learned, but never durable: not acknowledged as if it were.
+                    acks.swap_remove(k).fail(st);
+                    busy = true;
+                } else {
+                    k += 1;
+                }
+            }
+            busy |= st.poll_snapshots();
+            busy |= learned_one;
+            // A refit's catch-up: at most one local update of the new model per pass.
+            busy |= st.poll_refit();
+            // Held requests whose stream has caught up, or whose wait ran out.
+            let mut i = 0;
+            while i < deferred.len() {
+                let now = Instant::now();
+                let req = *deferred[i].0.payload();
+                let mut snap = deferred[i].3;
+                if !deferred[i].0.is_connected() {
+                    // Its client gave up or died: nobody waits for the answer. Counted as the
+                    // timed-out request it is, so every request received is counted once.
+                    let _ = deferred.swap_remove(i);
+                    st.counters.requests = st.counters.requests.saturating_add(1);
+                    st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
+                } else if !st.hold(&req, &mut snap) {
+                    let (a, t0, _, _) = deferred.swap_remove(i);
+                    st.reply(a, &req, t0, now - t0, false, snap);
+                    busy = true;
+                } else if now >= deferred[i].2 {
+                    let (a, t0, _, _) = deferred.swap_remove(i);
+                    st.reply(a, &req, t0, now - t0, true, snap);
+                } else {
+                    deferred[i].3 = snap;
+                    i += 1;
+                }
+            }
+            while let Some(active) = take(server.receive(), &mut port_errors, "query") {
                 busy = true;
+                let t0 = Instant::now();
+                let req = *active.payload();
+                let mut snap = 0;
+                if !st.hold(&req, &mut snap) {
+                    st.reply(active, &req, t0, Duration::ZERO, false, snap);
+                } else {
+                    deferred.push((active, t0, t0 + hold_limit(&req), snap));
+                }
             }
-        }
-        // Port errors (a peer that died mid-operation, a connection being torn down) must not
-        // stop the service: count them and go on. A waiting sample comes first (`N/samples`
-        // is the path that loses data when it falls behind; an ingest's client waits for its
-        // answer), but every 8th pass learns an ingest row, so an ingest is never starved.
-        let mut learned_one = false;
-        pass = pass.wrapping_add(1);
-        let ingest_first = job.is_some() && pass % 8 == 0;
-        if !ingest_first {
-            if let Some(sample) = take(subscriber.receive(), &mut port_errors, "samples") {
-                st.on_sample(sample.payload());
-                learned_one = true;
+            if batch_job.is_none() {
+                if let Some(active) = take(batch_server.receive(), &mut port_errors, "batch") {
+                    batch_job = BatchJob::start(active, st, &mut batch_out);
+                    busy = true;
+                }
             }
-        }
-        // While a refit's new model catches up, ingest rows wait (samples do not): each pass
-        // then shrinks the backlog by one.
-        if !learned_one && !st.catching_up() {
-            if let Some(j) = job.as_mut() {
-                if j.step(st) {
-                    if let Some(done) = job.take() {
-                        done.finish(st);
+            if let Some(j) = batch_job.as_mut() {
+                busy = true;
+                if j.step(st, &mut batch_out) {
+                    if let Some(done) = batch_job.take() {
+                        done.finish(st, &batch_out);
                     }
                 }
-                learned_one = true;
             }
-        }
-        busy |= learned_one;
-        // A refit's catch-up: at most one local update of the new model per pass.
-        busy |= st.poll_refit();
-        // Held requests whose stream has caught up, or whose wait ran out.
-        let mut i = 0;
-        while i < deferred.len() {
-            let now = Instant::now();
-            let req = *deferred[i].0.payload();
-            if !deferred[i].0.is_connected() {
-                // Its client gave up or died: nobody waits for the answer. Counted as the
-                // timed-out request it is, so every request received is counted once.
-                let _ = deferred.swap_remove(i);
-                st.counters.requests = st.counters.requests.saturating_add(1);
-                st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
-            } else if !st.must_wait(&req) {
-                let (a, t0, _) = deferred.swap_remove(i);
-                st.reply(a, &req, t0, now - t0, false);
-                busy = true;
-            } else if now >= deferred[i].2 {
-                let (a, t0, _) = deferred.swap_remove(i);
-                st.reply(a, &req, t0, now - t0, true);
-            } else {
-                i += 1;
+            #[cfg(feature = "zenoh")]
+            if let Some(z) = zenoh_ports.as_mut() {
+                busy |= z.pump(st);
             }
-        }
-        while let Some(active) = take(server.receive(), &mut port_errors, "query") {
-            busy = true;
-            let t0 = Instant::now();
-            let req = *active.payload();
-            if !st.must_wait(&req) {
-                st.reply(active, &req, t0, Duration::ZERO, false);
-            } else {
-                let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
-                deferred.push((active, t0, t0 + wait));
-            }
-        }
-        if batch_job.is_none() {
-            if let Some(active) = take(batch_server.receive(), &mut port_errors, "batch") {
-                batch_job = BatchJob::start(active, st, &mut batch_out);
-                busy = true;
-            }
-        }
-        if let Some(j) = batch_job.as_mut() {
-            busy = true;
-            if j.step(st, &mut batch_out) {
-                if let Some(done) = batch_job.take() {
-                    done.finish(st, &batch_out);
-                }
-            }
-        }
-        #[cfg(feature = "zenoh")]
-        if let Some(z) = zenoh_ports.as_mut() {
-            busy |= z.pump(st);
-        }
-        busy
-    };
+            busy
+        };
     let mut housekeeping = |st: &mut State| {
         if let (Some(t), Some(every)) = (next_snapshot, cfg.snapshot_every) {
             if Instant::now() >= t {
@@ -511,6 +595,19 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 .create::<ipc::Service>()
                 .map_err(ipc)?;
             let _guard = waitset.attach_notification(&listener).map_err(ipc)?;
+            // The journal's flushing thread wakes the loop when acknowledgements can go out.
+            let journal_wake = match st.journal.as_mut() {
+                Some(j) => {
+                    let (w, rx) = wake::Waker::pair()?;
+                    j.set_waker(Arc::clone(&w));
+                    Some((w, rx))
+                }
+                None => None,
+            };
+            let _journal_guard = match &journal_wake {
+                Some((_, rx)) => Some(waitset.attach_notification(rx).map_err(ipc)?),
+                None => None,
+            };
             #[cfg(feature = "zenoh")]
             let _zenoh_guard = match &zenoh_wake {
                 Some((_, rx)) => Some(waitset.attach_notification(rx).map_err(ipc)?),
@@ -535,6 +632,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                     break;
                 }
                 let _ = listener.try_wait(|_| {});
+                if let Some((w, rx)) = &journal_wake {
+                    w.drain(rx);
+                }
                 #[cfg(feature = "zenoh")]
                 if let Some((w, rx)) = &zenoh_wake {
                     w.drain(rx);
@@ -561,7 +661,14 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     }
     st.gap_log.flush();
     st.stop_refits();
-    st.snapshot(true);
+    // The last snapshot covers every sample learned: the acknowledgements still waiting for
+    // the journal are true once it is durable.
+    if st.snapshot(true) {
+        for a in acks.drain(..) {
+            a.finish(&mut st);
+        }
+        st.poll_snapshots();
+    }
     let c = st.counters;
     tracing::info!(
         received = c.received,

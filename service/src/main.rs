@@ -33,12 +33,21 @@ struct ServeArgs {
     /// `r-max`, `max-children`, `prune-after`, `prediction`, …; see service/README.md).
     #[arg(long)]
     config: Option<std::path::PathBuf>,
+    /// When a restored snapshot's parameters differ from `--config`'s (refused by default,
+    /// naming each key): rebuild the model under `--config` from the snapshot's reservoir of
+    /// raw samples, keeping each stream's progress.
+    #[arg(long, requires = "config", conflicts_with = "snapshot_wins")]
+    config_wins: bool,
+    /// When a restored snapshot's parameters differ from `--config`'s: keep the snapshot's.
+    #[arg(long, requires = "config")]
+    snapshot_wins: bool,
     /// Memory budget of the model in basis points (every leaf's together): at the budget the
     /// model makes room by merging its coldest leaf into its sibling (TOML `reclaim`), so it
     /// keeps learning new regions in bounded memory. 0: unbounded. Default: the TOML's
     /// `max-basis-points` if it sets one, else 35 000 (at `r_max = 200` and the arm preset,
     /// a model of at most about 222 MiB; see service/README.md); the paper's tree
-    /// (`topology = "tree"`) takes no budget.
+    /// (`topology = "tree"`) takes no budget. A model restored from a snapshot keeps the
+    /// budget it was saved with (a warning says so when it differs).
     #[arg(long, value_name = "N")]
     max_basis_points: Option<usize>,
     /// Waiting strategy: `event` sleeps on an iceoryx2 WaitSet until a client notifies (near
@@ -49,6 +58,27 @@ struct ServeArgs {
     /// the preset's), written periodically, on `ctl snapshot` and on SIGINT/SIGTERM.
     #[arg(long)]
     snapshot: Option<std::path::PathBuf>,
+    /// The sample journal's folder: every sample accepted is appended there before it is
+    /// learned, and a restart replays what the last snapshot does not hold (default, with
+    /// `--snapshot PATH`: `PATH.journal`). Needs `--snapshot`.
+    #[arg(long, value_name = "DIR", requires = "snapshot")]
+    journal: Option<std::path::PathBuf>,
+    /// When the journal is flushed to disk, and so when acknowledgements (ingest answers,
+    /// `min_learned_seq` answers) are sent: `always` (after each flush, one flush covering
+    /// every record appended before it), `interval:MS` (every MS milliseconds, 1–60000),
+    /// `never` (once written to the kernel: a service crash loses nothing, a machine crash
+    /// what the kernel had not written).
+    #[arg(long, value_name = "POLICY", default_value = "interval:100",
+          value_parser = str::parse::<lsogp_service::journal::Fsync>)]
+    journal_fsync: lsogp_service::journal::Fsync,
+    /// Start despite a corrupt journal: keep the records before the bad one and move the
+    /// rest aside (`SEGMENT.seg.corrupt-OFFSET`, never deleted).
+    #[arg(long)]
+    journal_recover: bool,
+    /// No journal beside the snapshot: a crash loses what was learned since the last
+    /// snapshot, and acknowledgements are sent once the samples are learned.
+    #[arg(long, conflicts_with_all = ["journal", "journal_recover"])]
+    no_journal: bool,
     /// Period of the automatic snapshots, seconds (0: only on request and at exit).
     #[arg(long, default_value_t = 10.0)]
     snapshot_every: f64,
@@ -181,11 +211,59 @@ enum CtlOp {
         #[arg(long, default_value_t = 256,
               value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
         rows: usize,
+        /// Skip the first N data rows (those an earlier run acknowledged, as its error said)
+        /// and learn the rest.
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        resume_from: u64,
+        /// Send rows as they are read, without reading the whole file first (for files too
+        /// large to read twice): a bad row then stops the run after the rows before it were
+        /// learned, and the error says how to resume.
+        #[arg(long)]
+        stream: bool,
     },
 }
 
+/// What `ctl learn` was asked to do.
+struct LearnJob<'a> {
+    path: &'a std::path::Path,
+    rows: usize,
+    resume_from: u64,
+    stream: bool,
+}
+
+/// `ctl learn`'s first pass (unless `--stream`): every row of the file is read and checked
+/// before the first is sent, so a bad row sends nothing. Returns the data rows.
+fn validate_file(path: &std::path::Path) -> Result<u64> {
+    let mut r = lsogp_service::dataset::SamplesCsv::open(path, false)?;
+    let (mut xs, mut ys, mut n) = (Vec::new(), Vec::new(), 0u64);
+    while r
+        .next_row(&mut xs, &mut ys)
+        .with_context(|| format!("{}: nothing was sent", path.display()))?
+    {
+        xs.clear();
+        ys.clear();
+        n += 1;
+    }
+    Ok(n)
+}
+
 /// `ctl learn`: read the file a block of rows at a time and learn each block acknowledged.
-fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serde_json::Value> {
+fn ctl_learn(c: &mut Client, job: &LearnJob<'_>) -> Result<serde_json::Value> {
+    let (path, rows) = (job.path, job.rows);
+    let file_rows = if job.stream {
+        None
+    } else {
+        Some(validate_file(path)?)
+    };
+    if let Some(n) = file_rows {
+        if job.resume_from > n {
+            bail!(
+                "--resume-from {} is past the end of {} ({n} data rows)",
+                job.resume_from,
+                path.display()
+            );
+        }
+    }
     // Non-finite values are passed on: the service refuses and counts them.
     let mut r = lsogp_service::dataset::SamplesCsv::open(path, false)?;
     let (dx, dy) = r.dims();
@@ -198,6 +276,7 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
     }
     let (mut xs, mut ys) = (Vec::with_capacity(rows * dx), Vec::with_capacity(rows * dy));
     let mut total = lsogp_client::IngestReport::default();
+    let skip = job.resume_from;
     let start = std::time::Instant::now();
     // Adds a report to the total; returns the rows acknowledged so far.
     let mut add = |rep: &lsogp_client::IngestReport| {
@@ -206,12 +285,15 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
         total.rejected += rep.rejected;
         total.duplicates += rep.duplicates;
         total.resent += rep.resent;
-        total.learned_total = rep.learned_total;
+        if rep.learned_total > 0 {
+            total.learned_total = rep.learned_total;
+        }
         total.rows
     };
     // One block, resumed after a request that got no answer (its rows keep their seqs, so
     // none is learned twice), at most three times.
-    let mut flush = |c: &mut Client, xs: &mut Vec<f64>, ys: &mut Vec<f64>| -> Result<()> {
+    // Returns the rows acknowledged so far.
+    let mut flush = |c: &mut Client, xs: &mut Vec<f64>, ys: &mut Vec<f64>| -> Result<u64> {
         let (mut done, mut resumes) = (0usize, 0u32);
         while done * dx < xs.len() {
             match c.learn_batch(&xs[done * dx..], &ys[done * dy..]) {
@@ -231,9 +313,11 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
                         lsogp_client::ClientError::IngestIncomplete { report, .. } => add(report),
                         _ => add(&lsogp_client::IngestReport::default()),
                     };
+                    let done = skip + acked;
                     return Err(anyhow::Error::new(e).context(format!(
-                        "the first {acked} data rows of {} were acknowledged (learned, \
-                         rejected or duplicates); running the command again learns them again",
+                        "the first {done} data rows of {} were acknowledged (learned, \
+                         rejected or duplicates); run again with --resume-from {done} to learn \
+                         the rest without learning those twice",
                         path.display()
                     )));
                 }
@@ -241,9 +325,36 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
         }
         xs.clear();
         ys.clear();
-        Ok(())
+        Ok(add(&lsogp_client::IngestReport::default()))
     };
-    while r.next_row(&mut xs, &mut ys)? {
+    let mut read = 0u64;
+    loop {
+        let whole = (xs.len(), ys.len());
+        let more = match r.next_row(&mut xs, &mut ys) {
+            Ok(more) => more,
+            Err(e) => {
+                // The bad row's values read before its bad field are not sent.
+                xs.truncate(whole.0);
+                ys.truncate(whole.1);
+                // Only with --stream (the file was checked first otherwise): what was
+                // acknowledged before the bad row, and how to go on.
+                let done = skip + flush(c, &mut xs, &mut ys)?;
+                return Err(anyhow::Error::new(e).context(format!(
+                    "the first {done} data rows of {} were acknowledged; fix the row and run \
+                     again with --resume-from {done}",
+                    path.display()
+                )));
+            }
+        };
+        if !more {
+            break;
+        }
+        read += 1;
+        if read <= skip {
+            xs.clear();
+            ys.clear();
+            continue;
+        }
         if xs.len() == rows * dx {
             flush(c, &mut xs, &mut ys)?;
         }
@@ -251,6 +362,7 @@ fn ctl_learn(c: &mut Client, path: &std::path::Path, rows: usize) -> Result<serd
     flush(c, &mut xs, &mut ys)?;
     let secs = start.elapsed().as_secs_f64();
     Ok(serde_json::json!({
+        "skipped": skip.min(read),
         "rows": total.rows, "learned": total.learned, "rejected": total.rejected,
         "duplicates": total.duplicates, "resent": total.resent,
         "learned_total": total.learned_total,
@@ -264,7 +376,20 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
     let mut c = Client::connect_control(name, timeout)?;
     let jac = matches!(op, CtlOp::Jacobian { .. });
     match op {
-        CtlOp::Learn { data, rows } => println!("{}", ctl_learn(&mut c, &data, rows)?),
+        CtlOp::Learn {
+            data,
+            rows,
+            resume_from,
+            stream,
+        } => {
+            let job = LearnJob {
+                path: &data,
+                rows,
+                resume_from,
+                stream,
+            };
+            println!("{}", ctl_learn(&mut c, &job)?)
+        }
         CtlOp::Stats => println!("{}", stats_json(&c.stats()?)),
         CtlOp::Reset => {
             c.reset()?;
@@ -329,6 +454,14 @@ fn stats_json(s: &lsogp_client::wire::WireStats) -> serde_json::Value {
             "basis_points": s.basis_points,
             "reclaimed": s.reclaimed,
             "reclaimed_points": s.reclaimed_points,
+        },
+        "journal": {
+            "bytes": s.journal_bytes,
+            "records": s.journal_records,
+            "fsyncs": s.journal_fsyncs,
+            "fsync_p99_us": s.journal_fsync_p99_ns as f64 / 1e3,
+            "since_fsync_ms": (s.journal_since_fsync_ns != u64::MAX)
+                .then(|| s.journal_since_fsync_ns as f64 / 1e6),
         },
         "snapshots": {
             "written": s.snapshots,
@@ -433,7 +566,28 @@ fn main() -> Result<()> {
         bail!("--snapshot-every must be a non-negative number of seconds");
     }
     let zenoh = a.zenoh();
+    let journal = match (&a.snapshot, &a.journal, a.no_journal) {
+        (Some(_), _, true) | (None, _, _) => None,
+        (Some(snap), dir, false) => {
+            let mut j = lsogp_service::JournalConfig::beside(snap);
+            if let Some(d) = dir {
+                j.dir = d.clone();
+            }
+            j.fsync = a.journal_fsync;
+            j.recover = a.journal_recover;
+            Some(j)
+        }
+    };
+    let on_mismatch = a.config.is_some().then_some(if a.config_wins {
+        lsogp_service::OnMismatch::ConfigWins
+    } else if a.snapshot_wins {
+        lsogp_service::OnMismatch::SnapshotWins
+    } else {
+        lsogp_service::OnMismatch::Refuse
+    });
     let cfg = lsogp_service::Config {
+        journal,
+        on_mismatch,
         zenoh,
         name: a.name,
         params,

@@ -73,7 +73,7 @@ pub enum SnapshotError {
     /// The file could not be read.
     #[error("{0}")]
     Io(#[from] std::io::Error),
-    /// The file does not start with a snapshot magic (`LSOGPSV1` … `LSOGPSV4`).
+    /// The file does not start with a snapshot magic (`LSOGPSV1` … `LSOGPSV5`).
     #[error("not an lsogp-service snapshot")]
     NotASnapshot,
     /// The CRC-32 stored in the file is not the CRC-32 of its contents.
@@ -97,10 +97,12 @@ pub enum SnapshotError {
     Model(#[source] lsogp::RestoreError),
 }
 
-/// Magic of the service's snapshot file, version 4 (serde framing, with the `fitted` flag).
-/// Version 3 (`LSOGPSV3`) had the same framing without the flag; version 2 (`LSOGPSV2`) the
-/// same checksum over a hand-written layout; version 1 no checksum.
-const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV4";
+/// Magic of the service's snapshot file, version 5 (serde framing, with the `fitted` flag,
+/// the reservoir and the journal position). Version 4 (`LSOGPSV4`) had no journal
+/// position; version 3 (`LSOGPSV3`) the same framing without the flag and the reservoir;
+/// version 2 (`LSOGPSV2`) the same checksum over a hand-written layout; version 1 no
+/// checksum.
+const SNAPSHOT_MAGIC: &[u8; 8] = b"LSOGPSV5";
 
 /// What a snapshot file holds after its magic and checksum (postcard, through serde).
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -114,6 +116,19 @@ struct Contents<'a> {
     /// Whether the model's parameters came from a fit (`--fit-after`, `ctl fit`).
     fitted: bool,
     /// The reservoir of raw samples refits rebuild from (none when it is turned off).
+    reservoir: Option<SavedReservoir>,
+    /// The journal position the snapshot covers: every journal record below it is in the
+    /// model (none: written without a journal).
+    journal_lsn: Option<u64>,
+}
+
+/// Version 4's contents (read only).
+#[derive(serde::Deserialize)]
+struct ContentsV4<'a> {
+    #[serde(borrow)]
+    model: std::borrow::Cow<'a, [u8]>,
+    streams: Vec<(u64, u64)>,
+    fitted: bool,
     reservoir: Option<SavedReservoir>,
 }
 
@@ -133,11 +148,13 @@ pub(crate) struct Restored {
     pub(crate) streams: HashMap<u64, Stream>,
     /// Whether the parameters were fitted.
     pub(crate) fitted: bool,
-    /// The refits' reservoir (version 4 only).
+    /// The refits' reservoir (versions 4 and 5).
     pub(crate) reservoir: Option<SavedReservoir>,
+    /// The journal position it covers (version 5, written with a journal).
+    pub(crate) journal_lsn: Option<u64>,
 }
 
-/// The snapshot file's content: `LSOGPSV4`, the CRC-32 (IEEE) of everything after these 12
+/// The snapshot file's content: `LSOGPSV5`, the CRC-32 (IEEE) of everything after these 12
 /// bytes (little-endian u32), then [`Contents`] (the model, the per-stream progress, so a
 /// restarted service keeps answering read-your-writes queries of the clients it had, and the
 /// `fitted` flag and the reservoir) in postcard.
@@ -146,12 +163,14 @@ pub(crate) fn encode_snapshot(
     streams: &[(u64, u64)],
     fitted: bool,
     reservoir: Option<&SavedReservoir>,
+    journal_lsn: Option<u64>,
 ) -> Result<Vec<u8>, SnapshotError> {
     let contents = Contents {
         model: std::borrow::Cow::Owned(model.to_bytes()),
         streams: streams.to_vec(),
         fitted,
         reservoir: reservoir.cloned(),
+        journal_lsn,
     };
     let mut header = SNAPSHOT_MAGIC.to_vec();
     header.extend_from_slice(&[0; 4]);
@@ -174,8 +193,7 @@ fn stream_table(pairs: impl IntoIterator<Item = (u64, u64)>) -> HashMap<u64, Str
                 id,
                 Stream {
                     seq,
-                    learn_ns: 0,
-                    last: 0,
+                    ..Stream::default()
                 },
             )
         })
@@ -214,6 +232,7 @@ pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored
         streams,
         fitted: false,
         reservoir: None,
+        journal_lsn: None,
     };
     match b.get(..8) {
         Some(magic) if magic == SNAPSHOT_MAGIC.as_slice() => {
@@ -223,6 +242,17 @@ pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored
                 streams: stream_table(c.streams),
                 fitted: c.fitted,
                 reservoir: c.reservoir,
+                journal_lsn: c.journal_lsn,
+            })
+        }
+        Some(b"LSOGPSV4") => {
+            let c: ContentsV4<'_> = whole(checked(b)?)?;
+            Ok(Restored {
+                model: model(&c.model)?,
+                streams: stream_table(c.streams),
+                fitted: c.fitted,
+                reservoir: c.reservoir,
+                journal_lsn: None,
             })
         }
         Some(b"LSOGPSV3") => {
@@ -231,7 +261,7 @@ pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored
         }
         Some(b"LSOGPSV2") => legacy(checked(b)?, model).map(unfitted),
         // Written before snapshots carried a checksum: restored unchecked (the next snapshot
-        // is written as version 4).
+        // is written as version 5).
         Some(b"LSOGPSV1") => {
             tracing::warn!("restoring a version 1 snapshot, which has no checksum");
             legacy(&b[8..], model).map(unfitted)
@@ -333,13 +363,14 @@ pub(crate) mod tests {
             seen: 9,
             rng: 77,
         };
-        for (fitted, reservoir) in [(false, None), (true, Some(&saved))] {
+        for (fitted, reservoir, lsn) in [(false, None, None), (true, Some(&saved), Some(1234))] {
             let r = decode_snapshot(
-                &encode_snapshot(&m, &stream_pairs(&s), fitted, reservoir).unwrap(),
+                &encode_snapshot(&m, &stream_pairs(&s), fitted, reservoir, lsn).unwrap(),
                 2,
                 1,
             )
             .unwrap();
+            assert_eq!(r.journal_lsn, lsn);
             assert!(r.model == m);
             assert_eq!(r.streams.len(), 2);
             assert_eq!(r.streams[&7].seq, 30);
@@ -372,6 +403,37 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_version_4_snapshot_restores_without_a_journal_position() {
+        #[derive(serde::Serialize)]
+        struct V4<'a> {
+            model: &'a [u8],
+            streams: Vec<(u64, u64)>,
+            fitted: bool,
+            reservoir: Option<SavedReservoir>,
+        }
+        let (m, _) = small();
+        let bytes = m.to_bytes();
+        let saved = SavedReservoir {
+            rows: vec![0.5, 1.0, 2.0],
+            seen: 1,
+            rng: 3,
+        };
+        let body = postcard::to_allocvec(&V4 {
+            model: &bytes,
+            streams: vec![(7, 30)],
+            fitted: true,
+            reservoir: Some(saved.clone()),
+        })
+        .unwrap();
+        let mut file = b"LSOGPSV4".to_vec();
+        file.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        file.extend_from_slice(&body);
+        let r = decode_snapshot(&file, 2, 1).unwrap();
+        assert!(r.model == m && r.fitted && r.journal_lsn.is_none());
+        assert_eq!(r.reservoir, Some(saved));
+    }
+
+    #[test]
     fn a_flipped_bit_or_byte_anywhere_is_refused() {
         let (m, s) = small();
         let saved = SavedReservoir {
@@ -379,7 +441,7 @@ pub(crate) mod tests {
             seen: 3,
             rng: 5,
         };
-        let good = encode_snapshot(&m, &stream_pairs(&s), true, Some(&saved)).unwrap();
+        let good = encode_snapshot(&m, &stream_pairs(&s), true, Some(&saved), Some(77)).unwrap();
         for i in 0..good.len() {
             for mask in [0x01u8, 0x80, 0xFF] {
                 let mut bad = good.clone();

@@ -10,8 +10,12 @@
 //! leaf or chunk the learning thread writes while a job holds it is copied once, on that
 //! write. A kill at any moment leaves the previous complete snapshot in place.
 //!
-//! One job at a time: a periodic snapshot asked for while the previous one is still being
-//! written is skipped (the next period takes one).
+//! One job at a time, numbered from 1: the learning thread knows which job covers what it
+//! asked for, and [`Writer::done`] and [`Writer::succeeded`] tell it when that job is
+//! durable (a snapshot request is answered only then). A periodic snapshot asked for while
+//! the previous one is still being written is skipped (the next period takes one); a
+//! snapshot request then waits for the next job, started as soon as the writer is free, so
+//! concurrent requests are coalesced into one write.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -34,60 +38,101 @@ pub(crate) struct Job {
     pub(crate) fitted: bool,
     /// The refits' reservoir.
     pub(crate) reservoir: Option<ReservoirView>,
+    /// The journal position the snapshot covers (every record below it is in the model).
+    pub(crate) journal_lsn: Option<u64>,
     /// Told whether the snapshot was written, once it is durable (or has failed).
     pub(crate) done: Option<Sender<bool>>,
 }
 
 /// The writer thread and what the learning thread sees of it.
 pub(crate) struct Writer {
-    jobs: Option<Sender<Job>>,
-    busy: Arc<AtomicBool>,
-    written: Arc<AtomicU64>,
+    jobs: Option<Sender<(u64, Job)>>,
+    progress: Arc<Progress>,
+    /// Jobs handed over so far (the last one's number).
+    submitted: u64,
     thread: Option<JoinHandle<()>>,
+}
+
+/// What the writer thread reports.
+#[derive(Default)]
+struct Progress {
+    busy: AtomicBool,
+    /// Snapshots written (durable).
+    written: AtomicU64,
+    /// The number of the last job ended, and of the last one written.
+    done: AtomicU64,
+    ok: AtomicU64,
+    /// The journal position the last written snapshot covers (0: none).
+    ok_lsn: AtomicU64,
 }
 
 impl Writer {
     /// Start the writer thread for snapshots at `path`.
     pub(crate) fn start(path: PathBuf) -> std::io::Result<Self> {
-        let (jobs, rx) = bounded::<Job>(1);
-        let busy = Arc::new(AtomicBool::new(false));
-        let written = Arc::new(AtomicU64::new(0));
-        let (b, w) = (Arc::clone(&busy), Arc::clone(&written));
+        let (jobs, rx) = bounded::<(u64, Job)>(1);
+        let progress = Arc::new(Progress::default());
+        let p = Arc::clone(&progress);
         let thread = std::thread::Builder::new()
             .name("lsogp-snapshot".into())
-            .spawn(move || write_loop(&path, &rx, &b, &w))?;
+            .spawn(move || write_loop(&path, &rx, &p))?;
         Ok(Self {
             jobs: Some(jobs),
-            busy,
-            written,
+            progress,
+            submitted: 0,
             thread: Some(thread),
         })
     }
 
     /// Whether a snapshot is being encoded or written.
     pub(crate) fn busy(&self) -> bool {
-        self.busy.load(Ordering::Acquire)
+        self.progress.busy.load(Ordering::Acquire) && self.alive()
+    }
+
+    /// Whether the writer thread still runs (a panic in it would end it: snapshots then
+    /// fail, and are answered so, instead of waiting for it for ever).
+    fn alive(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
     }
 
     /// Snapshots written so far (durable on disk).
     pub(crate) fn written(&self) -> u64 {
-        self.written.load(Ordering::Acquire)
+        self.progress.written.load(Ordering::Acquire)
     }
 
-    /// Hand `job` to the writer; `false` if it is still busy with the previous one (the job
-    /// is dropped) or has ended.
-    pub(crate) fn submit(&self, job: Job) -> bool {
-        let Some(jobs) = &self.jobs else {
-            return false;
-        };
-        if self.busy.swap(true, Ordering::AcqRel) {
-            return false;
+    /// The number the next job will get.
+    pub(crate) fn next_job(&self) -> u64 {
+        self.submitted + 1
+    }
+
+    /// Whether job `n` has ended (written or failed; every job has once the thread is gone).
+    pub(crate) fn done(&self, n: u64) -> bool {
+        self.progress.done.load(Ordering::Acquire) >= n || !self.alive()
+    }
+
+    /// Whether job `n`, or a later one, was written (it is then durable).
+    pub(crate) fn succeeded(&self, n: u64) -> bool {
+        self.progress.ok.load(Ordering::Acquire) >= n
+    }
+
+    /// The journal position the last written snapshot covers (0: none yet).
+    pub(crate) fn durable_lsn(&self) -> u64 {
+        self.progress.ok_lsn.load(Ordering::Acquire)
+    }
+
+    /// Hand `job` to the writer; its number, or `None` if the writer is still busy with the
+    /// previous one (the job is dropped) or has ended.
+    pub(crate) fn submit(&mut self, job: Job) -> Option<u64> {
+        let jobs = self.jobs.as_ref()?;
+        if !self.alive() || self.progress.busy.swap(true, Ordering::AcqRel) {
+            return None;
         }
-        if jobs.try_send(job).is_err() {
-            self.busy.store(false, Ordering::Release);
-            return false;
+        let n = self.submitted + 1;
+        if jobs.try_send((n, job)).is_err() {
+            self.progress.busy.store(false, Ordering::Release);
+            return None;
         }
-        true
+        self.submitted = n;
+        Some(n)
     }
 
     /// Wait until the job in hand, if any, is written.
@@ -108,17 +153,27 @@ impl Drop for Writer {
     }
 }
 
-fn write_loop(path: &std::path::Path, rx: &Receiver<Job>, busy: &AtomicBool, written: &AtomicU64) {
-    while let Ok(job) = rx.recv() {
+fn write_loop(path: &std::path::Path, rx: &Receiver<(u64, Job)>, p: &Progress) {
+    while let Ok((n, job)) = rx.recv() {
         let saved = job.reservoir.as_ref().map(ReservoirView::to_saved);
-        let result = encode_snapshot(&job.model, &job.streams, job.fitted, saved.as_ref())
-            .and_then(|bytes| {
-                write_atomically(path, &bytes)?;
-                Ok(bytes.len())
-            });
+        let result = encode_snapshot(
+            &job.model,
+            &job.streams,
+            job.fitted,
+            saved.as_ref(),
+            job.journal_lsn,
+        )
+        .and_then(|bytes| {
+            write_atomically(path, &bytes)?;
+            Ok(bytes.len())
+        });
         let ok = match result {
             Ok(bytes) => {
-                written.fetch_add(1, Ordering::AcqRel);
+                p.written.fetch_add(1, Ordering::AcqRel);
+                if let Some(lsn) = job.journal_lsn {
+                    p.ok_lsn.store(lsn, Ordering::Release);
+                }
+                p.ok.store(n, Ordering::Release);
                 tracing::info!(path = %path.display(), bytes, learned = job.model.learned(), "snapshot written");
                 true
             }
@@ -130,7 +185,8 @@ fn write_loop(path: &std::path::Path, rx: &Receiver<Job>, busy: &AtomicBool, wri
         // The copy goes here, off the learning thread.
         let done = job.done;
         drop((job.model, job.reservoir, saved));
-        busy.store(false, Ordering::Release);
+        p.done.store(n, Ordering::Release);
+        p.busy.store(false, Ordering::Release);
         if let Some(done) = done {
             let _ = done.send(ok);
         }

@@ -8,7 +8,7 @@
 //! Zenoh delivers on its own threads: each port's callback queues what arrived (bounded; a
 //! full sample or query queue holds Zenoh's thread back, so nothing is dropped; a full batch
 //! queue refuses) and, for an event-mode service, wakes its iceoryx2 WaitSet through a
-//! [`Waker`] (a byte on a socket pair whose other end the WaitSet watches), so a Zenoh
+//! [`crate::wake::Waker`] (a byte on a socket pair whose other end the WaitSet watches), so a Zenoh
 //! message is handled as soon as it comes, as an iceoryx2 one is after `N/wake`.
 //!
 //! Unlike the iceoryx2 path, Zenoh allocates for every message it carries (its buffers, a
@@ -20,15 +20,15 @@ use lsogp_client::wire::{BatchHeader, Request, Response, Sample, MAX_BATCH, MAX_
 use lsogp_client::zenoh::{
     batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
 };
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 
-use iceoryx2_bb_posix::socket_pair::StreamingSocket;
 use zenoh::Wait;
 
 use crate::batch::{BatchJob, BatchPort};
 use crate::state::State;
+use crate::wake::Waker;
 use crate::ServiceError;
 
 /// Samples waiting in the subscriber's queue; a full queue holds Zenoh's reception back (the
@@ -43,7 +43,9 @@ const BATCH_CHANNEL: usize = 16;
 /// Queries held for their stream at most; one past this is answered `Timeout` at once.
 const HELD_MAX: usize = 1024;
 
-type Held = (zenoh::query::Query, Request, Instant, Instant);
+/// A held query: the query, its request, when it arrived, its deadline, and for a snapshot
+/// request the writer's job that covers it (0: none).
+type Held = (zenoh::query::Query, Request, Instant, Instant, u64);
 
 /// A query on `lsogp/N/batch`, decoded.
 pub(crate) struct ZenohBatch {
@@ -72,47 +74,6 @@ impl BatchPort for ZenohBatch {
             .query
             .reply(self.query.key_expr().clone(), encode_batch(&header, values))
             .wait();
-    }
-}
-
-/// Wakes an event-mode service from Zenoh's threads: one byte on a socket pair whose other
-/// end ([`Waker::pair`]) the service's iceoryx2 WaitSet watches.
-/// Only the first message after the service last looked writes a byte (`pending`).
-pub(crate) struct Waker {
-    socket: Mutex<StreamingSocket>,
-    pending: AtomicBool,
-}
-
-impl Waker {
-    /// A waker and the socket to attach to the WaitSet (empty it with [`Waker::drain`]).
-    pub(crate) fn pair() -> Result<(Arc<Self>, StreamingSocket), ServiceError> {
-        let (tx, rx) = StreamingSocket::create_pair()
-            .map_err(|e| ServiceError::Zenoh(format!("the Zenoh waker's socket pair: {e:?}")))?;
-        let w = Self {
-            socket: Mutex::new(tx),
-            pending: AtomicBool::new(false),
-        };
-        Ok((Arc::new(w), rx))
-    }
-
-    /// Wake the service, called after a message was queued (nothing to do if a wake-up is
-    /// pending; a full socket buffer means one is).
-    fn wake(&self) {
-        if !self.pending.swap(true, Ordering::AcqRel) {
-            let _ = self
-                .socket
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .try_send(&[1]);
-        }
-    }
-
-    /// Before the service looks at its queues: clear the pending flag, then read every
-    /// wake-up byte (a message queued after this writes a new one, so none is missed).
-    pub(crate) fn drain(&self, rx: &StreamingSocket) {
-        self.pending.store(false, Ordering::Release);
-        let mut buf = [0u8; 256];
-        while matches!(rx.try_receive(&mut buf), Ok(n) if n > 0) {}
     }
 }
 
@@ -248,11 +209,12 @@ impl ZenohPorts {
         let mut i = 0;
         while i < self.held.len() {
             let now = Instant::now();
-            let (_, req, _, deadline) = &self.held[i];
-            if !st.must_wait(req) || now >= *deadline {
-                let timed_out = st.must_wait(req);
-                let (q, req, t0, _) = self.held.swap_remove(i);
-                self.answer(st, &q, &req, t0, now - t0, timed_out);
+            let (req, deadline, mut snap) = (self.held[i].1, self.held[i].3, self.held[i].4);
+            let held = st.hold(&req, &mut snap);
+            self.held[i].4 = snap;
+            if !held || now >= deadline {
+                let (q, req, t0, _, snap) = self.held.swap_remove(i);
+                self.answer(st, &q, &req, (t0, now - t0), held, snap);
                 busy = true;
             } else {
                 i += 1;
@@ -272,14 +234,16 @@ impl ZenohPorts {
                 );
                 continue;
             };
-            if st.must_wait(&req) && self.held.len() < HELD_MAX {
-                let wait = Duration::from_nanos(req.wait_ns.min(60_000_000_000));
-                self.held.push((q, req, t0, t0 + wait));
-            } else if st.must_wait(&req) {
+            let mut snap = 0;
+            let held = st.hold(&req, &mut snap);
+            if held && self.held.len() < HELD_MAX {
+                let deadline = t0 + crate::hold_limit(&req);
+                self.held.push((q, req, t0, deadline, snap));
+            } else if held {
                 // As many held as the service keeps room for: no more waiting.
-                self.answer(st, &q, &req, t0, Duration::ZERO, true);
+                self.answer(st, &q, &req, (t0, Duration::ZERO), true, snap);
             } else {
-                self.answer(st, &q, &req, t0, Duration::ZERO, false);
+                self.answer(st, &q, &req, (t0, Duration::ZERO), false, snap);
             }
         }
         busy |= self.pump_batch(st);
@@ -337,12 +301,12 @@ impl ZenohPorts {
         st: &mut State,
         q: &zenoh::query::Query,
         req: &Request,
-        t0: Instant,
-        held: Duration,
+        (t0, held): (Instant, Duration),
         timed_out: bool,
+        snapshot: u64,
     ) {
         *self.out = Response::default();
-        st.fill_reply(req, t0, held, timed_out, &mut self.out);
+        st.fill_reply(req, t0, held, timed_out, snapshot, &mut self.out);
         let _ = q
             .reply(
                 q.key_expr().clone(),

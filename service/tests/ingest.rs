@@ -347,6 +347,52 @@ fn ctl_learn_reads_a_csv_log_and_learns_every_row() {
         .predict(&[0.3, -0.2, 0.1, 0.9], None, &mut e2)
         .unwrap();
     assert_eq!(e1.mean, e2.mean);
+    // A bad row in the middle: the whole file is checked first and nothing is sent.
+    let good: Vec<&str> = text.lines().collect();
+    let mut lines = good.clone();
+    lines[1001] = "0.1,0.2,oops,0.4,1,2,3";
+    std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
+    let learned = |c: &mut Client| c.stats().unwrap().learned;
+    let before = learned(&mut c);
+    let out = ctl(&["learn", "--data", csv.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success());
+    assert!(
+        err.contains("nothing was sent") && err.contains("1002"),
+        "{err}"
+    );
+    assert_eq!(learned(&mut c), before);
+    // Streamed: the rows before it are learned, and the error says how to resume.
+    let out = ctl(&["learn", "--data", csv.to_str().unwrap(), "--stream"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success());
+    assert!(err.contains("--resume-from 1000"), "{err}");
+    assert_eq!(learned(&mut c), before + 1000);
+    // Fixed and resumed: the other 2000 rows, each once.
+    std::fs::write(&csv, good.join("\n") + "\n").unwrap();
+    let j = common::ctl_json(
+        &svc.name,
+        &[
+            "learn",
+            "--data",
+            csv.to_str().unwrap(),
+            "--resume-from",
+            "1000",
+        ],
+    );
+    assert_eq!(
+        (j["skipped"].as_u64(), j["rows"].as_u64()),
+        (Some(1000), Some(2000))
+    );
+    assert_eq!(learned(&mut c), before + 3000);
+    let out = ctl(&[
+        "learn",
+        "--data",
+        csv.to_str().unwrap(),
+        "--resume-from",
+        "3001",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("past the end"));
     // A file of another model, or a bad header, is refused by name.
     std::fs::write(&csv, "x0,x1,y0\n1,2,3\n").unwrap();
     let out = ctl(&["learn", "--data", csv.to_str().unwrap()]);

@@ -292,15 +292,26 @@ fn sigterm_writes_a_snapshot_and_a_restarted_service_answers_identically() {
 
 #[test]
 fn after_kill_9_a_restarted_service_serves_the_same_client_objects() {
-    let _w = watchdog(60);
-    let snap = snapshot_path("restart");
-    let name = format!("lsogp-test-{}-restart", std::process::id());
-    let args = [
+    let _w = watchdog(120);
+    // With the journal (the default) nothing is lost; without, what came after the snapshot.
+    for journal in [true, false] {
+        restarted_after_kill_9(journal);
+    }
+}
+
+fn restarted_after_kill_9(journal: bool) {
+    let snap = snapshot_path(&format!("restart-{journal}"));
+    let name = format!("lsogp-test-{}-restart-{journal}", std::process::id());
+    let _ = std::fs::remove_dir_all(format!("{}.journal", snap.display()));
+    let mut args = vec![
         "--snapshot",
         snap.to_str().unwrap(),
         "--snapshot-every",
         "0",
     ];
+    if !journal {
+        args.push("--no-journal");
+    }
     let mut svc = Service::start_with(&name, &args);
     let mut c = svc.client();
     c.set_timeout(Duration::from_millis(500));
@@ -335,16 +346,19 @@ fn after_kill_9_a_restarted_service_serves_the_same_client_objects() {
         }
     }
     assert!(served, "the restarted service must answer the old client");
-    // The 50 samples after the snapshot are lost; stats say so once the stream continues.
-    assert_eq!(c.last_response().learned_total, 150);
+    // With the journal the 50 samples after the snapshot were replayed; without, they are
+    // lost, and stats say so once the stream continues.
+    let (kept, lost) = if journal { (200, 0) } else { (150, 50) };
+    assert_eq!(c.last_response().learned_total, kept);
     let seq = c.learn(&data[0].0, &data[0].1).unwrap();
     c.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
     let st = c.stats().unwrap();
-    assert_eq!(st.dropped, 50, "{st:?}");
-    assert_eq!(c.last_response().learned_total, 151);
+    assert_eq!(st.dropped, lost, "{st:?}");
+    assert_eq!(c.last_response().learned_total, kept + 1);
     drop(c);
     drop(svc2); // writes its own snapshot on the way out
     let _ = std::fs::remove_file(&snap);
+    let _ = std::fs::remove_dir_all(format!("{}.journal", snap.display()));
 }
 
 #[test]

@@ -58,6 +58,8 @@ pub fn serve(
         fit: lsogp_service::FitConfig::default(),
         zenoh,
         wait,
+        journal: None,
+        on_mismatch: None,
     };
     lsogp_service::run(&cfg, &stop).context("learner service")?;
     Ok(())

@@ -22,7 +22,8 @@
 //!   points, so `D` keeps answering its region), and the leaf of `S` that the point routes to
 //!   learns it with `D`'s posterior mean there as the target: added if significant, else
 //!   projected; a full leaf drops its own least significant point. Points in use never grow.
-//!   Samples that reach `D` meanwhile are learned the same way. Once `D` is empty the cut goes:
+//!   Samples that reach `D` meanwhile are learned by the leaf of `S` they route to, as ordinary
+//!   samples with their observed `y`. Once `D` is empty the cut goes:
 //!   `S` takes the cut's place in the tree and answers for both regions (each leaf of `S` for
 //!   the part of `D`'s region that routes to it); `D`'s buffers go back to the pool. It costs
 //!   `O(r_max²)` per operation, in the budget a split would have.
@@ -221,8 +222,9 @@ impl Lsogp {
                 -1.0,
             );
         }
+        // D is removed by `finish_merge` in the same call: not written here, so a copy of
+        // the model that shares it is not cloned for nothing.
         self.reclaimed_points += d.r as u64;
-        self.leaves[job.drop as usize].r = 0;
     }
 
     /// The leaf node that learns a sample at `zq` drawn to leaf node `node`: `node` itself,
@@ -329,9 +331,7 @@ impl Lsogp {
         self.remove_node(b);
         let dropped = self.remove_leaf(job.drop as usize);
         self.retired.absorb(&dropped.counters);
-        if let Some(spare) = dropped.into_spare() {
-            self.pool.push(spare);
-        }
+        self.recycle(dropped);
         self.remove_gate(g as usize);
         self.depth = self
             .nodes

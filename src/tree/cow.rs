@@ -8,7 +8,9 @@
 //! the copy keeps the state it had when it was taken. So [`Clone`] on [`crate::Lsogp`] is
 //! `O(leaves + nodes · d_x)` whatever the model's size, and a snapshot never stalls the
 //! learning thread by the model's size; the leaves learned while it is written are cloned
-//! one at a time, each at its first write.
+//! one at a time, each at its first write. The exception is a write to every leaf at once
+//! while a copy is held (a model-wide back-to-prior step of `Forgetting::Auto`,
+//! `reserve_leaves`): it clones every shared leaf in that one call.
 
 use std::ops::{Deref, DerefMut};
 use std::sync::Arc;

@@ -776,10 +776,7 @@ impl Lsogp {
         let rn = self.push_node(node as u32, NodeKind::Leaf(right_li));
         let old = std::mem::replace(&mut self.leaves[li], left);
         self.retired.absorb(&old.counters);
-        // Its buffers go back to the pool, unless a copy of the model still holds them.
-        if let Some(spare) = old.into_spare() {
-            self.pool.push(spare);
-        }
+        self.recycle(old);
         self.leaves.push(right);
         let g = self.gates.len() as u32;
         self.gates.push(Gate {
@@ -835,6 +832,21 @@ impl Lsogp {
         }
         let cap = self.leaves[li].cap.max(self.leaves[right_li as usize].cap);
         self.repair.reserve(cap);
+    }
+
+    /// Take `old`'s buffers back into the pool. While a copy of the model (a snapshot being
+    /// written) still shares them, a fresh buffer of the same capacity takes their place,
+    /// so the pool keeps its size and learning after the snapshot allocates nothing.
+    pub(super) fn recycle(&mut self, old: super::Leaf) {
+        let (dx, dy, no, limit, cap) = (old.dx, old.dy, old.n_omega, old.cap_limit, old.cap);
+        match old.into_spare() {
+            Some(spare) => self.pool.push(spare),
+            None => {
+                let mut s = Sogp::empty(dx, dy, no, limit);
+                s.reset_with_cap(cap);
+                self.pool.push(super::Leaf::from(s));
+            }
+        }
     }
 
     /// After leaf `li`'s `Q` was rebuilt: if it is the parent of a split whose children are

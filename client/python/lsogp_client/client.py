@@ -510,7 +510,9 @@ class Client:
         budget (``max_basis_points``, 0 unbounded; ``reclaimed``: times the model made room at
         it; ``reclaimed_points``) and the snapshots (``snapshots`` written;
         ``snapshot_stall_p50_ns``, ``snapshot_stall_p99_ns``, ``snapshot_stall_max_ns``: the
-        learning thread's work per snapshot)."""
+        learning thread's work per snapshot) and the sample journal (``journal_bytes``,
+        ``journal_records`` since the last durable snapshot, ``journal_fsyncs``,
+        ``journal_fsync_p99_ns``, ``journal_since_fsync_ns``; all 0 without a journal)."""
         r = self._call(wire.KIND_STATS)
         return {
             name: (float if kind is ctypes.c_double else int)(getattr(r.stats, name))

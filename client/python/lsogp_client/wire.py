@@ -90,7 +90,7 @@ class Request(_Wire):
 
 
 class WireStats(_Wire):
-    """Service counters and the surprise gauge, the memory budget and the snapshots (256 bytes)."""
+    """Service counters and the surprise gauge, the memory budget, the snapshots and the journal (296 bytes)."""
 
     _fields_ = [
         (name, ctypes.c_uint64)
@@ -132,6 +132,11 @@ class WireStats(_Wire):
             "snapshot_stall_p50_ns",
             "snapshot_stall_p99_ns",
             "snapshot_stall_max_ns",
+            "journal_bytes",
+            "journal_records",
+            "journal_fsyncs",
+            "journal_fsync_p99_ns",
+            "journal_since_fsync_ns",
         )
     ]
 
@@ -139,7 +144,7 @@ class WireStats(_Wire):
 
 
 class Response(_Wire):
-    """The answer to a :class:`Request` (4544 bytes)."""
+    """The answer to a :class:`Request` (4584 bytes)."""
 
     _fields_ = [
         ("version", ctypes.c_uint32),

@@ -115,6 +115,9 @@ impl State {
                     "fitted hyperparameters in force (the model was rebuilt from the reservoir and swapped in)"
                 );
                 self.end_refit();
+                // The journal cannot replay a swap: a snapshot of the new model, as soon as
+                // the writer is free, becomes the journal's base.
+                self.snapshot_wanted = self.writer.is_some();
                 true
             }
             Progress::Failed(e) => {

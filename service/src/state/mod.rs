@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use lsogp::{Lsogp, Workspace};
 use lsogp_client::wire::{Kind, Request, Response, Sample, Status, WireStats, PROTOCOL_VERSION};
 
+use crate::journal::Journal;
 use crate::refit::{FitConfig, Refit, Reservoir};
 use crate::snapshot::stream_pairs;
 use crate::writer::{Job, Writer};
@@ -49,6 +50,9 @@ pub(crate) struct Stream {
     pub(crate) learn_ns: u64,
     /// `received` when the stream last sent (the eviction order; not in snapshots).
     pub(crate) last: u64,
+    /// The journal position after its last record (0: nothing of it to wait for; not in
+    /// snapshots): an answer that acknowledges its samples waits until this is durable.
+    pub(crate) lsn: u64,
 }
 
 /// A request on `N/query` being answered (or held for its stream).
@@ -95,6 +99,14 @@ pub(crate) struct State {
     /// The parameters in force as JSON (what `Params` requests page through), rebuilt when
     /// they change.
     pub(crate) params_json: String,
+    /// The sample journal (with `--journal` or a snapshot path).
+    pub(crate) journal: Option<Journal>,
+    /// Replaying the journal at start: nothing is appended to it.
+    pub(crate) replaying: bool,
+    /// The journal position after the last record appended (0: none).
+    pub(crate) last_lsn: u64,
+    /// A snapshot request waits for a snapshot not started yet (the writer was busy).
+    pub(crate) snapshot_wanted: bool,
 }
 
 /// Warnings about gaps in streams, at most one a second: a flood of dropped samples writes one
@@ -160,7 +172,11 @@ impl State {
         if writer.busy() && !wait {
             return true; // the previous one is still being written
         }
+        self.snapshot_wanted = false;
         let t0 = Instant::now();
+        // The journal goes on in a new segment from here: the snapshot covers every record
+        // before it, and once it is durable the older segments are deleted.
+        let journal_lsn = self.journal.as_mut().map(Journal::rotate);
         let (done, result) = if wait {
             let (tx, rx) = crossbeam_channel::bounded(1);
             (Some(tx), Some(rx))
@@ -172,20 +188,139 @@ impl State {
             streams: stream_pairs(&self.streams),
             fitted: self.fitted,
             reservoir: Some(self.reservoir.view()),
+            journal_lsn,
             done,
         };
         // The stall: the copies above (at shutdown, waiting for a write in progress is not).
         let ns = t0.elapsed().as_nanos() as u64;
+        let Some(writer) = self.writer.as_mut() else {
+            return false;
+        };
         if wait {
             writer.wait_idle();
         }
         let t1 = Instant::now();
-        let submitted = writer.submit(job);
+        let submitted = writer.submit(job).is_some();
         let ns = ns + t1.elapsed().as_nanos() as u64;
         self.snapshot_stall_ns.saturating_record(ns.max(1));
         match result {
             Some(rx) => submitted && rx.recv().unwrap_or(false),
             None => submitted,
+        }
+    }
+
+    /// A snapshot request arrived: the number of the writer's job that will cover it (one is
+    /// started now if the writer is free; else the next one, started as soon as it is, which
+    /// covers every request that arrives meanwhile). 0 without a snapshot path.
+    pub(crate) fn snapshot_request(&mut self) -> u64 {
+        let Some(writer) = &self.writer else {
+            return 0;
+        };
+        let next = writer.next_job();
+        if writer.busy() {
+            self.snapshot_wanted = true;
+        } else {
+            self.snapshot(false);
+        }
+        next
+    }
+
+    /// Start the snapshot a request waits for once the writer is free, and delete the
+    /// journal segments a durable snapshot covers. Returns whether it started one.
+    pub(crate) fn poll_snapshots(&mut self) -> bool {
+        let Some(writer) = &self.writer else {
+            return false;
+        };
+        let covered = writer.durable_lsn();
+        if let Some(j) = self.journal.as_mut() {
+            if covered > 0 {
+                j.drop_before(covered);
+            }
+        }
+        if self.snapshot_wanted && !writer.busy() {
+            self.snapshot(false);
+            return true;
+        }
+        false
+    }
+
+    /// Whether request `r` is still held, on arrival and at each pass while it is: until
+    /// its stream is processed up to `min_learned_seq` (and durable in the journal); then, for
+    /// a snapshot request, until the writer's job that covers it has ended. `snapshot` is that
+    /// job (0 before it is asked for): asked for here once the stream has caught up, so the
+    /// snapshot holds the requester's samples.
+    pub(crate) fn hold(&mut self, r: &Request, snapshot: &mut u64) -> bool {
+        if self.must_wait(r, *snapshot) {
+            return true;
+        }
+        let wants = r.version == PROTOCOL_VERSION
+            && Kind::from_u32(r.kind) == Some(Kind::Snapshot)
+            && self.writer.is_some();
+        if *snapshot == 0 && wants {
+            *snapshot = self.snapshot_request();
+            return self.snapshot_pending(*snapshot);
+        }
+        false
+    }
+
+    /// Whether snapshot job `target` (0: none) has ended; its answer is then `Ok` if it or a
+    /// later one was written.
+    fn snapshot_pending(&self, target: u64) -> bool {
+        target > 0 && self.writer.as_ref().is_some_and(|w| !w.done(target))
+    }
+
+    /// Whether a journal write or flush failed (nothing since is acknowledged).
+    pub(crate) fn journal_failed(&self) -> bool {
+        self.journal.as_ref().is_some_and(Journal::failed)
+    }
+
+    /// Whether every journal record up to position `mark` is durable (true without a
+    /// journal; never after a journal write failed).
+    pub(crate) fn durable_through(&self, mark: u64) -> bool {
+        match &self.journal {
+            None => true,
+            Some(j) => !j.failed() && (mark == 0 || j.durable() >= mark),
+        }
+    }
+
+    /// Learn the journal's records after the restored snapshot, through the same path and
+    /// with the same duplicate rules as when they arrived (a restart then equals an
+    /// uninterrupted run), without journaling them again.
+    pub(crate) fn replay_journal(&mut self, records: crate::journal::Replay) {
+        let (dx, n) = (self.model.input_dim(), records.len());
+        let (mut learned, mut resets) = (0u64, 0u64);
+        let (first, last) = (records.first().map(|r| r.0), records.last().map(|r| r.0));
+        self.replaying = true;
+        for (_, record) in records {
+            match record {
+                crate::journal::segment::Record::Sample {
+                    stream,
+                    seq,
+                    values,
+                } => {
+                    if self.learn_row(stream, seq, Some(values.split_at(dx))) == Row::Learned {
+                        learned += 1;
+                    }
+                }
+                crate::journal::segment::Record::Reset => {
+                    self.model.reset();
+                    self.end_refit();
+                    self.reservoir.clear();
+                    resets += 1;
+                }
+            }
+        }
+        self.replaying = false;
+        if n > 0 {
+            tracing::info!(
+                records = n,
+                learned,
+                resets,
+                first_lsn = first,
+                last_lsn = last,
+                model_learned = self.model.learned(),
+                "replayed the journal after the snapshot"
+            );
         }
     }
 
@@ -208,6 +343,11 @@ impl State {
             evicted_streams: c.evicted_streams,
             max_basis_points: self.model.params().params().max_basis_points as u64,
             snapshots: self.writer.as_ref().map_or(0, Writer::written),
+            journal_bytes: self.journal.as_ref().map_or(0, Journal::bytes),
+            journal_records: self
+                .journal
+                .as_ref()
+                .map_or(0, Journal::records_since_snapshot),
             ..WireStats::default()
         }
     }
@@ -215,6 +355,14 @@ impl State {
     /// Everything, for a `Stats` request: the counters plus the model and request figures.
     pub(crate) fn stats(&self) -> WireStats {
         let st = self.model.stats();
+        let js = self
+            .journal
+            .as_ref()
+            .map(Journal::stats)
+            .unwrap_or(crate::journal::Stats {
+                since_last_fsync_ns: u64::MAX,
+                ..Default::default()
+            });
         WireStats {
             leaves: st.leaves as u64,
             basis_points: st.basis_points as u64,
@@ -234,6 +382,9 @@ impl State {
             snapshot_stall_p50_ns: self.snapshot_stall_ns.value_at_quantile(0.5),
             snapshot_stall_p99_ns: self.snapshot_stall_ns.value_at_quantile(0.99),
             snapshot_stall_max_ns: self.snapshot_stall_ns.max(),
+            journal_fsyncs: js.fsyncs,
+            journal_fsync_p99_ns: js.fsync_p99_ns,
+            journal_since_fsync_ns: js.since_last_fsync_ns,
             ..self.counters_only()
         }
     }
@@ -262,6 +413,14 @@ impl State {
             self.counters.duplicates = self.counters.duplicates.saturating_add(1);
             return Row::Duplicate;
         }
+        // Journaled before it is learned (not while the journal itself is replayed).
+        let mut lsn = 0;
+        if let (Some(j), Some((x, y)), false) = (self.journal.as_mut(), row, self.replaying) {
+            lsn = j
+                .append_sample(stream_id, seq, x, y)
+                .map_or(u64::MAX, |l| l + 1);
+            self.last_lsn = lsn;
+        }
         let t0 = Instant::now();
         let learned = row.is_some_and(|(x, y)| self.model.learn(x, y).is_ok());
         let ns = t0.elapsed().as_nanos() as u64;
@@ -275,6 +434,9 @@ impl State {
         }
         if stream_id != 0 {
             self.advance(stream_id, seq, ns);
+            if let Some(st) = self.streams.get_mut(&stream_id) {
+                st.lsn = st.lsn.max(lsn);
+            }
         }
         if learned {
             Row::Learned
@@ -326,9 +488,22 @@ impl State {
         }
     }
 
-    /// Whether a request must be held until its stream has been processed further.
-    pub(crate) fn must_wait(&self, r: &Request) -> bool {
-        r.stream_id != 0 && self.stream_seq(r) < r.min_learned_seq && !self.refused_at_once(r)
+    /// Whether a request must be held: until its stream has been processed up to
+    /// `min_learned_seq` and those samples are durable in the journal, or, for a snapshot
+    /// request, until `snapshot` (the writer's job that covers it) has ended.
+    pub(crate) fn must_wait(&self, r: &Request, snapshot: u64) -> bool {
+        if self.snapshot_pending(snapshot) {
+            return true;
+        }
+        r.stream_id != 0
+            && r.min_learned_seq > 0
+            && !self.refused_at_once(r)
+            && (self.stream_seq(r) < r.min_learned_seq || !self.stream_durable(r.stream_id))
+    }
+
+    /// Whether everything journaled of `stream_id` is durable.
+    fn stream_durable(&self, stream_id: u64) -> bool {
+        self.durable_through(self.streams.get(&stream_id).map_or(0, |st| st.lsn))
     }
 
     /// Whether `r` is answered with an error whatever the stream's progress (a bad version,
@@ -354,12 +529,17 @@ impl State {
 
     /// Answer `r` into `resp`, the response loaned in shared memory (default-initialised), in
     /// place.
-    pub(crate) fn answer(&mut self, r: &Request, resp: &mut Response) {
+    ///
+    /// `snapshot` is the writer's job that covers a snapshot request ([`State::snapshot_request`]):
+    /// the answer is `Ok` only if it (or a later one) was written, so the file is durable.
+    pub(crate) fn answer(&mut self, r: &Request, snapshot: u64, resp: &mut Response) {
         let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
         let stream_seq = self.stream_seq(r);
         let kind = Kind::from_u32(r.kind);
-        let snapshot_ok =
-            r.version == PROTOCOL_VERSION && kind == Some(Kind::Snapshot) && self.snapshot(false);
+        let snapshot_ok = r.version == PROTOCOL_VERSION
+            && kind == Some(Kind::Snapshot)
+            && snapshot > 0
+            && self.writer.as_ref().is_some_and(|w| w.succeeded(snapshot));
         resp.version = PROTOCOL_VERSION;
         resp.kind = r.kind;
         resp.dx = dx as u32;
@@ -389,6 +569,10 @@ impl State {
                 )),
                 Some(Kind::Stats) => Status::Ok,
                 Some(Kind::Reset) => {
+                    // Journaled, so a replay resets where the service did.
+                    if let (Some(j), false) = (self.journal.as_mut(), self.replaying) {
+                        self.last_lsn = j.append_reset().map_or(u64::MAX, |l| l + 1);
+                    }
                     self.model.reset();
                     // Nothing learned before the reset may come back with a refit.
                     self.end_refit();
@@ -447,7 +631,8 @@ impl State {
 
     /// Loan the response in shared memory, write it in place, send it. A client that died
     /// mid-request leaves a broken connection: the loan or send fails and is ignored.
-    /// `held` is how long the request waited for its stream (zero if answered on arrival).
+    /// `held` is how long the request waited for its stream (zero if answered on arrival);
+    /// `snapshot` the writer's job that covers a snapshot request (0: none).
     pub(crate) fn reply(
         &mut self,
         active: ActiveReq,
@@ -455,21 +640,24 @@ impl State {
         received: Instant,
         held: Duration,
         timed_out: bool,
+        snapshot: u64,
     ) {
         if let Ok(mut slot) = active.loan() {
-            self.fill_reply(r, received, held, timed_out, slot.payload_mut());
+            self.fill_reply(r, received, held, timed_out, snapshot, slot.payload_mut());
             let _ = slot.send();
         }
     }
 
     /// The answer to `r` (received at `received`, held for `held`; a timeout answer if
-    /// `timed_out`) into `out`, whatever the transport carries it.
+    /// `timed_out`; `snapshot` as for [`State::answer`]) into `out`, whatever the transport
+    /// carries it.
     pub(crate) fn fill_reply(
         &mut self,
         r: &Request,
         received: Instant,
         held: Duration,
         timed_out: bool,
+        snapshot: u64,
         out: &mut Response,
     ) {
         out.held_ns = held.as_nanos() as u64;
@@ -477,7 +665,7 @@ impl State {
         if timed_out {
             self.timeout_into(r, out);
         } else {
-            self.answer(r, out);
+            self.answer(r, snapshot, out);
         }
         let ns = received.elapsed().as_nanos() as u64;
         out.server_ns = ns;

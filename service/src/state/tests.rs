@@ -29,6 +29,10 @@ fn state() -> State {
         auto_fit_started: false,
         ended: None,
         params_json: String::new(),
+        journal: None,
+        replaying: false,
+        last_lsn: 0,
+        snapshot_wanted: false,
     }
 }
 
@@ -197,7 +201,7 @@ fn a_reset_abandons_a_refit_and_empties_the_reservoir() {
         kind: Kind::Reset as u32,
         ..Request::default()
     };
-    st.answer(&reset, &mut resp);
+    st.answer(&reset, 0, &mut resp);
     assert_eq!(resp.status, Status::Ok as u32);
     assert!(st.refit.is_none() && st.reservoir.len() == 0);
     assert_eq!(st.model.params().params(), &before);
@@ -206,7 +210,7 @@ fn a_reset_abandons_a_refit_and_empties_the_reservoir() {
         kind: Kind::Fit as u32,
         ..Request::default()
     };
-    st.answer(&fit, &mut resp);
+    st.answer(&fit, 0, &mut resp);
     assert_eq!(resp.status, Status::Failed as u32);
     assert!(!st.fitted);
     st.stop_refits();
@@ -224,7 +228,7 @@ fn params_pages_carry_the_json_and_bad_offsets_are_refused() {
             x: std::array::from_fn(|i| if i == 0 { got.len() as f64 } else { 0.0 }),
             ..Request::default()
         };
-        st.answer(&req, &mut resp);
+        st.answer(&req, 0, &mut resp);
         assert_eq!(resp.status, Status::Ok as u32);
         let total = resp.text_len as usize;
         let n = (total - got.len()).min(PARAMS_PAGE);
@@ -251,7 +255,7 @@ fn params_pages_carry_the_json_and_bad_offsets_are_refused() {
             x: std::array::from_fn(|i| if i == 0 { bad } else { 0.0 }),
             ..Request::default()
         };
-        st.answer(&req, &mut resp);
+        st.answer(&req, 0, &mut resp);
         assert_eq!(resp.status, Status::BadInput as u32, "offset {bad}");
     }
 }
