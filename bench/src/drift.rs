@@ -1,6 +1,6 @@
-//! `lsogp-bench drift`: a plant that changes under the learner (issue 14's drift case). The
+//! `lsogp-bench drift`: a plant that changes under the learner. The
 //! arm's forward kinematics are learned for `--before` samples, then its plant changes
-//! (`--change`, several applied together; the default is the issue's: links 30 % longer and
+//! (`--change`, several applied together; the default: links 30 % longer and
 //! the first three joints recalibrated by 0.4 rad) and `--after` more samples come from the
 //! changed arm. Every learner is tested on held-out points of the changed arm: the exact GP
 //! and LSOGP (default topology) on everything, and on the post-change samples only (a fresh

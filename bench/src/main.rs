@@ -12,7 +12,7 @@
 //!   the fit and the swap (`.hgrm`, a plot), and the nMSE with the fit against without it.
 //! - `drift` learns the arm, changes it (longer links, recalibrated joints) and learns on, and
 //!   tests on the changed arm: LSOGP and the exact GP on everything and on the post-change
-//!   samples only (issue 14's baseline).
+//!   samples only (the baseline a forgetting learner must beat).
 //! - `per-leaf` compares one global fit with a fit per leaf region of the split tree (exact
 //!   local GPs on the same partition and samples), the paper's per-leaf suggestion.
 //! - `stream` streams a synthetic 7-D → 3-D trajectory (10⁶ samples by default) through the
@@ -32,6 +32,9 @@
 //! - `soak` runs the service under two 1 kHz streams, a 1 kHz query client and a 10 Hz batch
 //!   client for a long time, kills it with SIGKILL and restarts it from its snapshot every
 //!   minute, and reports drops, probe answers after each restart, RSS and latency.
+//! - `journal` runs one service per journal policy (none, `never`, `interval:100`, `always`)
+//!   under a 1 kHz stream and a 1 kHz control loop: samples learned per second, the predict
+//!   and acknowledgement round trips, and acknowledged ingest rows per second, side by side.
 //!
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles; paced
 //! loads run on `lsogp_sim::clock::Scheduler` (catching up, not skipping); one exact GP
@@ -47,6 +50,7 @@ mod drift;
 mod exact;
 mod fit;
 mod invdyn;
+mod journal;
 mod latency;
 mod perleaf;
 mod refit;
@@ -100,6 +104,9 @@ enum Cmd {
     /// The service under load for a long time, killed and restarted from its snapshot:
     /// drops, probe answers, RSS and latency.
     Soak(soak::Args),
+    /// What the sample journal costs: learned samples per second, predict and
+    /// acknowledgement round trips and ingest throughput, one service per journal policy.
+    Journal(journal::Args),
 }
 
 /// The machine's cores (what an offline fit uses by default).
@@ -124,5 +131,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Accuracy(a) => accuracy::run(&a).map(|_| ()),
         Cmd::Report(a) => report::run(&a),
         Cmd::Soak(a) => soak::run(&a),
+        Cmd::Journal(a) => journal::run(&a),
     }
 }

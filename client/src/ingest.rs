@@ -62,10 +62,14 @@ impl Client {
     /// [`ClientError::IngestIncomplete`], which says how far it got. The service learns one row between two looks at its request ports, so
     /// queries are answered while a batch is being learned.
     ///
-    /// Acknowledged is not durable: rows learned after the service's last snapshot are lost
-    /// if it is killed. And the rule that stops a row being learned twice lives in the
-    /// service's stream table: if the ingest stream was evicted from it (`--max-streams`
-    /// newer streams since), a resent request would be learned again.
+    /// Acknowledged means durable under the service's journal policy (`--journal-fsync`):
+    /// each request is answered once its rows are in the journal and, with `always` or
+    /// `interval:MS`, flushed to disk, so a killed service restarts with them. A service
+    /// run with `--no-journal` (or without `--snapshot`) answers once the rows are learned,
+    /// and loses those after its last snapshot when it is killed. The rule that stops a row
+    /// being learned twice lives in the service's stream table: if the ingest stream was
+    /// evicted from it (`--max-streams` newer streams since), a resent request would be
+    /// learned again.
     pub fn learn_batch(&mut self, xs: &[f64], ys: &[f64]) -> Result<IngestReport, ClientError> {
         let (dx, dy) = self.dims;
         if dx == 0 || xs.len() % dx != 0 {

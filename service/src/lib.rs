@@ -124,9 +124,10 @@ impl JournalConfig {
 }
 
 /// The service's default memory budget (`--max-basis-points`): 35 000 basis points. At
-/// `r_max = 200` a model keeps at most `2 · 35 000 / 200 = 350` leaves, each a preallocated
-/// buffer of 662 496 bytes for the arm preset (`d_x = 7`, `d_y = 3`), so the model stays
-/// under about 222 MiB (`Lsogp::memory_bound`); the library's own default is unbounded.
+/// `r_max = 200` a model keeps at most `2 · 35 000 / 200 = 350` leaves, each at most a buffer
+/// of 667 320 bytes for the arm preset (`d_x = 7`, `d_y = 3`), so the model stays under
+/// 235 million bytes, 224 MiB (`Lsogp::memory_bound`, with a spare leaf and the tree's
+/// arrays); the library's own default is unbounded.
 pub const DEFAULT_MAX_BASIS_POINTS: usize = 35_000;
 
 /// Default of [`Config::max_streams`]: 4096 streams, 64 KiB of table.
@@ -407,7 +408,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // Room for every request that can be held, twice over (a client that gave up frees its
     // slot before the service's deadline for it passes), from the service's own limits (an
     // existing service keeps those it was created with), so holding one never allocates.
-    let mut deferred: Vec<(ActiveReq, Instant, Instant, u64)> = Vec::with_capacity(
+    let mut deferred: Vec<(ActiveReq, Instant, Instant, state::Wait)> = Vec::with_capacity(
         2 * query.static_config().max_clients() * wire::settings::QUERY_MAX_ACTIVE_REQUESTS,
     );
     let mut port_errors = 0u64;
@@ -440,7 +441,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     // One pass over the ports: at most one sample or ingest row, then held and new requests,
     // then up to four points of a batch. Returns whether anything was done.
     let mut pump =
-        |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant, u64)>| -> bool {
+        |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant, state::Wait)>| -> bool {
             let mut busy = false;
             if job.is_none() {
                 if let Some(active) = take(ingest_server.receive(), &mut port_errors, "ingest") {
@@ -510,11 +511,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                     st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
                 } else if !st.hold(&req, &mut snap) {
                     let (a, t0, _, _) = deferred.swap_remove(i);
-                    st.reply(a, &req, t0, now - t0, false, snap);
+                    st.reply(a, &req, t0, now - t0, false, snap.snapshot);
                     busy = true;
                 } else if now >= deferred[i].2 {
                     let (a, t0, _, _) = deferred.swap_remove(i);
-                    st.reply(a, &req, t0, now - t0, true, snap);
+                    st.reply(a, &req, t0, now - t0, true, snap.snapshot);
                 } else {
                     deferred[i].3 = snap;
                     i += 1;
@@ -524,9 +525,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 busy = true;
                 let t0 = Instant::now();
                 let req = *active.payload();
-                let mut snap = 0;
+                let mut snap = state::Wait::default();
                 if !st.hold(&req, &mut snap) {
-                    st.reply(active, &req, t0, Duration::ZERO, false, snap);
+                    st.reply(active, &req, t0, Duration::ZERO, false, snap.snapshot);
                 } else {
                     deferred.push((active, t0, t0 + hold_limit(&req), snap));
                 }

@@ -45,7 +45,7 @@ struct ServeArgs {
     /// model makes room by merging its coldest leaf into its sibling (TOML `reclaim`), so it
     /// keeps learning new regions in bounded memory. 0: unbounded. Default: the TOML's
     /// `max-basis-points` if it sets one, else 35 000 (at `r_max = 200` and the arm preset,
-    /// a model of at most about 222 MiB; see service/README.md); the paper's tree
+    /// a model of at most 224 MiB; see service/README.md); the paper's tree
     /// (`topology = "tree"`) takes no budget. A model restored from a snapshot keeps the
     /// budget it was saved with (a warning says so when it differs).
     #[arg(long, value_name = "N")]

@@ -439,10 +439,11 @@ impl Refit {
     }
 }
 
-/// Put the calling thread at the lowest scheduling priority (nice 19): a fit keeps a core
-/// busy for seconds, and on a machine with few cores the learning thread's wake-ups would
-/// otherwise wait behind it. Best effort: a failure leaves the priority as it was.
-fn lower_priority() {
+/// Put the calling thread at the lowest scheduling priority (nice 19): a fit (or a snapshot's
+/// encoding) keeps a core busy for seconds, and on a machine with few cores the learning
+/// thread's wake-ups would otherwise wait behind it. Best effort: a failure leaves the
+/// priority as it was.
+pub(crate) fn lower_priority() {
     #[cfg(target_os = "linux")]
     // SAFETY: setpriority with `who = 0` changes the calling thread's nice value on Linux (each
     // thread has its own); it reads and writes no memory of ours.

@@ -74,7 +74,12 @@ impl Writer {
         let p = Arc::clone(&progress);
         let thread = std::thread::Builder::new()
             .name("lsogp-snapshot".into())
-            .spawn(move || write_loop(&path, &rx, &p))?;
+            .spawn(move || {
+                // Waking the writer must not preempt the learning thread (on two cores the
+                // scheduler otherwise runs the woken encoder in its place for a time slice).
+                crate::refit::lower_priority();
+                write_loop(&path, &rx, &p)
+            })?;
         Ok(Self {
             jobs: Some(jobs),
             progress,
@@ -191,4 +196,19 @@ fn write_loop(path: &std::path::Path, rx: &Receiver<(u64, Job)>, p: &Progress) {
             let _ = done.send(ok);
         }
     }
+}
+
+/// CPU time the calling thread has used, ns (0 where the clock is unavailable): the learning
+/// thread's work for a snapshot, apart from the time it was preempted.
+pub(crate) fn thread_cpu_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into `t`, which lives for the call.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    if rc != 0 {
+        return 0;
+    }
+    (t.tv_sec as u64).saturating_mul(1_000_000_000) + t.tv_nsec as u64
 }

@@ -45,7 +45,13 @@ const HELD_MAX: usize = 1024;
 
 /// A held query: the query, its request, when it arrived, its deadline, and for a snapshot
 /// request the writer's job that covers it (0: none).
-type Held = (zenoh::query::Query, Request, Instant, Instant, u64);
+type Held = (
+    zenoh::query::Query,
+    Request,
+    Instant,
+    Instant,
+    crate::state::Wait,
+);
 
 /// A query on `lsogp/N/batch`, decoded.
 pub(crate) struct ZenohBatch {
@@ -214,7 +220,7 @@ impl ZenohPorts {
             self.held[i].4 = snap;
             if !held || now >= deadline {
                 let (q, req, t0, _, snap) = self.held.swap_remove(i);
-                self.answer(st, &q, &req, (t0, now - t0), held, snap);
+                self.answer(st, &q, &req, (t0, now - t0), held, snap.snapshot);
                 busy = true;
             } else {
                 i += 1;
@@ -234,16 +240,16 @@ impl ZenohPorts {
                 );
                 continue;
             };
-            let mut snap = 0;
+            let mut snap = crate::state::Wait::default();
             let held = st.hold(&req, &mut snap);
             if held && self.held.len() < HELD_MAX {
                 let deadline = t0 + crate::hold_limit(&req);
                 self.held.push((q, req, t0, deadline, snap));
             } else if held {
                 // As many held as the service keeps room for: no more waiting.
-                self.answer(st, &q, &req, (t0, Duration::ZERO), true, snap);
+                self.answer(st, &q, &req, (t0, Duration::ZERO), true, snap.snapshot);
             } else {
-                self.answer(st, &q, &req, (t0, Duration::ZERO), false, snap);
+                self.answer(st, &q, &req, (t0, Duration::ZERO), false, snap.snapshot);
             }
         }
         busy |= self.pump_batch(st);

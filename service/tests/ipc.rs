@@ -577,7 +577,7 @@ fn a_corrupt_snapshot_is_refused_by_name_and_left_as_it_was() {
     assert!(svc.terminate().success());
     let mode = std::fs::metadata(&snap).unwrap().permissions().mode() & 0o777;
     assert_eq!(mode, 0o600, "snapshot mode {mode:o}");
-    // Eight bytes overwritten in the middle, as the reproduction did.
+    // Eight bytes overwritten in the middle, as a hostile client's reproduction did.
     let mut bytes = std::fs::read(&snap).unwrap();
     let mid = bytes.len() / 2;
     for b in &mut bytes[mid..mid + 8] {

@@ -1,4 +1,4 @@
-//! Plant changes (issue 14): a robot that changes under the learner. A run may change its
+//! Plant changes: a robot that changes under the learner. A run may change its
 //! plant once, at a given iteration ([`crate::runner::Plan::change`]); the goal in force is
 //! then replaced by a new one, and the run reports how the learner coped with it
 //! ([`AfterChange`]).

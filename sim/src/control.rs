@@ -90,7 +90,7 @@ pub trait Task {
     fn goal(&self) -> DVec3;
     /// Replace the goal (used by long runs that chain goals).
     fn set_goal(&mut self, goal: DVec3);
-    /// Change the plant (issue 14's drift experiments); a change the plant has no part for is
+    /// Change the plant (the drift experiments); a change the plant has no part for is
     /// refused.
     fn change(&mut self, c: PlantChange) -> Result<(), ChangeError>;
 }

@@ -1,4 +1,4 @@
-//! Prior means for the plants (issue 14): a rough model the learner starts from
+//! Prior means for the plants: a rough model the learner starts from
 //! ([`lsogp::WithPrior`]). [`NominalArm`] is the spiral arm's forward kinematics with
 //! deliberately wrong link lengths, what a robot's datasheet gives before calibration.
 

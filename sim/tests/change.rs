@@ -1,4 +1,4 @@
-//! Plant changes (issue 14): a run changes its plant at the given iteration, replaces the goal,
+//! Plant changes: a run changes its plant at the given iteration, replaces the goal,
 //! and reports the goal that followed the change; the changed plant's Jacobian is the one the
 //! error is measured against; changes a plant has no part for are refused, before the run on
 //! the command line.

@@ -5,18 +5,18 @@
 //!
 //! - **Files.** A folder (`--journal PATH`, by default `SNAPSHOT.journal` beside the
 //!   snapshot) of segments, each named by the log sequence number (LSN) of its first record
-//!   (format in [`segment`]). Records are numbered consecutively from the journal's creation.
+//!   (format in `segment.rs`). Records are numbered consecutively from the journal's creation.
 //! - **Appending** (the learning thread): one `write` of one record per sample, to the
 //!   current segment, before the sample is learned. It never waits for the disk.
 //! - **Durability** ([`Fsync`], `--journal-fsync`): a helper thread calls `fdatasync` on the
 //!   segments written since its last call: at once after each append with `always` (group
 //!   commit: one call covers every record appended before it started), every `MS` with
-//!   `interval:MS`, never with `never`. [`Journal::durable`] is the LSN below which every
+//!   `interval:MS`, never with `never`. `Journal::durable` is the LSN below which every
 //!   record is on disk (with `never`: handed to the kernel). Acknowledgements wait for it.
-//! - **Snapshots.** A snapshot records the LSN it covers ([`Journal::rotate`] starts a new
-//!   segment there); once the snapshot is durable, [`Journal::drop_before`] deletes the
+//! - **Snapshots.** A snapshot records the LSN it covers (`Journal::rotate` starts a new
+//!   segment there); once the snapshot is durable, `Journal::drop_before` deletes the
 //!   segments it covers, so the disk holds one snapshot plus the samples since.
-//! - **Restart** ([`Journal::open`]): the segments are read back; a record cut short at the
+//! - **Restart** (`Journal::open`): the segments are read back; a record cut short at the
 //!   end of the last segment (a torn write) is truncated with a warning naming the offset; a
 //!   bad record anywhere else refuses the start (the files are left untouched) unless
 //!   `recover` is set, which keeps the valid prefix and moves the rest aside into

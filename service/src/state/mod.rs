@@ -158,6 +158,16 @@ impl GapLog {
     }
 }
 
+/// What a held request waits for, kept with it from pass to pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct Wait {
+    /// The writer's job whose snapshot answers it (0: none asked for yet).
+    pub(crate) snapshot: u64,
+    /// The journal position (the LSN after a record) that must be durable before it is
+    /// answered (0: none pinned yet).
+    pub(crate) mark: u64,
+}
+
 impl State {
     /// Snapshot the model as it is now: a copy-on-write copy of it, the stream table and a
     /// view of the reservoir go to the writer thread, which encodes and writes them (see
@@ -174,6 +184,7 @@ impl State {
         }
         self.snapshot_wanted = false;
         let t0 = Instant::now();
+        let cpu0 = crate::writer::thread_cpu_ns();
         // The journal goes on in a new segment from here: the snapshot covers every record
         // before it, and once it is durable the older segments are deleted.
         let journal_lsn = self.journal.as_mut().map(Journal::rotate);
@@ -203,6 +214,13 @@ impl State {
         let submitted = writer.submit(job).is_some();
         let ns = ns + t1.elapsed().as_nanos() as u64;
         self.snapshot_stall_ns.saturating_record(ns.max(1));
+        // Wall time counts the time this thread was preempted too; its CPU time is the work.
+        let cpu_ns = crate::writer::thread_cpu_ns().saturating_sub(cpu0);
+        tracing::info!(
+            stall_us = ns / 1000,
+            cpu_us = cpu_ns / 1000,
+            "snapshot handed to the writer"
+        );
         match result {
             Some(rx) => submitted && rx.recv().unwrap_or(false),
             None => submitted,
@@ -246,19 +264,20 @@ impl State {
 
     /// Whether request `r` is still held, on arrival and at each pass while it is: until
     /// its stream is processed up to `min_learned_seq` (and durable in the journal); then, for
-    /// a snapshot request, until the writer's job that covers it has ended. `snapshot` is that
-    /// job (0 before it is asked for): asked for here once the stream has caught up, so the
-    /// snapshot holds the requester's samples.
-    pub(crate) fn hold(&mut self, r: &Request, snapshot: &mut u64) -> bool {
-        if self.must_wait(r, *snapshot) {
+    /// a snapshot request, until the writer's job that covers it has ended. `w` is what the
+    /// request waits for, kept with it between passes (see [`Wait`]): the snapshot job is
+    /// asked for here once the stream has caught up, so the snapshot holds the requester's
+    /// samples.
+    pub(crate) fn hold(&mut self, r: &Request, w: &mut Wait) -> bool {
+        if self.must_wait(r, w) {
             return true;
         }
         let wants = r.version == PROTOCOL_VERSION
             && Kind::from_u32(r.kind) == Some(Kind::Snapshot)
             && self.writer.is_some();
-        if *snapshot == 0 && wants {
-            *snapshot = self.snapshot_request();
-            return self.snapshot_pending(*snapshot);
+        if w.snapshot == 0 && wants {
+            w.snapshot = self.snapshot_request();
+            return self.snapshot_pending(w.snapshot);
         }
         false
     }
@@ -491,19 +510,27 @@ impl State {
     /// Whether a request must be held: until its stream has been processed up to
     /// `min_learned_seq` and those samples are durable in the journal, or, for a snapshot
     /// request, until `snapshot` (the writer's job that covers it) has ended.
-    pub(crate) fn must_wait(&self, r: &Request, snapshot: u64) -> bool {
-        if self.snapshot_pending(snapshot) {
+    ///
+    /// The journal position the request waits for is pinned in `w.mark` the first time the
+    /// stream is seen processed up to `min_learned_seq`: the stream's last record then, at
+    /// or after the one of that seq. Pinned, it does not move on with the samples the stream
+    /// sends meanwhile, so a stream that never pauses is answered at the first flush that
+    /// covers it (compared with the stream's latest record at each pass, it would wait until
+    /// a flush happened to end with no sample of the stream after it).
+    pub(crate) fn must_wait(&self, r: &Request, w: &mut Wait) -> bool {
+        if self.snapshot_pending(w.snapshot) {
             return true;
         }
-        r.stream_id != 0
-            && r.min_learned_seq > 0
-            && !self.refused_at_once(r)
-            && (self.stream_seq(r) < r.min_learned_seq || !self.stream_durable(r.stream_id))
-    }
-
-    /// Whether everything journaled of `stream_id` is durable.
-    fn stream_durable(&self, stream_id: u64) -> bool {
-        self.durable_through(self.streams.get(&stream_id).map_or(0, |st| st.lsn))
+        if r.stream_id == 0 || r.min_learned_seq == 0 || self.refused_at_once(r) {
+            return false;
+        }
+        if self.stream_seq(r) < r.min_learned_seq {
+            return true;
+        }
+        if w.mark == 0 {
+            w.mark = self.streams.get(&r.stream_id).map_or(0, |st| st.lsn);
+        }
+        !self.durable_through(w.mark)
     }
 
     /// Whether `r` is answered with an error whatever the stream's progress (a bad version,
