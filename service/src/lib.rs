@@ -550,6 +550,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             if let Some(z) = zenoh_ports.as_mut() {
                 busy |= z.pump(st);
             }
+            // The journal's records go to disk in one write per pass; while an ingest request
+            // is being learned and no answer waits, in one write per request (or per 64 KiB).
+            if job.is_none() || !deferred.is_empty() {
+                st.journal_write_out();
+            }
             busy
         };
     let mut housekeeping = |st: &mut State| {

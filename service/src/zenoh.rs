@@ -212,6 +212,10 @@ impl ZenohPorts {
                 }
             }
         }
+        if !self.held.is_empty() {
+            // Held answers may wait for records still in the journal's buffer.
+            st.journal_write_out();
+        }
         let mut i = 0;
         while i < self.held.len() {
             let now = Instant::now();

@@ -203,3 +203,78 @@ fn a_snapshot_request_is_answered_once_the_file_is_durable_and_covers_the_journa
     let _ = std::fs::remove_file(&snap);
     let _ = std::fs::remove_dir_all(&journal);
 }
+
+#[test]
+fn an_acknowledged_ingest_survives_a_kill_right_after_it_under_every_policy() {
+    let _w = watchdog(240);
+    let data = samples(1200, 44);
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for (x, y) in &data {
+        xs.extend_from_slice(x);
+        ys.extend_from_slice(y);
+    }
+    // The same rows in process, with the service's parameters.
+    let mut local = LocalLearner::new(
+        Params {
+            max_basis_points: lsogp_service::DEFAULT_MAX_BASIS_POINTS,
+            ..Params::arm()
+        }
+        .check()
+        .unwrap(),
+    );
+    for (x, y) in &data {
+        local.learn(x, y).unwrap();
+    }
+    for policy in ["always", "interval:100", "never"] {
+        let tag = policy.replace(':', "-");
+        let snap = std::env::temp_dir().join(format!(
+            "lsogp-test-{}-journal-ingest-{tag}.snap",
+            std::process::id()
+        ));
+        let journal = std::path::PathBuf::from(format!("{}.journal", snap.display()));
+        let _ = std::fs::remove_file(&snap);
+        let _ = std::fs::remove_dir_all(&journal);
+        let name = format!("lsogp-test-{}-journal-ingest-{tag}", std::process::id());
+        // No snapshot but the one at start: only the journal holds the rows.
+        let args = [
+            "--snapshot",
+            snap.to_str().unwrap(),
+            "--snapshot-every",
+            "0",
+            "--journal-fsync",
+            policy,
+        ];
+        let mut svc = Service::start_with(&name, &args);
+        let mut c = svc.client();
+        let report = c.learn_batch(&xs, &ys).unwrap();
+        assert_eq!(report.rows, data.len() as u64, "{policy}");
+        // Acknowledged: a SIGKILL right after it loses none of the rows.
+        svc.kill9();
+        drop(c);
+        let svc = Service::start_with(&name, &args);
+        let mut c = svc.client();
+        let mut e = Estimate::new(7, 3);
+        let mut want = Estimate::new(7, 3);
+        for (i, (x, _)) in samples(10, 45).iter().enumerate() {
+            c.jacobian(x, None, &mut e).unwrap();
+            assert_eq!(
+                c.last_response().learned_total,
+                data.len() as u64,
+                "{policy}"
+            );
+            local.jacobian(x, None, &mut want).unwrap();
+            for (got, want) in [
+                (&e.mean, &want.mean),
+                (&e.var, &want.var),
+                (&e.jacobian, &want.jacobian),
+                (&e.var_grad, &want.var_grad),
+            ] {
+                assert_eq!(bits(got), bits(want), "{policy}, probe {i}");
+            }
+        }
+        drop(c);
+        drop(svc);
+        let _ = std::fs::remove_file(&snap);
+        let _ = std::fs::remove_dir_all(&journal);
+    }
+}

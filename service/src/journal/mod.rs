@@ -6,8 +6,13 @@
 //! - **Files.** A folder (`--journal PATH`, by default `SNAPSHOT.journal` beside the
 //!   snapshot) of segments, each named by the log sequence number (LSN) of its first record
 //!   (format in `segment.rs`). Records are numbered consecutively from the journal's creation.
-//! - **Appending** (the learning thread): one `write` of one record per sample, to the
-//!   current segment, before the sample is learned. It never waits for the disk.
+//! - **Appending** (the learning thread): each sample's record is encoded into a buffer
+//!   before the sample is learned, and the buffer goes to the current segment in one `write`
+//!   ([`Journal::write_out`]): when the service loop asks for it (after each pass, except
+//!   while an ingest request is being learned with nobody else waiting, so a 256-row request
+//!   is one `write`, not 256), when the buffer is full ([`OUT_BYTES`]), and before a rotation.
+//!   It never waits for the disk. A record still in the buffer is not durable, so nothing
+//!   acknowledged is lost when a crash loses the buffer.
 //! - **Durability** ([`Fsync`], `--journal-fsync`): a helper thread calls `fdatasync` on the
 //!   segments written since its last call: at once after each append with `always` (group
 //!   commit: one call covers every record appended before it started), every `MS` with
@@ -128,6 +133,10 @@ pub enum JournalError {
     },
 }
 
+/// Bytes of records the journal buffers before it writes them out on its own (a 256-row
+/// ingest request of the arm preset, `d_x + d_y = 10`, is about 29 KiB).
+pub(crate) const OUT_BYTES: usize = 64 * 1024;
+
 /// A record read back at start: its LSN and contents.
 pub(crate) type Replay = Vec<(u64, Record)>;
 
@@ -143,6 +152,10 @@ pub(crate) struct Journal {
     next: u64,
     /// Encoding scratch (one record; allocated once).
     buf: Vec<u8>,
+    /// Records encoded but not yet written to the segment (at most [`OUT_BYTES`] and one
+    /// record; allocated once), and the LSN after the last record written.
+    out: Vec<u8>,
+    written: u64,
     /// Live segments (first LSN, bytes), oldest first.
     segments: Vec<(u64, u64)>,
     /// The LSN the last snapshot covers.
@@ -266,6 +279,8 @@ impl Journal {
             segment: next,
             next,
             buf: Vec::with_capacity(segment::FRAME + 17 + 8 * (dx + dy)),
+            out: Vec::with_capacity(OUT_BYTES + segment::FRAME + 17 + 8 * (dx + dy)),
+            written: next,
             segments,
             snapshot_lsn: from,
             failed: false,
@@ -300,22 +315,40 @@ impl Journal {
         self.write()
     }
 
+    /// Buffer the encoded record; returns its LSN.
     fn write(&mut self) -> Option<u64> {
         if self.failed {
             return None;
         }
-        if let Err(e) = (&*self.file).write_all(&self.buf) {
-            tracing::error!(dir = %self.dir.display(), error = %e, "journal write failed: samples from now on are learned but never acknowledged");
-            self.failed = true;
-            return None;
+        if self.out.len() + self.buf.len() > OUT_BYTES {
+            self.write_out();
         }
+        self.out.extend_from_slice(&self.buf);
         let lsn = self.next;
         self.next += 1;
-        if let Some(s) = self.segments.last_mut() {
-            s.1 += self.buf.len() as u64;
-        }
-        self.sync.appended(self.next);
         Some(lsn)
+    }
+
+    /// Write the buffered records to the segment, in one `write`, and tell the flushing
+    /// thread (under `never` they count as durable from here). A failed write is logged;
+    /// nothing appended from then on is acknowledged.
+    pub(crate) fn write_out(&mut self) {
+        if self.out.is_empty() {
+            return;
+        }
+        if !self.failed {
+            if let Err(e) = (&*self.file).write_all(&self.out) {
+                tracing::error!(dir = %self.dir.display(), error = %e, "journal write failed: samples from now on are learned but never acknowledged");
+                self.failed = true;
+            } else {
+                if let Some(s) = self.segments.last_mut() {
+                    s.1 += self.out.len() as u64;
+                }
+                self.written = self.next;
+                self.sync.appended(self.written);
+            }
+        }
+        self.out.clear();
     }
 
     /// Every record below this LSN is durable under the policy.
@@ -337,6 +370,8 @@ impl Journal {
     /// Start a new segment at the next LSN (a snapshot is being taken there); returns that
     /// LSN. The old segment is flushed by the helper before it reports anything after it.
     pub(crate) fn rotate(&mut self) -> u64 {
+        // The old segment's records go to it first.
+        self.write_out();
         if self.failed || self.segment == self.next {
             return self.next;
         }
@@ -389,6 +424,14 @@ impl Journal {
     /// service sleeping with acknowledgements held).
     pub(crate) fn set_waker(&mut self, w: Arc<crate::wake::Waker>) {
         self.sync.set_waker(w);
+    }
+}
+
+impl Drop for Journal {
+    /// What is buffered is written out (a service that stops cleanly leaves every record
+    /// it learned in its journal; its flushing thread flushes them as it stops).
+    fn drop(&mut self) {
+        self.write_out();
     }
 }
 
@@ -574,6 +617,37 @@ mod tests {
             );
             let _ = std::fs::remove_dir_all(&d);
         }
+    }
+
+    #[test]
+    fn records_are_buffered_and_durable_only_once_written_out() {
+        let d = dir("buffer");
+        let (mut j, _) = Journal::open(&d, 2, 1, Some(0), Fsync::Never, false).unwrap();
+        let seg = d.join(segment::file_name(0));
+        let len = || std::fs::metadata(&seg).unwrap().len();
+        let (empty, rec) = (len(), (segment::FRAME + 17 + 24) as u64);
+        for i in 1..=3 {
+            let (x, y) = sample(i);
+            j.append_sample(7, i, &x, &y).unwrap();
+        }
+        assert_eq!((j.durable(), len()), (0, empty), "buffered, not written");
+        j.write_out();
+        assert_eq!((j.durable(), len()), (3, empty + 3 * rec));
+        assert_eq!(j.bytes(), empty + 3 * rec);
+        // A full buffer is written out on its own, whole records only.
+        let n = OUT_BYTES as u64 / rec + 1;
+        for i in 4..4 + n {
+            let (x, y) = sample(i);
+            j.append_sample(7, i, &x, &y).unwrap();
+        }
+        let durable = j.durable();
+        assert!(durable > 3 && durable < 3 + n, "{durable}");
+        assert_eq!(len(), empty + durable * rec);
+        // Dropped (a clean stop), the rest is written too.
+        drop(j);
+        let (_, replay) = Journal::open(&d, 2, 1, Some(0), Fsync::Never, false).unwrap();
+        assert_eq!(seqs(&replay), (1..4 + n).collect::<Vec<_>>());
+        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]

@@ -288,6 +288,14 @@ impl State {
         target > 0 && self.writer.as_ref().is_some_and(|w| !w.done(target))
     }
 
+    /// Write the journal's buffered records to its segment (see `Journal::write_out`): what
+    /// a held answer waits for must be written before it can be flushed.
+    pub(crate) fn journal_write_out(&mut self) {
+        if let Some(j) = self.journal.as_mut() {
+            j.write_out();
+        }
+    }
+
     /// Whether a journal write or flush failed (nothing since is acknowledged).
     pub(crate) fn journal_failed(&self) -> bool {
         self.journal.as_ref().is_some_and(Journal::failed)
