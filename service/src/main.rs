@@ -60,17 +60,19 @@ struct ServeArgs {
     snapshot: Option<std::path::PathBuf>,
     /// The sample journal's folder: every sample accepted is appended there before it is
     /// learned, and a restart replays what the last snapshot does not hold (default, with
-    /// `--snapshot PATH`: `PATH.journal`). Needs `--snapshot`.
+    /// `--snapshot PATH`: `PATH.journal`; the `--config` key `journal` sets it too, the flag
+    /// wins). Needs `--snapshot`.
     #[arg(long, value_name = "DIR", requires = "snapshot")]
     journal: Option<std::path::PathBuf>,
     /// When the journal is flushed to disk, and so when acknowledgements (ingest answers,
     /// `min_learned_seq` answers) are sent: `always` (after each flush, one flush covering
     /// every record appended before it), `interval:MS` (every MS milliseconds, 1–60000),
     /// `never` (once written to the kernel: a service crash loses nothing, a machine crash
-    /// what the kernel had not written).
-    #[arg(long, value_name = "POLICY", default_value = "interval:100",
+    /// what the kernel had not written). Default `interval:100`; the `--config` key
+    /// `journal-fsync` sets it too, the flag wins.
+    #[arg(long, value_name = "POLICY",
           value_parser = str::parse::<lsogp_service::journal::Fsync>)]
-    journal_fsync: lsogp_service::journal::Fsync,
+    journal_fsync: Option<lsogp_service::journal::Fsync>,
     /// Start despite a corrupt journal: keep the records before the bad one and move the
     /// rest aside (`SEGMENT.seg.corrupt-OFFSET`, never deleted).
     #[arg(long)]
@@ -413,6 +415,39 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
 
 /// The model's budget: `--max-basis-points` if given, else the TOML's if it sets one, else
 /// [`lsogp_service::DEFAULT_MAX_BASIS_POINTS`] (none on the paper's tree, which takes none).
+/// The longest `--snapshot-every`: a day.
+const MAX_SNAPSHOT_EVERY_S: f64 = 86_400.0;
+
+/// The service's own keys in a `--config` file, beside the learner's parameters.
+#[derive(Debug, Default, PartialEq)]
+struct JournalKeys {
+    /// `journal = "DIR"`.
+    dir: Option<std::path::PathBuf>,
+    /// `journal-fsync = "always" | "interval:MS" | "never"`.
+    fsync: Option<lsogp_service::journal::Fsync>,
+}
+
+/// Read `journal` and `journal-fsync` from a config file's keys, refusing a bad value by key
+/// and value.
+fn journal_keys(keys: &toml::Table) -> Result<JournalKeys> {
+    let text = |key: &str| -> Result<Option<&str>> {
+        keys.get(key)
+            .map(|v| {
+                v.as_str()
+                    .with_context(|| format!("key {key} = {v}: must be a string"))
+            })
+            .transpose()
+    };
+    let dir = text("journal")?.map(std::path::PathBuf::from);
+    let fsync = text("journal-fsync")?
+        .map(|s| {
+            s.parse::<lsogp_service::journal::Fsync>()
+                .map_err(|e| anyhow::anyhow!("key journal-fsync = \"{s}\": {e}"))
+        })
+        .transpose()?;
+    Ok(JournalKeys { dir, fsync })
+}
+
 fn resolve_budget(params: &Params, flag: Option<usize>, in_toml: bool) -> usize {
     match flag {
         Some(n) => n,
@@ -542,7 +577,7 @@ fn main() -> Result<()> {
         return ctl(&name, Duration::from_millis(timeout_ms), op);
     }
     let a = cli.serve;
-    let (mut params, budget_in_toml) = match &a.config {
+    let (mut params, budget_in_toml, toml_journal) = match &a.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
@@ -550,11 +585,12 @@ fn main() -> Result<()> {
                 format!("{}: not a valid learner configuration", path.display())
             })?;
             let keys = toml::from_str::<toml::Table>(&text).unwrap_or_default();
-            (p, keys.contains_key("max-basis-points"))
+            let journal = journal_keys(&keys).with_context(|| format!("{}", path.display()))?;
+            (p, keys.contains_key("max-basis-points"), journal)
         }
         None => match a.preset {
-            Preset::Mecanum => (Params::mecanum(), false),
-            Preset::Arm => (Params::arm(), false),
+            Preset::Mecanum => (Params::mecanum(), false, JournalKeys::default()),
+            Preset::Arm => (Params::arm(), false, JournalKeys::default()),
         },
     };
     params.max_basis_points = resolve_budget(&params, a.max_basis_points, budget_in_toml);
@@ -562,18 +598,32 @@ fn main() -> Result<()> {
     if a.fit_after.is_some() && a.reservoir < 2 {
         bail!("--fit-after needs a reservoir of at least 2 samples (--reservoir)");
     }
-    if !(a.snapshot_every.is_finite() && a.snapshot_every >= 0.0) {
-        bail!("--snapshot-every must be a non-negative number of seconds");
-    }
+    let snapshot_every = match Duration::try_from_secs_f64(a.snapshot_every) {
+        Ok(d) if a.snapshot_every <= MAX_SNAPSHOT_EVERY_S => (!d.is_zero()).then_some(d),
+        _ => bail!(
+            "--snapshot-every {}: must be a number of seconds from 0 to {MAX_SNAPSHOT_EVERY_S}",
+            a.snapshot_every
+        ),
+    };
     let zenoh = a.zenoh();
-    let journal = match (&a.snapshot, &a.journal, a.no_journal) {
+    if let (Some(d), None) = (&toml_journal.dir, &a.snapshot) {
+        bail!(
+            "key journal = \"{}\" needs --snapshot (the journal holds what the snapshot does not)",
+            d.display()
+        );
+    }
+    let dir = a.journal.as_ref().or(toml_journal.dir.as_ref());
+    let journal = match (&a.snapshot, dir, a.no_journal) {
         (Some(_), _, true) | (None, _, _) => None,
         (Some(snap), dir, false) => {
             let mut j = lsogp_service::JournalConfig::beside(snap);
             if let Some(d) = dir {
                 j.dir = d.clone();
             }
-            j.fsync = a.journal_fsync;
+            j.fsync = a
+                .journal_fsync
+                .or(toml_journal.fsync)
+                .unwrap_or(lsogp_service::journal::DEFAULT_FSYNC);
             j.recover = a.journal_recover;
             Some(j)
         }
@@ -592,7 +642,7 @@ fn main() -> Result<()> {
         name: a.name,
         params,
         snapshot: a.snapshot,
-        snapshot_every: (a.snapshot_every > 0.0).then(|| Duration::from_secs_f64(a.snapshot_every)),
+        snapshot_every,
         max_streams: a.max_streams,
         capacity: lsogp_client::wire::settings::Capacity {
             max_clients: a.max_clients,
@@ -612,4 +662,44 @@ fn main() -> Result<()> {
     let stop = AtomicBool::new(false);
     lsogp_service::run(&cfg, &stop)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use lsogp_service::journal::Fsync;
+
+    fn keys(text: &str) -> Result<JournalKeys> {
+        journal_keys(&toml::from_str::<toml::Table>(text).unwrap())
+    }
+
+    #[test]
+    fn journal_keys_are_read_from_the_config_and_bad_values_refused_by_key_and_value() {
+        assert_eq!(keys("r-max = 50").unwrap(), JournalKeys::default());
+        let k = keys("journal = \"/tmp/j\"\njournal-fsync = \"always\"").unwrap();
+        assert_eq!(k.dir, Some("/tmp/j".into()));
+        assert_eq!(k.fsync, Some(Fsync::Always));
+        assert_eq!(
+            keys("journal-fsync = \"interval:250\"").unwrap().fsync,
+            Some(Fsync::Interval(Duration::from_millis(250)))
+        );
+        for (text, key, value) in [
+            (
+                "journal-fsync = \"sometimes\"",
+                "journal-fsync",
+                "sometimes",
+            ),
+            (
+                "journal-fsync = \"interval:0\"",
+                "journal-fsync",
+                "interval:0",
+            ),
+            ("journal-fsync = 100", "journal-fsync", "100"),
+            ("journal = 3", "journal", "3"),
+        ] {
+            let e = format!("{:#}", keys(text).unwrap_err());
+            assert!(e.contains(key) && e.contains(value), "{text}: {e}");
+        }
+    }
 }

@@ -419,6 +419,60 @@ fn config_file_and_ctl_stats() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nu"));
+    // A period too long for a duration is refused by flag and value, not a panic.
+    let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args([
+            "--name",
+            &format!("{name}-every"),
+            "--snapshot-every",
+            "1e20",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("--snapshot-every 100000000000000000000"),
+        "{err}"
+    );
+    // The journal's keys in the config: its folder and its policy (`never`: no flush).
+    let dir = std::env::temp_dir().join(format!("lsogp-test-{}-cfg-journal", std::process::id()));
+    let snap = std::env::temp_dir().join(format!("lsogp-test-{}-cfg.snap", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_file(&snap);
+    std::fs::write(
+        &cfg,
+        format!(
+            "input-dim = 5\noutput-dim = 2\njournal = \"{}\"\njournal-fsync = \"never\"\n",
+            dir.display()
+        ),
+    )
+    .unwrap();
+    let jname = format!("{name}-journal");
+    let child = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["--name", &jname, "--config", cfg.to_str().unwrap()])
+        .args(["--snapshot", snap.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _svc = Service {
+        child,
+        name: jname.clone(),
+        reaped: false,
+    };
+    let mut c = Client::connect(&jname, Duration::from_secs(5)).unwrap();
+    let seq = c.learn(&[0.1, 0.2, 0.3, 0.4, 0.5], &[1.0, 2.0]).unwrap();
+    c.predict(&[0.1, 0.2, 0.3, 0.4, 0.5], Some(seq), &mut e)
+        .unwrap();
+    let j = ctl_json(&jname, &["stats"]);
+    assert_eq!(j["journal"]["records"], 1, "{j}");
+    assert_eq!(j["journal"]["fsyncs"], 0, "{j}");
+    assert!(std::fs::read_dir(&dir).unwrap().count() >= 1);
+    drop(c);
+    drop(_svc);
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_file(&snap);
     let _ = std::fs::remove_file(&cfg);
 }
 

@@ -8,9 +8,9 @@
 //!   (format in `segment.rs`). Records are numbered consecutively from the journal's creation.
 //! - **Appending** (the learning thread): each sample's record is encoded into a buffer
 //!   before the sample is learned, and the buffer goes to the current segment in one `write`
-//!   ([`Journal::write_out`]): when the service loop asks for it (after each pass, except
+//!   (`Journal::write_out`): when the service loop asks for it (after each pass, except
 //!   while an ingest request is being learned with nobody else waiting, so a 256-row request
-//!   is one `write`, not 256), when the buffer is full ([`OUT_BYTES`]), and before a rotation.
+//!   is one `write`, not 256), when the buffer is full (`OUT_BYTES`), and before a rotation.
 //!   It never waits for the disk. A record still in the buffer is not durable, so nothing
 //!   acknowledged is lost when a crash loses the buffer.
 //! - **Durability** ([`Fsync`], `--journal-fsync`): a helper thread calls `fdatasync` on the
