@@ -67,8 +67,8 @@ struct ServeArgs {
     /// When the journal is flushed to disk, and so when acknowledgements (ingest answers,
     /// `min_learned_seq` answers) are sent: `always` (after each flush, one flush covering
     /// every record appended before it), `interval:MS` (every MS milliseconds, 1–60000),
-    /// `never` (once written to the kernel: a service crash loses nothing, a machine crash
-    /// what the kernel had not written). Default `interval:100`; the `--config` key
+    /// `never` (once written to the kernel: a service crash loses nothing acknowledged, a
+    /// machine crash what the kernel had not written). Default `interval:100`; the `--config` key
     /// `journal-fsync` sets it too, the flag wins.
     #[arg(long, value_name = "POLICY",
           value_parser = str::parse::<lsogp_service::journal::Fsync>)]
@@ -413,8 +413,6 @@ fn ctl(name: &str, timeout: Duration, op: CtlOp) -> Result<()> {
     Ok(())
 }
 
-/// The model's budget: `--max-basis-points` if given, else the TOML's if it sets one, else
-/// [`lsogp_service::DEFAULT_MAX_BASIS_POINTS`] (none on the paper's tree, which takes none).
 /// The longest `--snapshot-every`: a day.
 const MAX_SNAPSHOT_EVERY_S: f64 = 86_400.0;
 
@@ -448,6 +446,39 @@ fn journal_keys(keys: &toml::Table) -> Result<JournalKeys> {
     Ok(JournalKeys { dir, fsync })
 }
 
+/// The journal the service keeps: beside `--snapshot` unless `--journal` or the config's
+/// `journal` says where, flushed under `--journal-fsync`, else the config's
+/// `journal-fsync`, else `interval:100`; none without `--snapshot` or with `--no-journal`.
+fn journal_config(
+    a: &ServeArgs,
+    toml_journal: JournalKeys,
+) -> Result<Option<lsogp_service::JournalConfig>> {
+    if let (Some(d), None) = (&toml_journal.dir, &a.snapshot) {
+        bail!(
+            "key journal = \"{}\" needs --snapshot (the journal holds what the snapshot does not)",
+            d.display()
+        );
+    }
+    let dir = a.journal.as_ref().or(toml_journal.dir.as_ref());
+    Ok(match (&a.snapshot, dir, a.no_journal) {
+        (Some(_), _, true) | (None, _, _) => None,
+        (Some(snap), dir, false) => {
+            let mut j = lsogp_service::JournalConfig::beside(snap);
+            if let Some(d) = dir {
+                j.dir = d.clone();
+            }
+            j.fsync = a
+                .journal_fsync
+                .or(toml_journal.fsync)
+                .unwrap_or(lsogp_service::journal::DEFAULT_FSYNC);
+            j.recover = a.journal_recover;
+            Some(j)
+        }
+    })
+}
+
+/// The model's budget: `--max-basis-points` if given, else the TOML's if it sets one, else
+/// [`lsogp_service::DEFAULT_MAX_BASIS_POINTS`] (none on the paper's tree, which takes none).
 fn resolve_budget(params: &Params, flag: Option<usize>, in_toml: bool) -> usize {
     match flag {
         Some(n) => n,
@@ -606,28 +637,7 @@ fn main() -> Result<()> {
         ),
     };
     let zenoh = a.zenoh();
-    if let (Some(d), None) = (&toml_journal.dir, &a.snapshot) {
-        bail!(
-            "key journal = \"{}\" needs --snapshot (the journal holds what the snapshot does not)",
-            d.display()
-        );
-    }
-    let dir = a.journal.as_ref().or(toml_journal.dir.as_ref());
-    let journal = match (&a.snapshot, dir, a.no_journal) {
-        (Some(_), _, true) | (None, _, _) => None,
-        (Some(snap), dir, false) => {
-            let mut j = lsogp_service::JournalConfig::beside(snap);
-            if let Some(d) = dir {
-                j.dir = d.clone();
-            }
-            j.fsync = a
-                .journal_fsync
-                .or(toml_journal.fsync)
-                .unwrap_or(lsogp_service::journal::DEFAULT_FSYNC);
-            j.recover = a.journal_recover;
-            Some(j)
-        }
-    };
+    let journal = journal_config(&a, toml_journal)?;
     let on_mismatch = a.config.is_some().then_some(if a.config_wins {
         lsogp_service::OnMismatch::ConfigWins
     } else if a.snapshot_wins {

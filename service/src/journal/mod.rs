@@ -22,7 +22,8 @@
 //!   segment there); once the snapshot is durable, `Journal::drop_before` deletes the
 //!   segments it covers, so the disk holds one snapshot plus the samples since.
 //! - **Restart** (`Journal::open`): the segments are read back; a record cut short at the
-//!   end of the last segment (a torn write) is truncated with a warning naming the offset; a
+//!   end of a segment (a torn write) is truncated with a warning naming the offset (and, if
+//!   that segment is not the last, the later ones, never acknowledged, are moved aside); a
 //!   bad record anywhere else refuses the start (the files are left untouched) unless
 //!   `recover` is set, which keeps the valid prefix and moves the rest aside into
 //!   `NAME.corrupt-OFFSET`, never deleting it. The records after the snapshot's LSN are
@@ -52,8 +53,8 @@ pub enum Fsync {
     /// sample not yet acknowledged may be lost with up to this much of the stream.
     Interval(Duration),
     /// Never (the kernel writes when it likes): an acknowledgement is sent once the record is
-    /// written to the kernel. A crash of the service loses nothing; a crash of the machine
-    /// loses what the kernel had not written yet.
+    /// written to the kernel. A crash of the service loses nothing acknowledged; a crash of
+    /// the machine loses what the kernel had not written yet.
     Never,
 }
 
@@ -189,6 +190,13 @@ impl Journal {
     ) -> Result<(Self, Replay), JournalError> {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         restrict(dir);
+        // The folder's own entry must be durable too, or a crash of the machine could lose
+        // it with every segment in it.
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            File::open(parent)
+                .and_then(|d| d.sync_all())
+                .map_err(io_err(parent))?;
+        }
         let mut names: Vec<(u64, String)> = std::fs::read_dir(dir)
             .map_err(io_err(dir))?
             .flatten()
@@ -219,41 +227,7 @@ impl Journal {
                 });
             }
         }
-        let mut replay = Vec::new();
-        let mut segments = Vec::new();
-        let mut next: Option<u64> = None;
-        let last = names.len().saturating_sub(1);
-        for (i, (lsn, name)) in names.iter().enumerate() {
-            let path = dir.join(name);
-            if let Some(want) = next {
-                if want != *lsn {
-                    return Err(JournalError::Gap {
-                        dir: dir.to_path_buf(),
-                        name: name.clone(),
-                        got: *lsn,
-                        want,
-                    });
-                }
-            }
-            let bytes = std::fs::read(&path).map_err(io_err(&path))?;
-            let s = segment::scan(&path, &bytes, dx, dy, *lsn, recover)
-                .map_err(JournalError::Segment)?;
-            let s = settle(&path, &bytes, s, i == last || recover)?;
-            // What was read back may still be only in the page cache (a kill leaves it
-            // there): durable before anything it holds is acknowledged again.
-            std::fs::File::open(&path)
-                .and_then(|f| f.sync_data())
-                .map_err(io_err(&path))?;
-            let (n, valid) = (s.records.len() as u64, s.valid);
-            for (k, r) in s.records.into_iter().enumerate() {
-                let at = lsn + k as u64;
-                if at >= from {
-                    replay.push((at, r));
-                }
-            }
-            next = Some(lsn + n);
-            segments.push((*lsn, valid));
-        }
+        let (replay, mut segments, next) = read_back(dir, names, (dx, dy), from, recover)?;
         let end = next.unwrap_or(from);
         if end < from {
             tracing::warn!(
@@ -493,9 +467,87 @@ pub fn recovered_model(
     Ok(model)
 }
 
-/// Apply what a scan found: truncate a torn tail (of the last segment, or of any when
-/// recovering: `truncate_ok`; elsewhere it is corruption) and move a corrupt rest aside.
-fn settle(path: &Path, bytes: &[u8], s: Scan, truncate_ok: bool) -> Result<Scan, JournalError> {
+/// What [`read_back`] found: the records to replay, each segment's first LSN and valid
+/// bytes, and the LSN after the last record.
+type ReadBack = (Replay, Vec<(u64, u64)>, Option<u64>);
+
+/// Read the segments `names` (sorted by first LSN, the first at or below `from`) back, in
+/// order: the records from `from` on, each segment's first LSN and valid bytes, and the LSN
+/// after the last record (`None`: no segments).
+///
+/// A segment whose last record is torn is truncated there, whichever segment it is. If it
+/// is not the last, the machine went down after a rotation before the flush that covers
+/// the old segment's tail; the flushing thread reports nothing of a newer segment durable
+/// before the older ones are flushed, so nothing after the torn record was acknowledged,
+/// and the later segments are moved aside (`NAME.after-torn`, never deleted). Records
+/// missing between two segments refuse the start ([`JournalError::Gap`]) unless
+/// `recover`, which moves the later segments aside the same way.
+fn read_back(
+    dir: &Path,
+    names: &[(u64, String)],
+    (dx, dy): (usize, usize),
+    from: u64,
+    recover: bool,
+) -> Result<ReadBack, JournalError> {
+    let mut replay = Vec::new();
+    let mut segments = Vec::new();
+    let mut next: Option<u64> = None;
+    for (i, (lsn, name)) in names.iter().enumerate() {
+        let path = dir.join(name);
+        if let Some(want) = next {
+            if want != *lsn {
+                if recover && want < *lsn {
+                    set_aside(dir, &names[i..])?;
+                    break;
+                }
+                return Err(JournalError::Gap {
+                    dir: dir.to_path_buf(),
+                    name: name.clone(),
+                    got: *lsn,
+                    want,
+                });
+            }
+        }
+        let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+        let s =
+            segment::scan(&path, &bytes, dx, dy, *lsn, recover).map_err(JournalError::Segment)?;
+        let torn_early = i + 1 < names.len() && s.torn.is_some() && s.corrupt.is_none();
+        let s = settle(&path, &bytes, s)?;
+        // What was read back may still be only in the page cache (a kill leaves it
+        // there): durable before anything it holds is acknowledged again.
+        std::fs::File::open(&path)
+            .and_then(|f| f.sync_data())
+            .map_err(io_err(&path))?;
+        let (n, valid) = (s.records.len() as u64, s.valid);
+        for (k, r) in s.records.into_iter().enumerate() {
+            let at = lsn + k as u64;
+            if at >= from {
+                replay.push((at, r));
+            }
+        }
+        next = Some(lsn + n);
+        segments.push((*lsn, valid));
+        if torn_early {
+            set_aside(dir, &names[i + 1..])?;
+            break;
+        }
+    }
+    Ok((replay, segments, next))
+}
+
+/// Move the segments `names` aside (`NAME.after-torn`): kept, never read again.
+fn set_aside(dir: &Path, names: &[(u64, String)]) -> Result<(), JournalError> {
+    for (_, name) in names {
+        let path = dir.join(name);
+        let aside = dir.join(format!("{name}.after-torn"));
+        std::fs::rename(&path, &aside).map_err(io_err(&path))?;
+        tracing::warn!(segment = %path.display(), aside = %aside.display(), "journal: a segment after a torn or missing record was moved aside (none of its records was acknowledged)");
+    }
+    Ok(())
+}
+
+/// Apply what a scan found: truncate a torn tail and move a corrupt rest aside.
+fn settle(path: &Path, bytes: &[u8], s: Scan) -> Result<Scan, JournalError> {
     let Some(cut) = s.torn else {
         return Ok(s);
     };
@@ -503,12 +555,6 @@ fn settle(path: &Path, bytes: &[u8], s: Scan, truncate_ok: bool) -> Result<Scan,
         let aside = path.with_extension(format!("seg.corrupt-{cut}"));
         std::fs::write(&aside, &bytes[cut as usize..]).map_err(io_err(&aside))?;
         tracing::warn!(error = %e, aside = %aside.display(), "journal recovery: the records from the corrupt one on were moved aside");
-    } else if !truncate_ok {
-        return Err(JournalError::Segment(SegmentError::Corrupt {
-            path: path.to_path_buf(),
-            offset: cut,
-            what: "a record cut short before the last segment",
-        }));
     } else {
         tracing::warn!(path = %path.display(), offset = cut, bytes = bytes.len() as u64 - cut, "journal: a torn last record (a write cut short by a crash) was truncated");
     }
@@ -537,22 +583,29 @@ fn create_segment(
     #[cfg(unix)]
     std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
     let mut f = opts.open(&path).map_err(io_err(&path))?;
-    let len = f.metadata().map_err(io_err(&path))?.len();
-    if len == 0 {
-        if let Err(e) = f.write_all(&segment::header(dx, dy, lsn)) {
-            // No half-made segment is left behind for the next start to trip on.
-            let _ = std::fs::remove_file(&path);
-            return Err(io_err(&path)(e));
+    let made = (|| {
+        if f.metadata()?.len() == 0 {
+            f.write_all(&segment::header(dx, dy, lsn))?;
+        }
+        if sync {
+            f.sync_all()?;
+            if let Ok(d) = File::open(dir) {
+                let _ = d.sync_all();
+            }
+        }
+        f.metadata().map(|m| m.len())
+    })();
+    match made {
+        Ok(len) => Ok((Arc::new(f), len)),
+        Err(e) => {
+            // No half-made segment is left behind for the next start to trip on (at start
+            // the segment may hold records: only a new one is removed).
+            if !sync {
+                let _ = std::fs::remove_file(&path);
+            }
+            Err(io_err(&path)(e))
         }
     }
-    if sync {
-        f.sync_all().map_err(io_err(&path))?;
-        if let Ok(d) = File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    let len = f.metadata().map_err(io_err(&path))?.len();
-    Ok((Arc::new(f), len))
 }
 
 /// Owner-only folder (the samples are the robot's data).
@@ -668,6 +721,56 @@ mod tests {
             assert_eq!(std::fs::metadata(&seg).unwrap().len(), last as u64);
         }
         let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_torn_segment_before_the_last_keeps_its_prefix_and_moves_the_later_ones_aside() {
+        let rec = segment::FRAME + 17 + 24;
+        for (cut, recover) in [(3, false), (rec, false), (rec, true)] {
+            let d = dir("torn-early");
+            // Segments 0 (records 0..5) and 5 (records 5..8), as a rotation leaves them.
+            let (mut j, _) = Journal::open(&d, 2, 1, Some(0), Fsync::Never, false).unwrap();
+            for i in 1..=8 {
+                let (x, y) = sample(i);
+                j.append_sample(7, i, &x, &y).unwrap();
+                if i == 5 {
+                    assert_eq!(j.rotate(), 5);
+                }
+            }
+            drop(j);
+            // The machine went down before the old segment's tail was flushed: its last
+            // record is cut (3 bytes short: torn), or lost whole (a gap before segment 5).
+            let seg0 = d.join(segment::file_name(0));
+            let whole = std::fs::read(&seg0).unwrap();
+            std::fs::write(&seg0, &whole[..whole.len() - cut]).unwrap();
+            let aside = d.join(format!("{}.after-torn", segment::file_name(5)));
+            let opened = Journal::open(&d, 2, 1, Some(0), Fsync::Never, recover);
+            if cut == rec && !recover {
+                let e = opened.err().unwrap();
+                assert!(
+                    matches!(
+                        e,
+                        JournalError::Gap {
+                            got: 5,
+                            want: 4,
+                            ..
+                        }
+                    ),
+                    "{e}"
+                );
+                assert!(!aside.exists(), "left as it was");
+            } else {
+                let (j, replay) = opened.unwrap();
+                assert_eq!(seqs(&replay), vec![1, 2, 3, 4], "cut {cut}");
+                assert_eq!(j.next_lsn(), 4);
+                assert!(aside.exists(), "moved aside, not deleted");
+                drop(j);
+                // Started again, it reads the same.
+                let (_, replay) = Journal::open(&d, 2, 1, Some(0), Fsync::Never, false).unwrap();
+                assert_eq!(seqs(&replay), vec![1, 2, 3, 4]);
+            }
+            let _ = std::fs::remove_dir_all(&d);
+        }
     }
 
     #[test]

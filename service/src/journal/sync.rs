@@ -225,11 +225,15 @@ fn flush_loop(s: &Shared, policy: Fsync, started: Instant) {
                         }
                     }
                     Fsync::Interval(d) => {
-                        p = s
-                            .work
-                            .wait_timeout(p, d)
-                            .unwrap_or_else(PoisonError::into_inner)
-                            .0;
+                        // Checked under the lock, as the stop is signalled under it: a stop
+                        // between the first look and the wait must not wait a whole period.
+                        if !s.stop.load(Ordering::Acquire) {
+                            p = s
+                                .work
+                                .wait_timeout(p, d)
+                                .unwrap_or_else(PoisonError::into_inner)
+                                .0;
+                        }
                     }
                     Fsync::Never => return,
                 }
