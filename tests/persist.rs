@@ -222,3 +222,17 @@ fn format_3_snapshots_restore_and_answer_as_a_model_learned_today() {
     }
     assert_same_answers(&a, &b, 8);
 }
+
+#[test]
+fn a_restored_learned_count_at_its_maximum_saturates_instead_of_wrapping() {
+    let m = model(PredictionMode::Nearest);
+    let text = m.to_json();
+    let field = format!("\"learned\":{}", m.learned());
+    assert!(text.contains(&field), "the count is in the JSON");
+    let text = text.replacen(&field, &format!("\"learned\":{}", u64::MAX), 1);
+    let mut back = Lsogp::from_json(&text).unwrap();
+    assert_eq!(back.learned(), u64::MAX);
+    let x = uniform(&mut rng(5), 5, 1.0);
+    back.learn(&x, &[0.1, 0.2, 0.3]).unwrap();
+    assert_eq!(back.learned(), u64::MAX);
+}

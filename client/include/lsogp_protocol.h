@@ -1,5 +1,5 @@
 /*
- * lsogp wire protocol, version 3: the payload types of the lsogp learner service for C and C++
+ * lsogp wire protocol, version 5: the payload types of the lsogp learner service for C and C++
  * iceoryx2 clients. The meaning of every field, the services and their settings are in
  * client/PROTOCOL.md; this header mirrors client/src/wire.rs, and a test
  * (client/tests/c_header.rs) compiles a C program against it with gcc and compares every size,

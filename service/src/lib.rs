@@ -296,6 +296,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             .into_iter()
             .filter_map(|sig| signal_hook::flag::register(sig, Arc::clone(&term)).ok())
             .collect();
+    // SIGHUP (a closed terminal, a daemon manager's reload) would end the process with no
+    // snapshot; the service has no log file to re-open and reads its configuration only at
+    // start, so it logs the signal and goes on.
+    let hup = Arc::new(AtomicBool::new(false));
+    let hup_id = signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&hup)).ok();
     let running = || !stop.load(Ordering::Relaxed) && !term.load(Ordering::Relaxed);
     // The protocol's service settings are defined once, in the client crate.
     let access = lsogp_client::Access::OpenOrCreate(cfg.capacity);
@@ -558,6 +563,9 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             busy
         };
     let mut housekeeping = |st: &mut State| {
+        if hup.swap(false, Ordering::Relaxed) {
+            tracing::info!("SIGHUP received: ignored (no log file to re-open; the configuration is read only at start)");
+        }
         if let (Some(t), Some(every)) = (next_snapshot, cfg.snapshot_every) {
             if Instant::now() >= t {
                 st.snapshot(false);
@@ -662,7 +670,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     if term.load(Ordering::Relaxed) {
         tracing::info!("termination requested");
     }
-    for id in term_ids {
+    for id in term_ids.into_iter().chain(hup_id) {
         signal_hook::low_level::unregister(id);
     }
     st.gap_log.flush();

@@ -95,6 +95,49 @@ pub enum SnapshotError {
     /// The model inside does not restore (other dimensions, another format version, …).
     #[error("{0}")]
     Model(#[source] lsogp::RestoreError),
+    /// A row of the refits' reservoir is not a sample the service would have kept: a value
+    /// that is NaN, ±Inf or above `1e100` in magnitude, or rows that are not whole.
+    #[error("reservoir row {row}: value {value} (index {index}) is no sample the service keeps")]
+    Reservoir {
+        /// The row (from 0).
+        row: usize,
+        /// The index of the value in the row (`d_x` inputs, then `d_y` outputs); for rows that
+        /// are not whole, the number of values left over.
+        index: usize,
+        /// The bad value (NaN for rows that are not whole).
+        value: f64,
+    },
+}
+
+/// Refuse a reservoir whose rows are not what the service keeps (checked like live samples,
+/// so a crafted file cannot make the next fit fail).
+fn checked_reservoir(
+    r: Option<SavedReservoir>,
+    width: usize,
+) -> Result<Option<SavedReservoir>, SnapshotError> {
+    let Some(r) = r else {
+        return Ok(None);
+    };
+    let width = width.max(1);
+    if r.rows.len() % width != 0 {
+        return Err(SnapshotError::Reservoir {
+            row: r.rows.len() / width,
+            index: r.rows.len() % width,
+            value: f64::NAN,
+        });
+    }
+    let bad = r
+        .rows
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > lsogp::params::MAX_ABS_VALUE);
+    match bad {
+        Some(i) => Err(SnapshotError::Reservoir {
+            row: i / width,
+            index: i % width,
+            value: r.rows[i],
+        }),
+        None => Ok(Some(r)),
+    }
 }
 
 /// Magic of the service's snapshot file, version 5 (serde framing, with the `fitted` flag,
@@ -241,7 +284,7 @@ pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored
                 model: model(&c.model)?,
                 streams: stream_table(c.streams),
                 fitted: c.fitted,
-                reservoir: c.reservoir,
+                reservoir: checked_reservoir(c.reservoir, dx + dy)?,
                 journal_lsn: c.journal_lsn,
             })
         }
@@ -251,7 +294,7 @@ pub(crate) fn decode_snapshot(b: &[u8], dx: usize, dy: usize) -> Result<Restored
                 model: model(&c.model)?,
                 streams: stream_table(c.streams),
                 fitted: c.fitted,
-                reservoir: c.reservoir,
+                reservoir: checked_reservoir(c.reservoir, dx + dy)?,
                 journal_lsn: None,
             })
         }
@@ -377,6 +420,33 @@ pub(crate) mod tests {
             assert_eq!(r.streams[&9].seq, 4);
             assert_eq!(r.fitted, fitted);
             assert_eq!(r.reservoir.as_ref(), reservoir);
+        }
+    }
+
+    #[test]
+    fn a_reservoir_with_a_bad_row_is_refused_naming_row_index_and_value() {
+        let (m, s) = small();
+        for (rows, row, index) in [
+            (vec![0.5, -1.0, 2.0, 0.25, f64::NAN, 1.5], 1, 1),
+            (vec![0.5, -1.0, f64::INFINITY], 0, 2),
+            (vec![0.5, -1.0, 2.0, 1e300, 0.75, 1.5], 1, 0),
+            (vec![0.5, -1.0, 2.0, 0.25], 1, 1),
+        ] {
+            let saved = SavedReservoir {
+                rows,
+                seen: 9,
+                rng: 77,
+            };
+            let bytes = encode_snapshot(&m, &stream_pairs(&s), true, Some(&saved), None).unwrap();
+            let e = decode_snapshot(&bytes, 2, 1).err().unwrap();
+            assert!(
+                matches!(e, SnapshotError::Reservoir { row: r, index: i, .. } if (r, i) == (row, index)),
+                "{e}"
+            );
+            assert!(
+                e.to_string().contains(&format!("reservoir row {row}")),
+                "{e}"
+            );
         }
     }
 

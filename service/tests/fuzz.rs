@@ -140,6 +140,11 @@ impl Mirror {
         }
     }
 
+    /// Whether `o` is a whole byte offset within the parameters' text.
+    fn params_offset_ok(&self, o: f64) -> bool {
+        o >= 0.0 && o.fract() == 0.0 && o <= self.params_len as f64
+    }
+
     /// The status of a request, and the answer of a successful predict or jacobian.
     fn request(&mut self, r: &Request) -> (Status, Option<Response>) {
         let kind = Kind::from_u32(r.kind);
@@ -150,6 +155,8 @@ impl Mirror {
                     r.dx as usize != DX || !finite_bounded(&r.x[..DX])
                 }
                 Some(Kind::Snapshot) => true, // no snapshot path
+                // An offset that is no whole byte within the text.
+                Some(Kind::Params) => !self.params_offset_ok(r.x[0]),
                 Some(_) => false,
             };
         let stream_seq = self.streams.get(&r.stream_id).copied().unwrap_or(0);
@@ -200,8 +207,7 @@ impl Mirror {
                 Some(Kind::Fit) => Status::Failed,
                 // A page from a whole byte offset within the text.
                 Some(Kind::Params) => {
-                    let o = r.x[0];
-                    if o >= 0.0 && o.fract() == 0.0 && o <= self.params_len as f64 {
+                    if self.params_offset_ok(r.x[0]) {
                         Status::Ok
                     } else {
                         Status::BadInput

@@ -579,8 +579,14 @@ fn benign_signals_leave_the_service_answering_in_both_wait_modes() {
         let pid = svc.child.id().to_string();
         // Stop and continue (a debugger or `strace -p` attaching does the same), then signals
         // whose default action is to be ignored, then one iceoryx2 fetches but that asks for
-        // no termination.
-        for sigs in [&["STOP", "CONT"][..], &["URG"], &["WINCH"], &["USR1"]] {
+        // no termination, then SIGHUP, which the service logs and ignores.
+        for sigs in [
+            &["STOP", "CONT"][..],
+            &["URG"],
+            &["WINCH"],
+            &["USR1"],
+            &["HUP"],
+        ] {
             for sig in sigs {
                 let ok = Command::new("kill")
                     .args([&format!("-{sig}"), &pid])

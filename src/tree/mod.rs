@@ -331,7 +331,8 @@ impl Lsogp {
         self.scratch.z2 = f64::NAN;
         let outcome = self.learn_metric(&zq, y);
         self.zq = zq;
-        self.learned = self.learned.wrapping_add(1);
+        // Saturates: a restored count at 2⁶⁴−1 stays there rather than wrapping to 0.
+        self.learned = self.learned.saturating_add(1);
         let p = self.params.params();
         self.surprise
             .observe(self.scratch.z2, p.surprise_window, p.surprise_reference);

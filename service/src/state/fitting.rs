@@ -144,11 +144,17 @@ impl State {
         }
     }
 
+    /// Whether `offset` is a byte offset into the parameters' text: a whole number from 0
+    /// to its length (checked before a params request is held, and again when answered).
+    pub(super) fn params_offset_ok(&self, offset: f64) -> bool {
+        offset >= 0.0 && offset.fract() == 0.0 && offset <= self.params_json.len() as f64
+    }
+
     /// Write page `offset` of the parameters' JSON into `resp`; `false` if the offset is
     /// not a whole number of bytes within the text.
     pub(super) fn params_page(&self, offset: f64, resp: &mut Response) -> bool {
         let text = self.params_json.as_bytes();
-        if !(offset >= 0.0 && offset.fract() == 0.0 && offset <= text.len() as f64) {
+        if !self.params_offset_ok(offset) {
             return false;
         }
         let page = &text[offset as usize..text.len().min(offset as usize + PARAMS_PAGE)];

@@ -558,6 +558,7 @@ impl State {
                 }
                 // Without a snapshot path the answer is `Failed` whenever it comes.
                 Some(Kind::Snapshot) => self.snapshot.is_none(),
+                Some(Kind::Params) => !self.params_offset_ok(r.x[0]),
                 Some(_) => false,
             }
     }

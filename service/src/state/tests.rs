@@ -257,7 +257,24 @@ fn params_pages_carry_the_json_and_bad_offsets_are_refused() {
         };
         st.answer(&req, 0, &mut resp);
         assert_eq!(resp.status, Status::BadInput as u32, "offset {bad}");
+        // Naming a stream that has not got there yet, it is still refused at once, not held
+        // until its wait runs out.
+        let held = Request {
+            stream_id: 77,
+            min_learned_seq: 5,
+            ..req
+        };
+        let mut w = Wait::default();
+        assert!(!st.hold(&held, &mut w), "offset {bad} held");
     }
+    // A good offset waits for the stream like any other request.
+    let req = Request {
+        kind: Kind::Params as u32,
+        stream_id: 77,
+        min_learned_seq: 5,
+        ..Request::default()
+    };
+    assert!(st.hold(&req, &mut Wait::default()));
 }
 
 #[test]
