@@ -435,6 +435,29 @@ fn config_file_and_ctl_stats() {
         err.contains("--snapshot-every 100000000000000000000"),
         "{err}"
     );
+    // A snapshot path that is no regular file (a folder, a FIFO) is refused at once, naming
+    // the flag and the path, instead of hanging on the FIFO's first read.
+    let fifo = std::env::temp_dir().join(format!("lsogp-test-{}-cfg.fifo", std::process::id()));
+    let _ = std::fs::remove_file(&fifo);
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    for bad in [std::env::temp_dir(), fifo.clone()] {
+        let out = Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+            .args(["--name", &format!("{name}-fifo"), "--snapshot"])
+            .arg(&bad)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(
+            err.contains(&format!("--snapshot {}: not a regular file", bad.display())),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_file(&fifo);
     // The journal's keys in the config: its folder and its policy (`never`: no flush).
     let dir = std::env::temp_dir().join(format!("lsogp-test-{}-cfg-journal", std::process::id()));
     let snap = std::env::temp_dir().join(format!("lsogp-test-{}-cfg.snap", std::process::id()));
