@@ -185,6 +185,51 @@ fn subsets_are_bounded_and_isotropic_fits_give_one_precision() {
 }
 
 #[test]
+fn a_fit_stays_within_its_peak_bytes_bound() {
+    // The bound a service checks against the memory available before it starts a fit: the
+    // most the fit's own allocations hold at once (counted on this thread: `threads` 1 keeps
+    // the fit on it), for subsets of several sizes and with and without per-output noise.
+    // A first fit, unmeasured: the linear algebra's one-time set-up on this thread (about
+    // 4.6 MB) is not the fit's.
+    let (x, y) = data(40, 4, 1, 20);
+    let quick = FitSettings {
+        restarts: 1,
+        max_iters: 2,
+        ..FitSettings::default()
+    };
+    fit(&Params::new(4, 1), &x, &y, &quick).unwrap();
+    for (samples, max_points, dy, noise_per_output) in [
+        (150, 100, 2, true),
+        (600, 400, 3, true),
+        (600, 400, 3, false),
+        (300, 300, 1, true),
+    ] {
+        let (x, y) = data(samples, 4, dy, 21);
+        let s = FitSettings {
+            max_points,
+            noise_per_output,
+            restarts: 1,
+            max_iters: 5,
+            coarse_points: 50,
+            ..FitSettings::default()
+        };
+        lsogp_testkit::alloc::reset_peak();
+        fit(&Params::new(4, dy), &x, &y, &s).unwrap();
+        let peak = lsogp_testkit::alloc::peak_since_reset();
+        let bound = s.peak_bytes(samples, 4, dy);
+        assert!(
+            peak <= bound,
+            "{samples} samples, {max_points} points: peak {peak} B above the bound {bound} B"
+        );
+        // Not a bound so loose it refuses fits that would fit: within 2.5x of the peak.
+        assert!(
+            bound as f64 <= 2.5 * peak as f64,
+            "{samples} samples, {max_points} points: the bound {bound} B is far above the peak {peak} B"
+        );
+    }
+}
+
+#[test]
 fn bad_data_gets_a_clear_error() {
     let base = Params::new(2, 1);
     let s = FitSettings::default();

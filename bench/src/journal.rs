@@ -135,7 +135,11 @@ fn acker(name: &str, stop: &AtomicBool) -> Result<hdrhistogram::Histogram<u64>> 
 const ACK_HZ: f64 = 7.0;
 
 /// The control loop: `predict` at `hz` for `seconds`, each call timed.
-fn control(c: &mut Client, hz: f64, seconds: f64) -> Result<hdrhistogram::Histogram<u64>> {
+pub(crate) fn control(
+    c: &mut Client,
+    hz: f64,
+    seconds: f64,
+) -> Result<hdrhistogram::Histogram<u64>> {
     let mut held = Trajectory::new(8, false);
     let xs: Vec<[f64; 7]> = (0..1000).map(|_| held.next_sample().0).collect();
     let mut sched = Scheduler::new(Duration::from_secs_f64(1.0 / hz), Duration::ZERO)
@@ -270,11 +274,14 @@ fn table(rows: &[Row]) -> String {
     md
 }
 
+/// A round trip's percentiles as JSON, µs.
+pub(crate) fn latency_json(h: &hdrhistogram::Histogram<u64>) -> serde_json::Value {
+    let m = LatencyUs::of(h);
+    serde_json::json!({"n": h.len(), "p50": m.p50, "p99": m.p99, "p999": m.p999, "max": m.max})
+}
+
 fn json(rows: &[Row]) -> serde_json::Value {
-    let lat = |h: &hdrhistogram::Histogram<u64>| {
-        let m = LatencyUs::of(h);
-        serde_json::json!({"n": h.len(), "p50": m.p50, "p99": m.p99, "p999": m.p999, "max": m.max})
-    };
+    let lat = latency_json;
     serde_json::Value::Array(
         rows.iter()
             .map(|r| {

@@ -35,6 +35,9 @@
 //! - `journal` runs one service per journal policy (none, `never`, `interval:100`, `always`)
 //!   under a 1 kHz stream and a 1 kHz control loop: samples learned per second, the predict
 //!   and acknowledgement round trips, and acknowledged ingest rows per second, side by side.
+//! - `fairness` saturates one service with batch clients, then with ingest clients, beside a
+//!   1 kHz control loop: each client's share of the answers and its wait, and the control
+//!   loop's predict round trip against the unloaded one.
 //!
 //! Timing uses `std::time::Instant` around each call and hdrhistogram for percentiles; paced
 //! loads run on `lsogp_sim::clock::Scheduler` (catching up, not skipping); one exact GP
@@ -48,6 +51,7 @@ mod baselines;
 mod data;
 mod drift;
 mod exact;
+mod fairness;
 mod fit;
 mod invdyn;
 mod journal;
@@ -107,6 +111,9 @@ enum Cmd {
     /// What the sample journal costs: learned samples per second, predict and
     /// acknowledgement round trips and ingest throughput, one service per journal policy.
     Journal(journal::Args),
+    /// Saturating batch and ingest clients beside a 1 kHz control loop: each client's share
+    /// of the answers and its longest wait, and the control loop's predict round trip.
+    Fairness(fairness::Args),
 }
 
 /// The machine's cores (what an offline fit uses by default).
@@ -132,5 +139,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Report(a) => report::run(&a),
         Cmd::Soak(a) => soak::run(&a),
         Cmd::Journal(a) => journal::run(&a),
+        Cmd::Fairness(a) => fairness::run(&a),
     }
 }

@@ -9,6 +9,9 @@ use std::mem::{align_of, offset_of, size_of};
 use std::path::Path;
 use std::process::Command;
 
+#[macro_use]
+mod common;
+
 use lsogp_client::wire::{BatchHeader, IngestHeader, Request, Response, Sample, WireStats};
 
 /// `(struct, field)` pairs, expanded into both the C program and the Rust values.
@@ -37,29 +40,7 @@ macro_rules! layout {
 }
 
 fn program() -> (BTreeMap<String, usize>, String) {
-    let (rust, body) = layout! {
-        Sample { version, dx, dy, reserved, stream_id, seq, timestamp_ns, x, y }
-        Request { version, kind, dx, reserved, stream_id, min_learned_seq, wait_ns, x }
-        WireStats {
-            received, learned, rejected, dropped, requests, bad_requests, leaves, basis_points,
-            depth, uptime_ns, input_dim, output_dim, request_p50_ns, request_p99_ns,
-            request_max_ns, wait_mode, duplicates, evicted_streams, surprise_recent,
-            surprise_long, surprise_last, surprise_worst_leaf, surprised_leaves,
-            forgetting_steps, model_forgets, max_basis_points, reclaimed, reclaimed_points,
-            snapshots, snapshot_stall_p50_ns, snapshot_stall_p99_ns, snapshot_stall_max_ns,
-            journal_bytes, journal_records, journal_fsyncs, journal_fsync_p99_ns,
-            journal_since_fsync_ns,
-        }
-        Response {
-            version, status, kind, dx, dy, text_len, learned_total, stream_seq, server_ns, mean,
-            var, jacobian, var_grad, stats, held_ns, learn_ns,
-        }
-        BatchHeader { version, status, n, dx, dy, reserved, learned_total, server_ns }
-        IngestHeader {
-            version, status, n, dx, dy, reserved, stream_id, first_seq, learned, rejected,
-            duplicates, learned_total, server_ns,
-        }
-    };
+    let (rust, body) = with_wire_structs!(layout);
     let src = format!(
         "#include <stdio.h>\n#include \"lsogp_protocol.h\"\n#ifdef __cplusplus\n#define _Alignof alignof\n#endif\nint main(void) {{\n  printf(\"version %u\\n\", LSOGP_PROTOCOL_VERSION);\n  printf(\"max_dx %d\\n\", LSOGP_MAX_DX);\n  printf(\"max_dy %d\\n\", LSOGP_MAX_DY);\n  printf(\"max_batch %d\\n\", LSOGP_MAX_BATCH);\n{body}  return 0;\n}}\n"
     );

@@ -38,8 +38,10 @@ use std::time::{Duration, Instant};
 
 mod batch;
 pub mod dataset;
+pub(crate) mod fair;
 mod ingest;
 pub mod journal;
+mod memory;
 pub mod refit;
 mod restore;
 mod snapshot;
@@ -58,6 +60,7 @@ pub use snapshot::{
 };
 
 use batch::BatchJob;
+use fair::Fair;
 use iceoryx2::prelude::*;
 use ingest::IngestJob;
 use lsogp::{Lsogp, ValidParams, Workspace};
@@ -245,6 +248,33 @@ pub fn init_logging() {
         .init();
 }
 
+/// Move every request waiting on a port into its round-robin queue, as far as it has room
+/// (the rest stay in the port for the next pass).
+fn fill<T>(q: &mut Fair<T>, mut receive: impl FnMut() -> Option<T>, client: impl Fn(&T) -> u128) {
+    while q.has_room() {
+        let Some(active) = receive() else {
+            return;
+        };
+        if q.push(client(&active), active).is_err() {
+            return; // cannot happen: room was checked
+        }
+    }
+}
+
+/// The next request of `q` whose client still waits for it. One whose client gave up or died
+/// while it queued is dropped unanswered and counted as the timed-out request it is (iceoryx2
+/// itself skips such requests while they wait in the port).
+fn pop_connected<T>(q: &mut Fair<T>, connected: impl Fn(&T) -> bool, st: &mut State) -> Option<T> {
+    while let Some(a) = q.pop() {
+        if connected(&a) {
+            return Some(a);
+        }
+        st.counters.requests = st.counters.requests.saturating_add(1);
+        st.counters.bad_requests = st.counters.bad_requests.saturating_add(1);
+    }
+    None
+}
+
 /// The item a port's `receive` returned, or `None` after counting (and logging) its error.
 fn take<T, E: std::fmt::Debug>(r: Result<Option<T>, E>, count: &mut u64, port: &str) -> Option<T> {
     match r {
@@ -398,6 +428,8 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         replaying: false,
         last_lsn: 0,
         snapshot_wanted: false,
+        snapshot_due: false,
+        limits: Default::default(),
     };
     st.counters.evicted_streams = evicted_at_restore;
     if let Some(jc) = &cfg.journal {
@@ -408,7 +440,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         st.journal = Some(journal);
     }
     // A model rebuilt under --config becomes the journal's base at once.
-    st.snapshot_wanted = rebuilt;
+    st.snapshot_due = rebuilt;
     let mut next_snapshot = cfg.snapshot_every.map(|d| Instant::now() + d);
     // Room for every request that can be held, twice over (a client that gave up frees its
     // slot before the service's deadline for it passes), from the service's own limits (an
@@ -416,6 +448,18 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     let mut deferred: Vec<(ActiveReq, Instant, Instant, state::Wait)> = Vec::with_capacity(
         2 * query.static_config().max_clients() * wire::settings::QUERY_MAX_ACTIVE_REQUESTS,
     );
+    // The requests waiting on each port, served round-robin by client (`fair`): room for
+    // every request the port's clients may have in flight.
+    // (from the port's own limits: an existing service keeps those it was created with).
+    // Queries are all answered in the pass that takes them, so theirs is a plain list.
+    let per_port = |c: &iceoryx2::service::static_config::request_response::StaticConfig| {
+        c.max_clients() * c.max_active_requests_per_client()
+    };
+    let mut query_q: Vec<ActiveReq> = Vec::with_capacity(per_port(query.static_config()));
+    let mut batch_q: Fair<batch::ActiveBatch> =
+        Fair::with_capacity(per_port(batch.static_config()));
+    let mut ingest_q: Fair<ingest::ActiveIngest> =
+        Fair::with_capacity(per_port(ingest.static_config()));
     let mut port_errors = 0u64;
     // The ingest request being learned, and the pass count (its share of the passes).
     let mut job: Option<IngestJob> = None;
@@ -449,7 +493,12 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         |st: &mut State, deferred: &mut Vec<(ActiveReq, Instant, Instant, state::Wait)>| -> bool {
             let mut busy = false;
             if job.is_none() {
-                if let Some(active) = take(ingest_server.receive(), &mut port_errors, "ingest") {
+                fill(
+                    &mut ingest_q,
+                    || take(ingest_server.receive(), &mut port_errors, "ingest"),
+                    |a| a.origin().value(),
+                );
+                if let Some(active) = pop_connected(&mut ingest_q, |a| a.is_connected(), st) {
                     job = IngestJob::start(active, st);
                     busy = true;
                 }
@@ -526,7 +575,15 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                     i += 1;
                 }
             }
-            while let Some(active) = take(server.receive(), &mut port_errors, "query") {
+            // Every query waiting now, all answered in this pass (those that arrive meanwhile
+            // wait for the next), so one client's queries cannot keep another's out of a pass.
+            while query_q.len() < query_q.capacity() {
+                match take(server.receive(), &mut port_errors, "query") {
+                    Some(active) => query_q.push(active),
+                    None => break,
+                }
+            }
+            for active in query_q.drain(..) {
                 busy = true;
                 let t0 = Instant::now();
                 let req = *active.payload();
@@ -538,7 +595,12 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
                 }
             }
             if batch_job.is_none() {
-                if let Some(active) = take(batch_server.receive(), &mut port_errors, "batch") {
+                fill(
+                    &mut batch_q,
+                    || take(batch_server.receive(), &mut port_errors, "batch"),
+                    |a| a.origin().value(),
+                );
+                if let Some(active) = pop_connected(&mut batch_q, |a| a.is_connected(), st) {
                     batch_job = BatchJob::start(active, st, &mut batch_out);
                     busy = true;
                 }

@@ -107,9 +107,12 @@ struct ServeArgs {
     #[arg(long, default_value_t = lsogp_service::refit::DEFAULT_RESERVOIR,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=1_000_000))]
     reservoir: usize,
-    /// Samples of the reservoir a fit uses at most (its cost grows with the cube).
+    /// Samples of the reservoir a fit uses at most (its time grows with the cube, its memory
+    /// with the square: about 1.4 GB at the maximum, 5000; a fit that would not fit in the
+    /// memory left is refused, `Failed`). Larger fits: `lsogp-bench fit` offline.
     #[arg(long, default_value_t = lsogp::fit::FitSettings::default().max_points,
-          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(2..))]
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new()
+              .range(2..=lsogp_service::refit::MAX_FIT_POINTS as u64))]
     fit_points: usize,
     /// Fit one precision for all inputs instead of one per input (ARD).
     #[arg(long)]

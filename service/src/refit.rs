@@ -295,6 +295,12 @@ pub enum RefitError {
     /// One is already running, or the previous one's helper is still ending.
     #[error("a refit is running, or the previous one's helper thread has not ended yet")]
     Running,
+    /// The last fit started less than a second ago (fits are started at most once a second).
+    #[error("the last fit started less than a second ago: ask again in {wait_ms} ms")]
+    TooSoon {
+        /// Milliseconds until a fit may start.
+        wait_ms: u64,
+    },
     /// The reservoir holds too few samples (or is disabled with `--reservoir 0`).
     #[error("the reservoir holds {got} samples, a fit needs at least {need}")]
     TooFewSamples {
@@ -306,19 +312,62 @@ pub enum RefitError {
     /// The helper thread could not be started.
     #[error("cannot start the fitting thread: {0}")]
     Thread(String),
+    /// The fit would need more memory than the process may still allocate
+    /// (`crate::memory::available_bytes`): refused rather than let the allocator abort the
+    /// service. Lower `--fit-points` or `--reservoir`, or give the service more memory.
+    #[error("a fit on {points} points needs about {need} bytes, only {available} are available (lower --fit-points)")]
+    Memory {
+        /// Points of the fit's subset.
+        points: usize,
+        /// Bytes the fit and the rebuilt model need at most.
+        need: u64,
+        /// Bytes the process may still allocate.
+        available: u64,
+    },
+}
+
+/// The largest `--fit-points`: a fit's time grows with the cube of its points and its memory
+/// with the square (about 1.4 GB at 5000, [`FitSettings::peak_bytes`]).
+pub const MAX_FIT_POINTS: usize = 5000;
+
+/// The share of the memory available a fit may take: the learning thread, the writer and
+/// the allocator's own overhead keep the rest.
+const FIT_MEMORY_SHARE: f64 = 0.5;
+
+/// Whether a fit that needs `need` bytes may start when `available` bytes can still be
+/// allocated (unknown: it may).
+fn memory_allows(need: u64, available: Option<u64>) -> bool {
+    available.is_none_or(|a| need as f64 <= FIT_MEMORY_SHARE * a as f64)
 }
 
 impl Refit {
     /// Start a refit on the reservoir's rows with `base` (the parameters in force).
+    /// `model_bytes` is the heap of the model in force: the rebuilt model is about as
+    /// large, and is counted with the fit's matrices and the rows it copies against the
+    /// memory available before anything is allocated.
     pub(crate) fn start(
         reservoir: &Reservoir,
         base: Params,
         settings: FitSettings,
+        model_bytes: usize,
     ) -> Result<Self, RefitError> {
         if reservoir.len() < 2 {
             return Err(RefitError::TooFewSamples {
                 got: reservoir.len(),
                 need: 2,
+            });
+        }
+        let (n, w) = (reservoir.len(), reservoir.dx + reservoir.dy);
+        let need = settings
+            .peak_bytes(n, reservoir.dx, reservoir.dy)
+            .saturating_add((n * w * 8) as u64)
+            .saturating_add(model_bytes as u64);
+        let available = crate::memory::available_bytes();
+        if !memory_allows(need, available) {
+            return Err(RefitError::Memory {
+                points: n.min(settings.max_points),
+                need,
+                available: available.unwrap_or(0),
             });
         }
         let Some((backlog, backlog_rx)) = reservoir.backlog.clone() else {
@@ -511,6 +560,23 @@ fn rebuild(
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
     use super::*;
+
+    #[test]
+    fn a_fit_that_needs_more_than_half_the_memory_left_is_refused() {
+        assert!(memory_allows(1_000, Some(2_000)));
+        assert!(!memory_allows(1_001, Some(2_000)));
+        assert!(memory_allows(u64::MAX, None), "nothing known: go ahead");
+        // 5000 points on 10⁶ reservoir rows of the arm (7 + 3) need about 1.5 GB: refused
+        // with 1 GiB left, allowed with 8.
+        let s = FitSettings {
+            max_points: 5000,
+            ..FitSettings::default()
+        };
+        let need = s.peak_bytes(1_000_000, 7, 3);
+        assert!((1_300_000_000..1_600_000_000).contains(&need), "{need}");
+        assert!(!memory_allows(need, Some(1 << 30)));
+        assert!(memory_allows(need, Some(8 << 30)));
+    }
 
     #[test]
     fn the_reservoir_keeps_the_first_samples_then_a_uniform_sample() {

@@ -249,3 +249,108 @@ fn fit_after_1000_on_a_poor_kernel_ends_at_least_twice_as_accurate() {
         "--fit-after 1000: nMSE {with} against {without} without"
     );
 }
+
+#[test]
+fn fit_points_above_the_bound_are_refused_and_fits_start_at_most_once_a_second() {
+    let _w = watchdog(120);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lsogp-service"))
+        .args(["--name", &process::unique("fit-bound"), "--preset", "arm"])
+        .args(["--fit-points", "30000"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "--fit-points 30000 was taken");
+    assert!(
+        err.contains("--fit-points") && err.contains("30000") && err.contains("5000"),
+        "{err}"
+    );
+    // A client asking for fit after fit: the first starts, none of those in the next half
+    // second does (refused as running, or as asked for within a second of the last start),
+    // and the flood writes one warning line, not one per request.
+    let dir = process::temp_dir("fit-soon");
+    let config = poor_config(&dir);
+    let cfg = config.to_string_lossy();
+    let name = process::unique("fit-soon");
+    let _svc = Service::start_with(&name, &["--config", &cfg, "--fit-points", "20"]);
+    let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+    learn_all(&mut c, &samples(40, 61));
+    c.fit().unwrap();
+    let t0 = Instant::now();
+    let mut refused = 0;
+    while t0.elapsed() < Duration::from_millis(500) {
+        if c.fit().is_err() {
+            refused += 1;
+        } else {
+            panic!("a second fit started {:?} after the first", t0.elapsed());
+        }
+    }
+    assert!(refused > 10, "{refused} fit requests in 0.5 s");
+    let log = std::fs::read_to_string(std::env::temp_dir().join(format!("{name}.log"))).unwrap();
+    let lines = log.matches("fit request refused").count();
+    assert!(
+        (1..=2).contains(&lines),
+        "{lines} log lines for {refused} refused fits:\n{log}"
+    );
+    // Once the fit has ended and a second has passed, the next one starts.
+    until_fitted(&name);
+    std::thread::sleep(Duration::from_millis(1100).saturating_sub(t0.elapsed()));
+    c.fit().unwrap();
+}
+
+#[test]
+fn sigterm_stops_the_service_during_a_fit_and_a_long_ingest() {
+    let _w = watchdog(300);
+    let dir = process::temp_dir("fit-term");
+    let config = poor_config(&dir);
+    let (cfg, snap) = (
+        config.to_string_lossy().to_string(),
+        dir.join("m.snap").to_string_lossy().to_string(),
+    );
+    let name = process::unique("fit-term");
+    let mut svc = Service::start_with(
+        &name,
+        &[
+            "--config",
+            &cfg,
+            "--fit-points",
+            "2000",
+            "--snapshot",
+            &snap,
+        ],
+    );
+    let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+    learn_all(&mut c, &samples(3000, 71));
+    c.fit().unwrap();
+    // A second client streams a long log through the acknowledged ingest meanwhile.
+    let stop = Arc::new(AtomicBool::new(false));
+    let ingest = {
+        let (name, stop) = (name.clone(), Arc::clone(&stop));
+        std::thread::spawn(move || {
+            let mut c = Client::connect(&name, Duration::from_secs(5)).unwrap();
+            let rows = samples(20_000, 72);
+            let xs: Vec<f64> = rows.iter().flat_map(|r| r.0).collect();
+            let ys: Vec<f64> = rows.iter().flat_map(|r| r.1).collect();
+            while !stop.load(Ordering::Relaxed) {
+                if c.learn_batch(&xs, &ys).is_err() {
+                    break; // the service went away mid-ingest
+                }
+            }
+        })
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    let (v, _) = params_of(&name);
+    assert_eq!(
+        v["fitted"], false,
+        "the fit of 2000 points ended too soon to test"
+    );
+    let t0 = Instant::now();
+    let status = svc.terminate();
+    let took = t0.elapsed();
+    stop.store(true, Ordering::Relaxed);
+    ingest.join().unwrap();
+    eprintln!("SIGTERM during a 2000-point fit and an ingest: stopped in {took:?}");
+    assert!(status.success(), "{status:?}");
+    // It wrote its snapshot on the way out, and the snapshot restores.
+    let model = lsogp_service::read_snapshot(std::path::Path::new(&snap), 7, 3).unwrap();
+    assert!(model.learned() >= 3000, "{}", model.learned());
+}

@@ -728,3 +728,113 @@ fn an_invalid_request_naming_a_stream_is_answered_at_once_not_held() {
     let a = raw.request(&req);
     assert_eq!(Status::from_u32(a.status), Some(Status::Timeout));
 }
+
+#[test]
+fn a_flood_of_snapshot_requests_is_coalesced_and_rate_limited() {
+    let _w = watchdog(120);
+    let (snap, name, args) = with_snapshot("snap-flood");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let _svc = Service::start_with(&name, &args);
+    let mut c = svc_client(&name);
+    for (x, y) in samples(300, 12) {
+        c.learn(&x, &y).unwrap();
+    }
+    // Four clients ask for snapshots back to back for 6 s: every answer is Ok (the file is
+    // durable), but the writes are the burst of 3 and one every 2 s, not one per request.
+    let flood = Duration::from_secs(6);
+    let t0 = Instant::now();
+    let answered: Vec<u64> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut c = svc_client(&name);
+                    let mut n = 0;
+                    while t0.elapsed() < flood {
+                        c.snapshot().unwrap();
+                        n += 1;
+                    }
+                    n
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let elapsed = t0.elapsed().as_secs_f64();
+    let written = c.stats().unwrap().snapshots;
+    let total: u64 = answered.iter().sum();
+    eprintln!(
+        "{total} snapshot requests answered in {elapsed:.1} s ({answered:?}), {written} written"
+    );
+    assert!(answered.iter().all(|&n| n >= 1), "{answered:?}");
+    let most = 3 + (elapsed / 2.0).ceil() as u64;
+    assert!(
+        (1..=most).contains(&written),
+        "{written} snapshots written in {elapsed:.1} s (at most {most})"
+    );
+    assert!(
+        total > written,
+        "{total} requests, {written} writes: none coalesced"
+    );
+    assert!(lsogp_service::read_snapshot(&snap, 7, 3).is_ok());
+    let _ = std::fs::remove_file(&snap);
+}
+
+fn svc_client(name: &str) -> Client {
+    Client::connect(name, Duration::from_secs(10)).unwrap()
+}
+
+#[test]
+fn saturating_batch_and_ingest_clients_each_get_a_fair_share() {
+    // N clients sending requests back to back (the next as soon as the last is answered):
+    // served round-robin, each gets at least 1/(2N) of the answers. Served in the port's
+    // fixed order instead, the first two would take nearly all of them.
+    let _w = watchdog(120);
+    let svc = Service::start("fair");
+    let mut c = svc.client();
+    for (x, y) in samples(500, 14) {
+        c.learn(&x, &y).unwrap();
+    }
+    let n = 4;
+    let run = |ingest: bool| -> Vec<u64> {
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..n)
+                .map(|k| {
+                    let (stop, name) = (&stop, &svc.name);
+                    s.spawn(move || {
+                        let mut c = svc_client(name);
+                        let rows = samples(256, 100 + k as u64);
+                        let xs: Vec<f64> = rows.iter().flat_map(|r| r.0).collect();
+                        let ys: Vec<f64> = rows.iter().flat_map(|r| r.1).collect();
+                        let (mut m, mut v) = (vec![0.0; 256 * 3], vec![0.0; 256 * 3]);
+                        let mut answers = 0u64;
+                        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                            if ingest {
+                                c.learn_batch(&xs, &ys).unwrap();
+                            } else {
+                                c.predict_batch(&xs, &mut m, &mut v).unwrap();
+                            }
+                            answers += 1;
+                        }
+                        answers
+                    })
+                })
+                .collect();
+            std::thread::sleep(Duration::from_secs(3));
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    };
+    for ingest in [false, true] {
+        let answers = run(ingest);
+        let total: u64 = answers.iter().sum();
+        eprintln!("ingest {ingest}: answers per client {answers:?}");
+        assert!(total >= 2 * n as u64, "{answers:?}");
+        for &a in &answers {
+            assert!(
+                a * 2 * n as u64 >= total,
+                "ingest {ingest}: a client got {a} of {total} answers: {answers:?}"
+            );
+        }
+    }
+}

@@ -180,6 +180,29 @@ pub struct Fitted {
 }
 
 impl FitSettings {
+    /// An upper bound of the memory [`fit`] holds at once on `samples` samples of `dx` inputs
+    /// and `dy` outputs, in bytes: the copies of the samples and of the subset, and the
+    /// likelihood's `n × n` matrices for `n = min(samples, max_points)`: the kernel and the
+    /// gradient weights, plus for each noise group in flight (one per thread) `K + σ² I`, its
+    /// Cholesky factor, its inverse and the factorisation's scratch (counted as two), and on
+    /// a helper thread its own weights. Measured on one thread (tests/fit.rs), a fit peaks at
+    /// about six `n × n` matrices; the bound counts seven. A caller that must not run out of
+    /// memory checks it before the fit starts: `max_points` 1000 on one thread needs about
+    /// 56 MB, 5000 about 1.4 GB.
+    pub fn peak_bytes(&self, samples: usize, dx: usize, dy: usize) -> u64 {
+        let n = samples.min(self.max_points) as u64;
+        let threads = self.threads.max(1) as u64;
+        let per_thread = if threads > 1 { 6 } else { 5 };
+        let matrices = (2 + per_thread * threads)
+            .saturating_mul(n)
+            .saturating_mul(n)
+            .saturating_mul(8);
+        // Each row is its own `Vec`: its values and a 24-byte header.
+        let row = (dx + dy) as u64 * 8 + 2 * 24;
+        let rows = (samples as u64).saturating_add(n).saturating_mul(row);
+        matrices.saturating_add(rows)
+    }
+
     /// Validate the settings.
     pub fn check(&self) -> Result<&Self, FitError> {
         let bad = |name, expected, got| {

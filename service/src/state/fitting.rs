@@ -33,9 +33,15 @@ impl State {
         }
         if let Some(after) = self.fit.after {
             if !self.auto_fit_started && !self.fitted && self.reservoir.seen() >= after {
-                self.auto_fit_started = true;
-                if let Err(e) = self.start_refit() {
-                    tracing::warn!(error = %e, "--fit-after: the fit did not start");
+                match self.start_refit() {
+                    Ok(()) => self.auto_fit_started = true,
+                    // A fit asked for by a client runs or just ran: tried again with a
+                    // later sample (one that swaps in sets `fitted`, and this one is moot).
+                    Err(RefitError::Running | RefitError::TooSoon { .. }) => {}
+                    Err(e) => {
+                        self.auto_fit_started = true;
+                        tracing::warn!(error = %e, "--fit-after: the fit did not start");
+                    }
                 }
             }
         }
@@ -47,6 +53,15 @@ impl State {
         if self.refit.is_some() || self.ended.as_ref().is_some_and(|t| !t.is_finished()) {
             return Err(RefitError::Running);
         }
+        // One start a second at most: a client asking for fit after fit on a small reservoir
+        // would otherwise start (and log) hundreds a second.
+        let now = std::time::Instant::now();
+        let wait = self.limits.fit_wait(now);
+        if !wait.is_zero() {
+            return Err(RefitError::TooSoon {
+                wait_ms: wait.as_millis() as u64,
+            });
+        }
         if self.model.learned() > self.reservoir.seen() {
             tracing::warn!(
                 model = self.model.learned(),
@@ -54,17 +69,29 @@ impl State {
                 "the model has learned samples the reservoir never saw (restored from a snapshot without one, or learned before a reset of the reservoir): the rebuilt model learns only the reservoir's"
             );
         }
-        let r = Refit::start(
+        let r = match Refit::start(
             &self.reservoir,
             self.model.params().params().clone(),
             self.fit.settings.clone(),
-        )?;
+            self.model.stats().heap_bytes,
+        ) {
+            Ok(r) => r,
+            Err(e) => {
+                // A fit refused for memory counts as started for the rate limit: a flood of
+                // requests then reads the memory limits once a second, not once a request.
+                if matches!(e, RefitError::Memory { .. }) {
+                    self.limits.fit_started = Some(now);
+                }
+                return Err(e);
+            }
+        };
         tracing::info!(
             samples = self.reservoir.len(),
             max_points = self.fit.settings.max_points,
             "fitting the hyperparameters on a helper thread (the model in force keeps serving)"
         );
         self.refit = Some(r);
+        self.limits.fit_started = Some(now);
         Ok(())
     }
 
@@ -117,7 +144,7 @@ impl State {
                 self.end_refit();
                 // The journal cannot replay a swap: a snapshot of the new model, as soon as
                 // the writer is free, becomes the journal's base.
-                self.snapshot_wanted = self.writer.is_some();
+                self.snapshot_due = self.writer.is_some();
                 true
             }
             Progress::Failed(e) => {

@@ -14,6 +14,7 @@ use crate::snapshot::stream_pairs;
 use crate::writer::{Job, Writer};
 
 mod fitting;
+pub(crate) mod limits;
 
 pub(crate) use fitting::params_json;
 
@@ -105,8 +106,15 @@ pub(crate) struct State {
     pub(crate) replaying: bool,
     /// The journal position after the last record appended (0: none).
     pub(crate) last_lsn: u64,
-    /// A snapshot request waits for a snapshot not started yet (the writer was busy).
+    /// A snapshot request waits for a snapshot not started yet (the writer was busy, or the
+    /// requests' rate limit held it back).
     pub(crate) snapshot_wanted: bool,
+    /// A snapshot must be taken as soon as the writer is free, whatever the requests' rate
+    /// limit: the journal's new base after a refit's swap or a model rebuilt under --config
+    /// (the journal cannot replay those).
+    pub(crate) snapshot_due: bool,
+    /// What requests may make the service do per second ([`limits`]).
+    pub(crate) limits: limits::Limits,
 }
 
 /// Warnings about gaps in streams, at most one a second: a flood of dropped samples writes one
@@ -183,6 +191,7 @@ impl State {
             return true; // the previous one is still being written
         }
         self.snapshot_wanted = false;
+        self.snapshot_due = false;
         let t0 = Instant::now();
         let cpu0 = crate::writer::thread_cpu_ns();
         // The journal goes on in a new segment from here: the snapshot covers every record
@@ -235,7 +244,7 @@ impl State {
             return 0;
         };
         let next = writer.next_job();
-        if writer.busy() {
+        if writer.busy() || !self.limits.snapshot_requests.take(Instant::now()) {
             self.snapshot_wanted = true;
         } else {
             self.snapshot(false);
@@ -255,7 +264,10 @@ impl State {
                 j.drop_before(covered);
             }
         }
-        if self.snapshot_wanted && !writer.busy() {
+        if !writer.busy()
+            && (self.snapshot_due
+                || (self.snapshot_wanted && self.limits.snapshot_requests.take(Instant::now())))
+        {
             self.snapshot(false);
             return true;
         }
@@ -618,7 +630,15 @@ impl State {
                 Some(Kind::Fit) => match self.start_refit() {
                     Ok(()) => Status::Ok,
                     Err(e) => {
-                        tracing::warn!(error = %e, "fit request refused");
+                        let log = match e {
+                            crate::refit::RefitError::Memory { .. } => {
+                                &mut self.limits.fit_no_memory
+                            }
+                            _ => &mut self.limits.fit_refused,
+                        };
+                        if let Some(n) = log.allow(Instant::now()) {
+                            tracing::warn!(error = %e, refused_since_last_line = n, "fit request refused (at most one such line a second)");
+                        }
                         Status::Failed
                     }
                 },

@@ -33,6 +33,8 @@ fn state() -> State {
         replaying: false,
         last_lsn: 0,
         snapshot_wanted: false,
+        snapshot_due: false,
+        limits: Default::default(),
     }
 }
 
@@ -317,4 +319,24 @@ fn gap_warnings_are_at_most_one_a_second() {
     log.last = log.last.map(|t| t - Duration::from_secs(2));
     assert!(log.note(1, 1));
     assert_eq!((log.gaps, log.missing), (0, 0));
+}
+
+#[test]
+fn fits_start_at_most_once_a_second() {
+    let mut st = state();
+    st.fit.settings.restarts = 1;
+    for (i, (x, y)) in (0..40).map(row).enumerate() {
+        st.learn_row(1, i as u64 + 1, Some((&x, &y)));
+    }
+    st.start_refit().unwrap();
+    until_done(&mut st);
+    // The last start a moment ago: refused with the time to wait; a second ago: started.
+    st.limits.fit_started = Some(Instant::now());
+    assert!(matches!(
+        st.start_refit(),
+        Err(RefitError::TooSoon { wait_ms }) if (900..=1000).contains(&wait_ms)
+    ));
+    st.limits.fit_started = Instant::now().checked_sub(Duration::from_millis(1001));
+    st.start_refit().unwrap();
+    until_done(&mut st);
 }
