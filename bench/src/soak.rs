@@ -418,6 +418,58 @@ fn stall_summary(instances: &[Instance]) -> serde_json::Value {
     })
 }
 
+/// SIGTERM the service as soon as a snapshot a client asked for has been handed to its
+/// writer (`log` is the service's log): how long it takes to exit (the write in progress is
+/// abandoned and the final snapshot written), whether the request was answered `Ok`, and
+/// whether the snapshot left holds every sample the model learned (`learned`).
+fn stop_during_write(
+    svc: &mut Svc,
+    name: &str,
+    log: &std::path::Path,
+    snap: &std::path::Path,
+    learned: u64,
+) -> Result<serde_json::Value> {
+    let handed = || {
+        std::fs::read_to_string(log)
+            .map(|l| l.matches("snapshot handed to the writer").count())
+            .unwrap_or(0)
+    };
+    let before = handed();
+    let requester = {
+        let name = name.to_string();
+        std::thread::spawn(move || {
+            Client::connect(&name, Duration::from_secs(10)).and_then(|mut c| c.snapshot())
+        })
+    };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while handed() == before {
+        if Instant::now() > deadline {
+            bail!("no snapshot started within 30 s of a request");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let t = Instant::now();
+    Command::new("kill")
+        .args(["-TERM", &svc.0.id().to_string()])
+        .status()?;
+    let status = svc.0.wait()?;
+    let stop_ms = t.elapsed().as_secs_f64() * 1e3;
+    let answer = requester
+        .join()
+        .map_err(|_| anyhow::anyhow!("the snapshot requester panicked"))?;
+    let text = std::fs::read_to_string(log)?;
+    let model = lsogp_service::read_snapshot(snap, 7, 3).context("the snapshot after SIGTERM")?;
+    Ok(serde_json::json!({
+        "stop_ms": stop_ms,
+        "exit_ok": status.success(),
+        "write_abandoned": text.contains("snapshot write abandoned for the final one"),
+        "request_answer": answer.map_or_else(|e| e.to_string(), |()| "Ok".into()),
+        "snapshot_bytes": std::fs::metadata(snap)?.len(),
+        "snapshot_learned": model.learned(),
+        "learned": learned,
+    }))
+}
+
 /// The probe point and the answer at it.
 const PROBE: [f64; 7] = [0.1, -0.2, 0.3, 0.05, -0.4, 0.25, 0.0];
 
@@ -624,6 +676,16 @@ pub fn run(a: &Args) -> Result<()> {
         let model = model_heap(&mut ctl, &snap)? / 1024;
         heap.push((t0.elapsed().as_secs_f64(), kib, model));
     }
+    let stop = stop_during_write(
+        &mut svc,
+        &name,
+        &a.out
+            .join("logs")
+            .join(format!("service-{}.log", restarts_at.len())),
+        &snap,
+        instances.last().map_or(0, |i| i.learned_total),
+    )?;
+    eprintln!("soak: SIGTERM during a snapshot write: {stop}");
     let sent: u64 = tallies.iter().map(|t| t.sent).sum();
     let lost_while_down: u64 = tallies.iter().map(|t| t.lost_while_down).sum();
     let sum = |f: fn(&Instance) -> u64| instances.iter().map(f).sum::<u64>();
@@ -713,6 +775,7 @@ pub fn run(a: &Args) -> Result<()> {
             "batch_100": lat(&hb),
         },
         "instances": instances_json,
+        "stop_during_snapshot_write": stop,
     });
     std::fs::write(
         a.out.join("summary.json"),

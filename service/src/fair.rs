@@ -46,6 +46,12 @@ impl<T> Fair<T> {
         Ok(())
     }
 
+    /// How many requests of `client` wait (the Zenoh batches' per-client bound).
+    #[cfg(any(test, feature = "zenoh"))]
+    pub(crate) fn waiting(&self, client: u128) -> usize {
+        self.items.iter().filter(|i| i.0 == client).count()
+    }
+
     /// The next request to serve: the oldest of the waiting client whose id follows the last
     /// one served (cyclically).
     pub(crate) fn pop(&mut self) -> Option<T> {
@@ -120,6 +126,7 @@ mod tests {
         q.push(1, 'a').unwrap();
         q.push(2, 'b').unwrap();
         assert_eq!(q.push(3, 'c'), Err('c'));
+        assert_eq!((q.waiting(1), q.waiting(3)), (1, 0));
         assert_eq!((q.items.len(), q.items.capacity()), (2, cap));
         assert_eq!(q.pop(), Some('a'));
         assert!(q.has_room());

@@ -275,6 +275,23 @@ fn pop_connected<T>(q: &mut Fair<T>, connected: impl Fn(&T) -> bool, st: &mut St
     None
 }
 
+/// At exit, after the final snapshot: every request still held is answered as it stands (a
+/// snapshot request `Ok` once the final snapshot covers it; a request whose stream never got
+/// as far `Timeout`), so no client is left waiting for its own timeout.
+fn answer_held_at_exit(
+    st: &mut State,
+    deferred: &mut Vec<(ActiveReq, Instant, Instant, state::Wait)>,
+) {
+    let now = Instant::now();
+    for (a, t0, _, mut snap) in deferred.drain(..) {
+        let req = *a.payload();
+        if a.is_connected() {
+            let held = st.hold_at_exit(&req, &mut snap);
+            st.reply(a, &req, t0, now - t0, held, snap.snapshot);
+        }
+    }
+}
+
 /// The item a port's `receive` returned, or `None` after counting (and logging) its error.
 fn take<T, E: std::fmt::Debug>(r: Result<Option<T>, E>, count: &mut u64, port: &str) -> Option<T> {
     match r {
@@ -744,6 +761,11 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
             a.finish(&mut st);
         }
         st.poll_snapshots();
+    }
+    answer_held_at_exit(&mut st, &mut deferred);
+    #[cfg(feature = "zenoh")]
+    if let Some(z) = zenoh_ports.as_mut() {
+        z.answer_held_at_exit(&mut st);
     }
     let c = st.counters;
     tracing::info!(

@@ -18,6 +18,26 @@ use crate::ServiceError;
 /// over `path`, then the folder fsynced. A crash leaves either the old or the new file, never a
 /// torn one, and no other user can read the learned data.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_atomically_unless(path, bytes, || false)
+}
+
+/// Bytes written between two checks of [`write_atomically_unless`]'s `abandon`.
+const WRITE_CHUNK: usize = 4 << 20;
+
+/// [`write_atomically`], abandoned as soon as `abandon` returns true (checked before each
+/// 4 MiB and before the fsync): the temporary file is removed, `path` keeps its previous file,
+/// and the error is of kind [`std::io::ErrorKind::Interrupted`].
+pub(crate) fn write_atomically_unless(
+    path: &Path,
+    bytes: &[u8],
+    abandon: impl Fn() -> bool,
+) -> std::io::Result<()> {
+    let interrupted = || {
+        std::io::Error::new(
+            std::io::ErrorKind::Interrupted,
+            "snapshot write abandoned for a later one",
+        )
+    };
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -30,7 +50,15 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         .prefix(&format!(".{stem}."))
         .suffix(".tmp")
         .tempfile_in(dir)?;
-    tmp.write_all(bytes)?;
+    for chunk in bytes.chunks(WRITE_CHUNK) {
+        if abandon() {
+            return Err(interrupted());
+        }
+        tmp.write_all(chunk)?;
+    }
+    if abandon() {
+        return Err(interrupted());
+    }
     tmp.as_file().sync_all()?;
     // On failure the temporary file is removed when the error's handle drops.
     tmp.persist(path).map_err(|e| e.error)?;
@@ -601,5 +629,28 @@ pub(crate) mod tests {
         assert_eq!(remove_stale_temporaries(&path), 1);
         assert_eq!(std::fs::read(&path).unwrap(), b"second");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 4);
+    }
+
+    #[test]
+    fn an_abandoned_write_keeps_the_previous_file_and_leaves_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.snap");
+        write_atomically(&path, b"kept").unwrap();
+        // Abandoned after the first of three chunks, and before the fsync.
+        let big = vec![7u8; 2 * WRITE_CHUNK + 1];
+        for after in [1, 3] {
+            let checks = std::cell::Cell::new(0);
+            let e = write_atomically_unless(&path, &big, || {
+                checks.set(checks.get() + 1);
+                checks.get() > after
+            })
+            .unwrap_err();
+            assert_eq!(e.kind(), std::io::ErrorKind::Interrupted);
+            assert_eq!(checks.get(), after + 1);
+            assert_eq!(std::fs::read(&path).unwrap(), b"kept");
+            assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        }
+        write_atomically_unless(&path, &big, || false).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), big);
     }
 }

@@ -15,7 +15,9 @@
 //! durable (a snapshot request is answered only then). A periodic snapshot asked for while
 //! the previous one is still being written is skipped (the next period takes one); a
 //! snapshot request then waits for the next job, started as soon as the writer is free, so
-//! concurrent requests are coalesced into one write.
+//! concurrent requests are coalesced into one write. At shutdown the job in hand is abandoned
+//! at its next check ([`Writer::abandon`]: after the encoding, every 4 MiB, before the fsync)
+//! and the final snapshot, which covers more, is written at once instead of after it.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -26,7 +28,7 @@ use crossbeam_channel::{bounded, Receiver, Sender};
 use lsogp::Lsogp;
 
 use crate::refit::ReservoirView;
-use crate::snapshot::{encode_snapshot, write_atomically};
+use crate::snapshot::{encode_snapshot, write_atomically_unless};
 
 /// What one snapshot writes, taken on the learning thread.
 pub(crate) struct Job {
@@ -64,6 +66,8 @@ struct Progress {
     ok: AtomicU64,
     /// The journal position the last written snapshot covers (0: none).
     ok_lsn: AtomicU64,
+    /// Jobs up to this number are abandoned where they are (see [`Writer::abandon`]).
+    abandon_to: AtomicU64,
 }
 
 impl Writer {
@@ -140,6 +144,16 @@ impl Writer {
         Some(n)
     }
 
+    /// Abandon the job in hand, if any, at its next check (after the encoding, before each
+    /// 4 MiB written and before the fsync): the file keeps the previous snapshot, and the job
+    /// ends as failed. At shutdown the final snapshot, which covers more, is written at once
+    /// instead of after it.
+    pub(crate) fn abandon(&self) {
+        self.progress
+            .abandon_to
+            .fetch_max(self.submitted, Ordering::AcqRel);
+    }
+
     /// Wait until the job in hand, if any, is written.
     pub(crate) fn wait_idle(&self) {
         while self.busy() {
@@ -160,7 +174,9 @@ impl Drop for Writer {
 
 fn write_loop(path: &std::path::Path, rx: &Receiver<(u64, Job)>, p: &Progress) {
     while let Ok((n, job)) = rx.recv() {
+        let t0 = std::time::Instant::now();
         let saved = job.reservoir.as_ref().map(ReservoirView::to_saved);
+        let abandoned = || p.abandon_to.load(Ordering::Acquire) >= n;
         let result = encode_snapshot(
             &job.model,
             &job.streams,
@@ -169,18 +185,35 @@ fn write_loop(path: &std::path::Path, rx: &Receiver<(u64, Job)>, p: &Progress) {
             job.journal_lsn,
         )
         .and_then(|bytes| {
-            write_atomically(path, &bytes)?;
-            Ok(bytes.len())
+            let encoded = t0.elapsed();
+            write_atomically_unless(path, &bytes, abandoned)?;
+            Ok((bytes.len(), encoded))
         });
         let ok = match result {
-            Ok(bytes) => {
+            Ok((bytes, encoded)) => {
                 p.written.fetch_add(1, Ordering::AcqRel);
                 if let Some(lsn) = job.journal_lsn {
                     p.ok_lsn.store(lsn, Ordering::Release);
                 }
                 p.ok.store(n, Ordering::Release);
-                tracing::info!(path = %path.display(), bytes, learned = job.model.learned(), "snapshot written");
+                tracing::info!(
+                    path = %path.display(),
+                    bytes,
+                    learned = job.model.learned(),
+                    encode_ms = encoded.as_millis() as u64,
+                    write_ms = (t0.elapsed() - encoded).as_millis() as u64,
+                    "snapshot written"
+                );
                 true
+            }
+            Err(crate::snapshot::SnapshotError::Io(e))
+                if e.kind() == std::io::ErrorKind::Interrupted =>
+            {
+                tracing::info!(
+                    after_ms = t0.elapsed().as_millis() as u64,
+                    "snapshot write abandoned for the final one"
+                );
+                false
             }
             Err(e) => {
                 tracing::error!(path = %path.display(), error = %e, "snapshot failed");

@@ -11,6 +11,13 @@
 //! [`crate::wake::Waker`] (a byte on a socket pair whose other end the WaitSet watches), so a Zenoh
 //! message is handled as soon as it comes, as an iceoryx2 one is after `N/wake`.
 //!
+//! Every query waiting is answered in the pass that takes it, so queries need no turns. Batches
+//! are predicted one at a time, so they take turns by client as on iceoryx2 ([`Fair`]): a
+//! query's client is the 16 bytes of its attachment (the Rust client attaches its session's
+//! Zenoh id; queries without one share one client), and a client may have
+//! [`BATCH_PER_CLIENT`] batches waiting: one more is refused as busy, so a client that floods
+//! refuses only itself.
+//!
 //! Unlike the iceoryx2 path, Zenoh allocates for every message it carries (its buffers, a
 //! reply's bytes); the model's work in between does not.
 
@@ -27,6 +34,7 @@ use std::sync::Arc;
 use zenoh::Wait;
 
 use crate::batch::{BatchJob, BatchPort};
+use crate::fair::Fair;
 use crate::state::State;
 use crate::wake::Waker;
 use crate::ServiceError;
@@ -36,10 +44,14 @@ use crate::ServiceError;
 const SAMPLES_CHANNEL: usize = 4096;
 /// Queries waiting in the queryable's queue (a full one holds Zenoh's reception back).
 const QUERY_CHANNEL: usize = 1024;
-/// Batch queries waiting (each up to 1024 points; one is predicted at a time, a few points per
-/// pass). One more is refused at once with an error reply ("busy"), counted as a bad request,
-/// rather than holding Zenoh's receiving thread (and so the link's samples and queries) back.
-const BATCH_CHANNEL: usize = 16;
+/// Batch queries waiting, all clients together (each up to 1024 points; one is predicted at a
+/// time, a few points per pass). One more is refused at once with an error reply ("busy"),
+/// counted as a bad request, rather than holding Zenoh's receiving thread (and so the link's
+/// samples and queries) back.
+const BATCH_CHANNEL: usize = 64;
+/// Batch queries one client may have waiting besides the one being predicted; one more is
+/// refused as busy.
+pub(crate) const BATCH_PER_CLIENT: usize = 4;
 /// Queries held for their stream at most; one past this is answered `Timeout` at once.
 const HELD_MAX: usize = 1024;
 
@@ -105,6 +117,8 @@ fn enqueue<T: Send + 'static>(
 pub(crate) struct ZenohPorts {
     held: Vec<Held>,
     batch_job: Option<BatchJob<ZenohBatch>>,
+    /// Batch queries taken from the queue, waiting for their client's turn.
+    batch_wait: Fair<zenoh::query::Query>,
     samples: Receiver<zenoh::sample::Sample>,
     queries: Receiver<zenoh::query::Query>,
     batches: Receiver<zenoh::query::Query>,
@@ -121,6 +135,13 @@ pub(crate) struct ZenohPorts {
 
 fn zenoh_error(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Zenoh(e.to_string())
+}
+
+/// The client a query comes from: the 16 bytes of its attachment, or 0 without them.
+fn client_of(q: &zenoh::query::Query) -> u128 {
+    q.attachment()
+        .and_then(|a| <[u8; 16]>::try_from(a.to_bytes().as_ref()).ok())
+        .map_or(0, u128::from_le_bytes)
 }
 
 /// A query whose bytes are no request: an error reply with `why`, counted as a bad request.
@@ -186,6 +207,7 @@ impl ZenohPorts {
             held: Vec::with_capacity(HELD_MAX),
             out: Box::new(Response::default()),
             batch_job: None,
+            batch_wait: Fair::with_capacity(BATCH_CHANNEL),
             batch_out: vec![0.0; MAX_BATCH * 2 * dy],
         })
     }
@@ -260,12 +282,27 @@ impl ZenohPorts {
         busy
     }
 
-    /// Start a batch if none is being predicted (bytes that are no batch get an error reply
-    /// and count as a bad request), then predict a few of its points.
+    /// Take the batch queries queued into their clients' turns (refusing one past a client's
+    /// [`BATCH_PER_CLIENT`] as busy), start the next client's batch if none is being
+    /// predicted (bytes that are no batch get an error reply and count as a bad request), then
+    /// predict a few of its points.
     fn pump_batch(&mut self, st: &mut State) -> bool {
         let mut busy = false;
+        while let Ok(q) = self.batches.try_recv() {
+            busy = true;
+            let client = client_of(&q);
+            if self.batch_wait.waiting(client) >= BATCH_PER_CLIENT {
+                refuse(
+                    st,
+                    &q,
+                    format!("busy: this client has {BATCH_PER_CLIENT} batches waiting"),
+                );
+            } else if let Err(q) = self.batch_wait.push(client, q) {
+                refuse(st, &q, format!("busy: {BATCH_CHANNEL} batches are waiting"));
+            }
+        }
         if self.batch_job.is_none() {
-            if let Ok(q) = self.batches.try_recv() {
+            if let Some(q) = self.batch_wait.pop() {
                 busy = true;
                 // At most a full batch of the widest input, checked before the bytes are
                 // gathered (a larger payload gets an error reply).
@@ -304,6 +341,16 @@ impl ZenohPorts {
             }
         }
         busy
+    }
+
+    /// At exit, after the final snapshot: every query still held is answered as it stands
+    /// (see `answer_held_at_exit` of the iceoryx2 path).
+    pub(crate) fn answer_held_at_exit(&mut self, st: &mut State) {
+        let now = Instant::now();
+        while let Some((q, req, t0, _, mut snap)) = self.held.pop() {
+            let held = st.hold_at_exit(&req, &mut snap);
+            self.answer(st, &q, &req, (t0, now - t0), held, snap.snapshot);
+        }
     }
 
     fn answer(

@@ -330,8 +330,9 @@ fn zenoh_batches_beyond_the_queue_are_refused_as_busy_and_counted() {
     let mut e = Estimate::new(7, 3);
     z.predict(&[0.0; 7], Some(seq), &mut e).unwrap();
     let s0 = z.stats().unwrap();
-    // 100 batches of 1024 points sent at once: the service predicts one at a time (about
-    // 1024 predictions each) with 16 waiting, so most arrive to a full queue.
+    // 100 batches of 1024 points sent at once by one client (no attachment): the service
+    // predicts one at a time (about 1024 predictions each) with 4 of the client's waiting, so
+    // most are refused.
     let h = lsogp_client::wire::BatchHeader {
         version: lsogp_client::wire::PROTOCOL_VERSION,
         n: 1024,
@@ -369,11 +370,104 @@ fn zenoh_batches_beyond_the_queue_are_refused_as_busy_and_counted() {
         }
     }
     assert_eq!(ok + busy, 100);
-    // At least the 16 that fit an empty queue are answered.
-    assert!(busy > 0 && ok >= 16, "ok {ok}, busy {busy}");
+    // At least the one predicted first and the 4 waiting behind it are answered.
+    assert!(busy > 0 && ok >= 5, "ok {ok}, busy {busy}");
     let s1 = z.stats().unwrap();
     assert_eq!(s1.bad_requests - s0.bad_requests, busy);
     assert_eq!(s1.learned, 200);
+}
+
+#[test]
+fn zenoh_batch_clients_take_turns_and_one_that_floods_refuses_only_its_own() {
+    use lsogp::Learner;
+    use lsogp_client::zenoh::lib::Wait;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let _w = common::watchdog(180);
+    let port = common::free_port();
+    let svc = start(&lsogp_testkit::process::unique("zfair"), port);
+    let mut z = connect(&svc.name, port, Duration::from_secs(10));
+    for (x, y) in common::samples(200, 5) {
+        z.learn(&x, &y).unwrap();
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let xs: Vec<f64> = (0..256 * 7).map(|k| (k as f64 * 0.01).sin()).collect();
+    // Three clients send one 256-point batch after another.
+    let honest: Vec<_> = (0..3)
+        .map(|_| {
+            let (name, stop, xs) = (svc.name.clone(), Arc::clone(&stop), xs.clone());
+            std::thread::spawn(move || {
+                let mut c = connect(&name, port, Duration::from_secs(30));
+                let (mut m, mut v) = (vec![0.0; 256 * 3], vec![0.0; 256 * 3]);
+                let (mut ok, mut failed) = (0u64, Vec::new());
+                while !stop.load(Ordering::Relaxed) {
+                    match c.predict_batch(&xs, &mut m, &mut v) {
+                        Ok(()) => ok += 1,
+                        Err(e) => failed.push(e.to_string()),
+                    }
+                }
+                (ok, failed)
+            })
+        })
+        .collect();
+    // A fourth keeps 32 batches in flight at once, all the time.
+    let flood = {
+        let (name, stop, xs) = (svc.name.clone(), Arc::clone(&stop), xs.clone());
+        std::thread::spawn(move || {
+            let c = connect(&name, port, Duration::from_secs(30));
+            let h = lsogp_client::wire::BatchHeader {
+                version: lsogp_client::wire::PROTOCOL_VERSION,
+                n: 256,
+                dx: 7,
+                ..Default::default()
+            };
+            let payload = lsogp_client::zenoh::encode_batch(&h, &xs);
+            let key = lsogp_client::zenoh::batch_key(&name);
+            let (mut ok, mut busy) = (0u64, 0u64);
+            while !stop.load(Ordering::Relaxed) {
+                let pending: Vec<_> = (0..32)
+                    .map(|_| {
+                        c.session()
+                            .get(&key)
+                            .payload(payload.clone())
+                            .attachment(vec![7u8; 16])
+                            .timeout(Duration::from_secs(60))
+                            .wait()
+                            .unwrap()
+                    })
+                    .collect();
+                for replies in pending {
+                    match replies.recv().unwrap().result() {
+                        Ok(_) => ok += 1,
+                        Err(_) => busy += 1,
+                    }
+                }
+            }
+            (ok, busy)
+        })
+    };
+    std::thread::sleep(Duration::from_secs(4));
+    stop.store(true, Ordering::Relaxed);
+    let honest: Vec<(u64, Vec<String>)> = honest.into_iter().map(|t| t.join().unwrap()).collect();
+    let (flood_ok, flood_busy) = flood.join().unwrap();
+    let counts: Vec<(u64, usize)> = honest.iter().map(|h| (h.0, h.1.len())).collect();
+    eprintln!("(answered, refused): honest {counts:?}, flood ({flood_ok}, {flood_busy})");
+    let total = flood_ok + honest.iter().map(|h| h.0).sum::<u64>();
+    assert!(
+        flood_busy > 0,
+        "the flood was never refused: {flood_ok} answered"
+    );
+    for (ok, failed) in &honest {
+        // None of the clients with one batch in flight is refused, and each gets at least
+        // 1/(2N) of the answers.
+        assert!(
+            failed.is_empty(),
+            "{} refused: {:?}",
+            failed.len(),
+            failed.first()
+        );
+        assert!(*ok * 8 >= total, "{ok} of {total} answers");
+    }
 }
 
 #[test]

@@ -30,6 +30,8 @@ pub struct ZenohClient {
     dims: (usize, usize),
     last: Box<Response>,
     epoch: Instant,
+    /// Attached to every query: the service gives batches turns by it (its session's Zenoh id).
+    client_id: [u8; 16],
 }
 
 impl std::fmt::Debug for ZenohClient {
@@ -60,6 +62,7 @@ impl ZenohClient {
             .map_err(ClientError::Zenoh)?;
         let query = zenoh::key_expr::KeyExpr::new(query_key(name)).map_err(ClientError::Zenoh)?;
         let batch = zenoh::key_expr::KeyExpr::new(batch_key(name)).map_err(ClientError::Zenoh)?;
+        let client_id = session.zid().to_le_bytes();
         let mut c = Self {
             name: name.to_string(),
             session,
@@ -73,6 +76,7 @@ impl ZenohClient {
             dims: (0, 0),
             last: Box::new(Response::default()),
             epoch: Instant::now(),
+            client_id,
         };
         let deadline = Instant::now() + timeout;
         loop {
@@ -241,6 +245,7 @@ impl ZenohClient {
             .session
             .get(key)
             .payload(payload)
+            .attachment(self.client_id.to_vec())
             // The reply as soon as it comes, not buffered until the query ends.
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(timeout)

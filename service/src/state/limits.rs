@@ -68,6 +68,12 @@ impl RateLog {
         self.last = Some(now);
         Some(std::mem::take(&mut self.suppressed))
     }
+
+    /// Move the last line `by` into the past (tests: a second passing without waiting).
+    #[cfg(test)]
+    pub(crate) fn age(&mut self, by: Duration) {
+        self.last = self.last.and_then(|t| t.checked_sub(by));
+    }
 }
 
 /// A token bucket: up to `burst` tokens, one more every `period`.

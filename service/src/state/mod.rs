@@ -121,7 +121,7 @@ pub(crate) struct State {
 /// line per second with the gaps summed, not one per gap.
 #[derive(Debug, Default)]
 pub(crate) struct GapLog {
-    pub(crate) last: Option<Instant>,
+    pub(crate) rate: limits::RateLog,
     /// Gaps and missing samples since the last line.
     pub(crate) gaps: u64,
     pub(crate) missing: u64,
@@ -133,11 +133,7 @@ impl GapLog {
     pub(crate) fn note(&mut self, stream: u64, missing: u64) -> bool {
         self.gaps = self.gaps.saturating_add(1);
         self.missing = self.missing.saturating_add(missing);
-        let now = Instant::now();
-        if self
-            .last
-            .is_some_and(|t| now.duration_since(t) < Duration::from_secs(1))
-        {
+        if self.rate.allow(Instant::now()).is_none() {
             return false;
         }
         tracing::warn!(
@@ -146,7 +142,6 @@ impl GapLog {
             missing = self.missing,
             "samples missing from streams (buffer overflow, or samples sent to a killed service after its last snapshot); at most one such line a second"
         );
-        self.last = Some(now);
         self.gaps = 0;
         self.missing = 0;
         true
@@ -217,6 +212,9 @@ impl State {
             return false;
         };
         if wait {
+            // The final snapshot covers what the one being written does and more: that one
+            // is abandoned rather than waited for.
+            writer.abandon();
             writer.wait_idle();
         }
         let t1 = Instant::now();
@@ -292,6 +290,17 @@ impl State {
             return self.snapshot_pending(w.snapshot);
         }
         false
+    }
+
+    /// [`State::hold`] at exit, after the final snapshot: whether `r` must still wait (it is
+    /// then answered `Timeout`). A snapshot request not yet given a job is covered by the
+    /// final snapshot, which holds every sample learned, instead of starting another.
+    pub(crate) fn hold_at_exit(&mut self, r: &Request, w: &mut Wait) -> bool {
+        let wants = r.version == PROTOCOL_VERSION && Kind::from_u32(r.kind) == Some(Kind::Snapshot);
+        if let (0, true, Some(writer)) = (w.snapshot, wants, &self.writer) {
+            w.snapshot = writer.next_job().saturating_sub(1);
+        }
+        self.must_wait(r, w)
     }
 
     /// Whether snapshot job `target` (0: none) has ended; its answer is then `Ok` if it or a
@@ -452,6 +461,10 @@ impl State {
             self.counters.duplicates = self.counters.duplicates.saturating_add(1);
             return Row::Duplicate;
         }
+        // A row the model's input check refuses is never learned: it is not journaled either,
+        // so a flood of bad samples costs the disk nothing.
+        let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
+        let row = row.filter(|(x, y)| lsogp::check_sample(x, y, dx, dy).is_ok());
         // Journaled before it is learned (not while the journal itself is replayed).
         let mut lsn = 0;
         if let (Some(j), Some((x, y)), false) = (self.journal.as_mut(), row, self.replaying) {
@@ -616,6 +629,16 @@ impl State {
                     &mut resp.var_grad[..dx * dy],
                 )),
                 Some(Kind::Stats) => Status::Ok,
+                // A model that has learned nothing since its start or its last reset, with no
+                // reservoir and no refit, is what a reset makes: nothing to do or journal (a
+                // flood of resets then costs the journal nothing).
+                Some(Kind::Reset)
+                    if self.model.learned() == 0
+                        && self.reservoir.seen() == 0
+                        && self.refit.is_none() =>
+                {
+                    Status::Ok
+                }
                 Some(Kind::Reset) => {
                     // Journaled, so a replay resets where the service did.
                     if let (Some(j), false) = (self.journal.as_mut(), self.replaying) {

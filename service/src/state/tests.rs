@@ -316,7 +316,7 @@ fn gap_warnings_are_at_most_one_a_second() {
         log.gaps > 0 && log.missing > 0,
         "the rest is summed for the next line"
     );
-    log.last = log.last.map(|t| t - Duration::from_secs(2));
+    log.rate.age(Duration::from_secs(2));
     assert!(log.note(1, 1));
     assert_eq!((log.gaps, log.missing), (0, 0));
 }

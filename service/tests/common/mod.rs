@@ -190,3 +190,26 @@ pub fn ctl_json(name: &str, args: &[&str]) -> serde_json::Value {
     let out = process::succeeded(out, &format!("ctl {args:?}"));
     serde_json::from_slice(&out.stdout).unwrap()
 }
+
+/// A fresh snapshot path in the temporary folder for `test` (any file there is removed).
+pub fn snapshot_path(test: &str) -> std::path::PathBuf {
+    let p = std::env::temp_dir().join(format!("lsogp-test-{}-{test}.snap", std::process::id()));
+    let _ = std::fs::remove_file(&p);
+    p
+}
+
+/// A snapshot path, a unique service name and the arguments of a service that writes its
+/// snapshot only on request and at exit.
+pub fn with_snapshot(test: &str) -> (std::path::PathBuf, String, Vec<String>) {
+    let snap = snapshot_path(test);
+    let name = format!("lsogp-test-{}-{test}", std::process::id());
+    let args = [
+        "--snapshot",
+        snap.to_str().unwrap(),
+        "--snapshot-every",
+        "0",
+    ]
+    .map(String::from)
+    .to_vec();
+    (snap, name, args)
+}
