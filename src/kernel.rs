@@ -55,7 +55,7 @@ impl Kernel {
     pub fn new(dim: usize, precision: &Precision, signal_var: f64) -> Result<Self, ParamError> {
         if !(signal_var.is_finite() && signal_var > 0.0) {
             return Err(ParamError::NotPositive {
-                name: "signal_var",
+                name: "signal-var",
                 value: signal_var,
             });
         }

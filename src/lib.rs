@@ -62,6 +62,8 @@
 #![warn(missing_docs)]
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
 
+#[cfg(feature = "toml")]
+pub mod config;
 pub mod error;
 pub mod fit;
 mod input;

@@ -397,34 +397,34 @@ impl Params {
                 got: 0,
             });
         }
-        range("input_dim", p.input_dim, 1, MAX_INPUT_DIM)?;
-        range("output_dim", p.output_dim, 1, MAX_OUTPUT_DIM)?;
-        positive("signal_var", p.signal_var)?;
+        range("input-dim", p.input_dim, 1, MAX_INPUT_DIM)?;
+        range("output-dim", p.output_dim, 1, MAX_OUTPUT_DIM)?;
+        positive("signal-var", p.signal_var)?;
         if p.noise_std.len() != 1 && p.noise_std.len() != p.output_dim {
             return Err(ParamError::Length {
-                name: "noise_std",
+                name: "noise-std",
                 expected: p.output_dim,
                 got: p.noise_std.len(),
             });
         }
         for &s in &p.noise_std {
-            positive("noise_std", s)?;
+            positive("noise-std", s)?;
         }
         non_negative("nu", p.nu)?;
-        range("r_max", p.r_max, 1, MAX_R_MAX)?;
+        range("r-max", p.r_max, 1, MAX_R_MAX)?;
         let max_children = if p.max_children == 0 {
             p.r_max.max(2)
         } else {
             p.max_children
         };
-        range("max_children", max_children, 2, u32::MAX as usize)?;
-        range("prune_after", p.prune_after, 0, usize::MAX)?;
+        range("max-children", max_children, 2, u32::MAX as usize)?;
+        range("prune-after", p.prune_after, 0, usize::MAX)?;
         if let PredictionMode::Mixture { k } = p.prediction {
-            range("mixture k", k, 1, MAX_MIXTURE_K)?;
+            range("prediction mixture k", k, 1, MAX_MIXTURE_K)?;
         }
         if p.topology == Topology::Split {
             // A cut at the median gives each child at least two points.
-            range("r_max (split topology)", p.r_max, 4, MAX_R_MAX)?;
+            range("r-max (split topology)", p.r_max, 4, MAX_R_MAX)?;
         }
         if !(p.overlap.is_finite() && p.overlap > 0.0 && p.overlap <= 0.5) {
             return Err(ParamError::Interval {
@@ -433,18 +433,18 @@ impl Params {
                 value: p.overlap,
             });
         }
-        range("split_budget", p.split_budget, 1, MAX_R_MAX)?;
+        range("split-budget", p.split_budget, 1, MAX_R_MAX)?;
         if !(p.min_residual.is_finite() && p.min_residual > 0.0 && p.min_residual < 1.0) {
             return Err(ParamError::Interval {
-                name: "min_residual",
+                name: "min-residual",
                 interval: "(0, 1)",
                 value: p.min_residual,
             });
         }
-        positive("rebuild_drift", p.rebuild_drift)?;
+        positive("rebuild-drift", p.rebuild_drift)?;
         for (name, value) in [
-            ("forget_step", p.forget_step),
-            ("forget_lambda", p.forget_lambda),
+            ("forget-step", p.forget_step),
+            ("forget-lambda", p.forget_lambda),
         ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(ParamError::Interval {
@@ -454,16 +454,16 @@ impl Params {
                 });
             }
         }
-        range("surprise_window", p.surprise_window as usize, 1, 1 << 24)?;
+        range("surprise-window", p.surprise_window as usize, 1, 1 << 24)?;
         range(
-            "surprise_reference",
+            "surprise-reference",
             p.surprise_reference as usize,
             p.surprise_window as usize,
             1 << 24,
         )?;
         if !(p.surprise_threshold.is_finite() && p.surprise_threshold > 1.0) {
             return Err(ParamError::Interval {
-                name: "surprise_threshold",
+                name: "surprise-threshold",
                 interval: "(1, ∞)",
                 value: p.surprise_threshold,
             });
@@ -494,7 +494,7 @@ impl Params {
             .collect();
         for &v in &noise_var {
             // σ_ε itself passed; its square must not underflow to 0 or overflow.
-            positive("noise_std²", v)?;
+            positive("noise-std²", v)?;
         }
         let shared_omega = noise_var
             .iter()

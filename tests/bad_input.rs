@@ -99,21 +99,21 @@ fn bad_parameters_are_refused_with_the_value() {
     assert_eq!(
         bad(&|p| p.signal_var = -1.0),
         ParamError::NotPositive {
-            name: "signal_var",
+            name: "signal-var",
             value: -1.0
         }
     );
     assert!(matches!(
         bad(&|p| p.noise_std = vec![f64::NAN]),
         ParamError::NotPositive {
-            name: "noise_std",
+            name: "noise-std",
             ..
         }
     ));
     assert_eq!(
         bad(&|p| p.noise_std = vec![0.1, 0.2]),
         ParamError::Length {
-            name: "noise_std",
+            name: "noise-std",
             expected: 3,
             got: 2
         }
@@ -128,7 +128,7 @@ fn bad_parameters_are_refused_with_the_value() {
     assert!(matches!(
         bad(&|p| p.r_max = 0),
         ParamError::OutOfRange {
-            name: "r_max",
+            name: "r-max",
             got: 0,
             ..
         }
@@ -136,7 +136,7 @@ fn bad_parameters_are_refused_with_the_value() {
     assert!(matches!(
         bad(&|p| p.max_children = 1),
         ParamError::OutOfRange {
-            name: "max_children",
+            name: "max-children",
             got: 1,
             ..
         }
@@ -164,7 +164,7 @@ fn bad_parameters_are_refused_with_the_value() {
     assert!(matches!(
         bad(&|p| p.prediction = lsogp::PredictionMode::Mixture { k: 0 }),
         ParamError::OutOfRange {
-            name: "mixture k",
+            name: "prediction mixture k",
             ..
         }
     ));

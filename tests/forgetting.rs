@@ -277,42 +277,42 @@ fn forgetting_parameters_are_checked() {
                 forget_step: -0.1,
                 ..base.clone()
             },
-            "forget_step",
+            "forget-step",
         ),
         (
             Params {
                 forget_step: f64::NAN,
                 ..base.clone()
             },
-            "forget_step",
+            "forget-step",
         ),
         (
             Params {
                 forget_lambda: 1.5,
                 ..base.clone()
             },
-            "forget_lambda",
+            "forget-lambda",
         ),
         (
             Params {
                 surprise_threshold: 1.0,
                 ..base.clone()
             },
-            "surprise_threshold",
+            "surprise-threshold",
         ),
         (
             Params {
                 surprise_threshold: f64::INFINITY,
                 ..base.clone()
             },
-            "surprise_threshold",
+            "surprise-threshold",
         ),
         (
             Params {
                 surprise_window: 0,
                 ..base.clone()
             },
-            "surprise_window",
+            "surprise-window",
         ),
         (
             Params {
@@ -320,7 +320,7 @@ fn forgetting_parameters_are_checked() {
                 surprise_reference: 29,
                 ..base.clone()
             },
-            "surprise_reference",
+            "surprise-reference",
         ),
     ] {
         match p.check() {

@@ -63,20 +63,12 @@ pub fn run(a: Args) -> Result<()> {
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read {}", p.display()))?;
-            toml::from_str::<Params>(&text)
+            lsogp::config::params_from_toml(&text, &[], Some((data.dx, data.dy)))
                 .with_context(|| format!("{}: not a valid learner configuration", p.display()))?
+                .params
         }
         None => Params::new(data.dx, data.dy),
     };
-    anyhow::ensure!(
-        (base.input_dim, base.output_dim) == (data.dx, data.dy),
-        "{} has {} inputs and {} outputs, the base parameters {} and {}",
-        a.data.display(),
-        data.dx,
-        data.dy,
-        base.input_dim,
-        base.output_dim
-    );
     let subset = match a.subset.as_str() {
         "random" => Subset::Random { seed: a.seed },
         "farthest" => Subset::Farthest,

@@ -90,18 +90,9 @@ fn params_of(a: &Args, dx: usize, dy: usize) -> Result<Params> {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
-            let p: Params = toml::from_str(&text).with_context(|| {
-                format!("{}: not a valid learner configuration", path.display())
-            })?;
-            if (p.input_dim, p.output_dim) != (dx, dy) {
-                bail!(
-                    "{} is for {} inputs and {} outputs, the data has {dx} and {dy}",
-                    path.display(),
-                    p.input_dim,
-                    p.output_dim
-                );
-            }
-            p
+            lsogp::config::params_from_toml(&text, &[], Some((dx, dy)))
+                .with_context(|| format!("{}: not a valid learner configuration", path.display()))?
+                .params
         }
         None => Params {
             precision: Precision::Isotropic(1.0),

@@ -210,6 +210,24 @@ fn a_config_file_sets_the_parameters_and_flags_beside_it_override_it() {
     write(&cfg, &toml::to_string(&lsogp::Params::new(3, 2)).unwrap());
     let out = with(&["--config", &cfg_s]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("3 inputs and 2 outputs"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("(3, 2)") && err.contains("(2, 2)"), "{err}");
+    // A partial configuration takes its dimensions from the data.
+    write(&cfg, "topology = \"single\"\nr-max = 20\n");
+    let partial = summary(&with(&["--config", &cfg_s]));
+    assert_eq!(
+        (partial["leaves"].as_u64(), partial["basis_points"].as_u64()),
+        (Some(1), Some(20)),
+        "{partial}"
+    );
+    // A typo is refused with its line and the key meant.
+    write(&cfg, "topology = \"single\"\nr_max = 20\n");
+    let out = with(&["--config", &cfg_s]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("line 2: unknown key `r_max`; did you mean `r-max`?"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }

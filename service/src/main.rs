@@ -615,12 +615,14 @@ fn main() -> Result<()> {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read {}", path.display()))?;
-            let p = toml::from_str::<Params>(&text).with_context(|| {
-                format!("{}: not a valid learner configuration", path.display())
-            })?;
-            let keys = toml::from_str::<toml::Table>(&text).unwrap_or_default();
-            let journal = journal_keys(&keys).with_context(|| format!("{}", path.display()))?;
-            (p, keys.contains_key("max-basis-points"), journal)
+            let read = lsogp::config::params_from_toml(&text, &["journal", "journal-fsync"], None)
+                .with_context(|| {
+                    format!("{}: not a valid learner configuration", path.display())
+                })?;
+            let journal =
+                journal_keys(&read.extra).with_context(|| format!("{}", path.display()))?;
+            let budget_given = read.given.iter().any(|k| k == "max-basis-points");
+            (read.params, budget_given, journal)
         }
         None => match a.preset {
             Preset::Mecanum => (Params::mecanum(), false, JournalKeys::default()),
