@@ -46,8 +46,8 @@ impl<T> Fair<T> {
         Ok(())
     }
 
-    /// How many requests of `client` wait (the Zenoh batches' per-client bound).
-    #[cfg(any(test, feature = "zenoh"))]
+    /// How many requests of `client` wait.
+    #[cfg(test)]
     pub(crate) fn waiting(&self, client: u128) -> usize {
         self.items.iter().filter(|i| i.0 == client).count()
     }

@@ -143,6 +143,16 @@ pub use lsogp_client::wire::WaitMode as Wait;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum ServiceError {
+    /// A setting of [`Config`] out of its range, or a snapshot path that is no regular file.
+    #[error("{setting} {value}: {why}")]
+    Setting {
+        /// The setting, as the command line spells it.
+        setting: &'static str,
+        /// The value given.
+        value: String,
+        /// What it must be.
+        why: &'static str,
+    },
     /// The model does not fit the wire format.
     #[error("model dimensions ({dx}, {dy}) exceed the wire limits ({MAX_DX}, {MAX_DY})")]
     TooLarge {
@@ -311,6 +321,30 @@ fn port_error(count: &mut u64, port: &str, e: &dyn std::fmt::Debug) {
     }
 }
 
+/// Refuse what `lsogp-service`'s flags refuse, for callers of [`run`] that build a [`Config`]
+/// themselves: a fit of more than [`refit::MAX_FIT_POINTS`] points, a snapshot path that
+/// exists and is no regular file (a FIFO would block the start on its first read).
+fn check_config(cfg: &Config) -> Result<(), ServiceError> {
+    let points = cfg.fit.settings.max_points;
+    if !(2..=refit::MAX_FIT_POINTS).contains(&points) {
+        return Err(ServiceError::Setting {
+            setting: "--fit-points",
+            value: points.to_string(),
+            why: "must be from 2 to 5000 (a fit's memory grows with its square)",
+        });
+    }
+    if let Some(p) = &cfg.snapshot {
+        if std::fs::metadata(p).is_ok_and(|m| !m.is_file()) {
+            return Err(ServiceError::Setting {
+                setting: "--snapshot",
+                value: p.display().to_string(),
+                why: "not a regular file; give the path of a snapshot file, or one that does not exist yet",
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Run the service until `stop` is set or the process receives SIGINT/SIGTERM.
 pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     use wire::settings::*;
@@ -318,6 +352,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
     if dx > MAX_DX || dy > MAX_DY {
         return Err(ServiceError::TooLarge { dx, dy });
     }
+    check_config(cfg)?;
     #[cfg(not(feature = "zenoh"))]
     if cfg.zenoh.is_some() {
         return Err(ServiceError::Zenoh(
@@ -446,6 +481,7 @@ pub fn run(cfg: &Config, stop: &AtomicBool) -> Result<(), ServiceError> {
         last_lsn: 0,
         snapshot_wanted: false,
         snapshot_due: false,
+        exit_snapshot: None,
         limits: Default::default(),
     };
     st.counters.evicted_streams = evicted_at_restore;

@@ -642,18 +642,6 @@ fn main() -> Result<()> {
         ),
     };
     let zenoh = a.zenoh();
-    if let Some(p) = &a.snapshot {
-        // A FIFO would block the start on its first read, a folder or device is no file.
-        if let Ok(m) = std::fs::metadata(p) {
-            if !m.is_file() {
-                bail!(
-                    "--snapshot {}: not a regular file ({:?}); give the path of a snapshot file, or one that does not exist yet",
-                    p.display(),
-                    m.file_type()
-                );
-            }
-        }
-    }
     let journal = journal_config(&a, toml_journal)?;
     let on_mismatch = a.config.is_some().then_some(if a.config_wins {
         lsogp_service::OnMismatch::ConfigWins

@@ -21,23 +21,29 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomically_unless(path, bytes, || false)
 }
 
+/// The error inside the one [`write_atomically_unless`] returns when it was abandoned.
+#[derive(Debug, thiserror::Error)]
+#[error("snapshot write abandoned for a later one")]
+pub(crate) struct Abandoned;
+
+/// Whether `e` is an abandoned write's (not a failure of the disk, even one of kind
+/// `Interrupted`).
+pub(crate) fn is_abandoned(e: &std::io::Error) -> bool {
+    e.get_ref().is_some_and(|inner| inner.is::<Abandoned>())
+}
+
 /// Bytes written between two checks of [`write_atomically_unless`]'s `abandon`.
 const WRITE_CHUNK: usize = 4 << 20;
 
 /// [`write_atomically`], abandoned as soon as `abandon` returns true (checked before each
 /// 4 MiB and before the fsync): the temporary file is removed, `path` keeps its previous file,
-/// and the error is of kind [`std::io::ErrorKind::Interrupted`].
+/// and the error carries [`Abandoned`] ([`is_abandoned`]).
 pub(crate) fn write_atomically_unless(
     path: &Path,
     bytes: &[u8],
     abandon: impl Fn() -> bool,
 ) -> std::io::Result<()> {
-    let interrupted = || {
-        std::io::Error::new(
-            std::io::ErrorKind::Interrupted,
-            "snapshot write abandoned for a later one",
-        )
-    };
+    let interrupted = || std::io::Error::other(Abandoned);
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -645,7 +651,8 @@ pub(crate) mod tests {
                 checks.get() > after
             })
             .unwrap_err();
-            assert_eq!(e.kind(), std::io::ErrorKind::Interrupted);
+            assert!(is_abandoned(&e), "{e:?}");
+            assert!(!is_abandoned(&std::io::ErrorKind::Interrupted.into()));
             assert_eq!(checks.get(), after + 1);
             assert_eq!(std::fs::read(&path).unwrap(), b"kept");
             assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);

@@ -206,9 +206,7 @@ fn write_loop(path: &std::path::Path, rx: &Receiver<(u64, Job)>, p: &Progress) {
                 );
                 true
             }
-            Err(crate::snapshot::SnapshotError::Io(e))
-                if e.kind() == std::io::ErrorKind::Interrupted =>
-            {
+            Err(crate::snapshot::SnapshotError::Io(e)) if crate::snapshot::is_abandoned(&e) => {
                 tracing::info!(
                     after_ms = t0.elapsed().as_millis() as u64,
                     "snapshot write abandoned for the final one"

@@ -11,12 +11,17 @@
 //! [`crate::wake::Waker`] (a byte on a socket pair whose other end the WaitSet watches), so a Zenoh
 //! message is handled as soon as it comes, as an iceoryx2 one is after `N/wake`.
 //!
-//! Every query waiting is answered in the pass that takes it, so queries need no turns. Batches
-//! are predicted one at a time, so they take turns by client as on iceoryx2 ([`Fair`]): a
-//! query's client is the 16 bytes of its attachment (the Rust client attaches its session's
-//! Zenoh id; queries without one share one client), and a client may have
-//! [`BATCH_PER_CLIENT`] batches waiting: one more is refused as busy, so a client that floods
-//! refuses only itself.
+//! Every query waiting is answered in the pass that takes it (at most [`QUERY_CHANNEL`] a
+//! pass), so queries need no turns. Batches are predicted one at a time, so they take turns
+//! by client as on iceoryx2 ([`Fair`]): a query's client is the 16 bytes of its attachment
+//! (the Rust client attaches its session's Zenoh id; queries without one share one client).
+//! Zenoh's thread admits a batch only while its client has fewer than [`BATCH_PER_CLIENT`]
+//! waiting and fewer than [`BATCH_CHANNEL`] wait in all ([`Admission`]); one more is refused
+//! at once as busy, so a client that floods refuses its own batches, not the others'. The
+//! ids are the clients' word, not authenticated: on a network with hostile peers, Zenoh's
+//! access control is what keeps them out. A batch payload larger than a full batch of the
+//! widest input is refused on arrival, and the session takes no message larger than
+//! [`MAX_MESSAGE`], so what waits is bounded in bytes too.
 //!
 //! Unlike the iceoryx2 path, Zenoh allocates for every message it carries (its buffers, a
 //! reply's bytes); the model's work in between does not.
@@ -27,9 +32,10 @@ use lsogp_client::wire::{BatchHeader, Request, Response, Sample, MAX_BATCH, MAX_
 use lsogp_client::zenoh::{
     batch_key, decode, decode_batch, encode_batch, query_key, samples_key, Endpoints,
 };
-use std::sync::atomic::Ordering;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use zenoh::Wait;
 
@@ -42,16 +48,67 @@ use crate::ServiceError;
 /// Samples waiting in the subscriber's queue; a full queue holds Zenoh's reception back (the
 /// publishers block), so none is dropped.
 const SAMPLES_CHANNEL: usize = 4096;
-/// Queries waiting in the queryable's queue (a full one holds Zenoh's reception back).
-const QUERY_CHANNEL: usize = 1024;
+/// Queries waiting in the queryable's queue (a full one holds Zenoh's reception back); also the
+/// most a pass takes.
+pub(crate) const QUERY_CHANNEL: usize = 1024;
 /// Batch queries waiting, all clients together (each up to 1024 points; one is predicted at a
 /// time, a few points per pass). One more is refused at once with an error reply ("busy"),
 /// counted as a bad request, rather than holding Zenoh's receiving thread (and so the link's
 /// samples and queries) back.
-const BATCH_CHANNEL: usize = 64;
+pub(crate) const BATCH_CHANNEL: usize = 64;
 /// Batch queries one client may have waiting besides the one being predicted; one more is
 /// refused as busy.
 pub(crate) const BATCH_PER_CLIENT: usize = 4;
+/// The largest batch payload: a header and a full batch of the widest input.
+const MAX_BATCH_BYTES: usize = std::mem::size_of::<BatchHeader>() + 8 * MAX_BATCH * MAX_DX;
+/// The largest message the service's session receives (Zenoh's own default is 1 GiB): room for
+/// the largest batch.
+pub(crate) const MAX_MESSAGE: usize = 512 * 1024;
+
+/// The batches waiting (queued for the main loop or in its [`Fair`] queue), per client and in
+/// all: shared by Zenoh's thread, which admits, and the main loop, which releases a batch as
+/// it starts predicting it.
+#[derive(Debug, Default)]
+pub(crate) struct Admission {
+    total: usize,
+    per_client: HashMap<u128, usize>,
+}
+
+impl Admission {
+    /// Count a batch of `client` as waiting, or say why it is refused.
+    fn admit(&mut self, client: u128) -> Result<(), String> {
+        if self.total >= BATCH_CHANNEL {
+            return Err(format!("busy: {BATCH_CHANNEL} batches are waiting"));
+        }
+        let n = self.per_client.entry(client).or_insert(0);
+        if *n >= BATCH_PER_CLIENT {
+            return Err(format!(
+                "busy: this client has {BATCH_PER_CLIENT} batches waiting"
+            ));
+        }
+        *n += 1;
+        self.total += 1;
+        Ok(())
+    }
+
+    /// A batch of `client` no longer waits (it is being predicted, or was refused).
+    fn release(&mut self, client: u128) {
+        if let Some(n) = self.per_client.get_mut(&client) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                self.per_client.remove(&client);
+            }
+            self.total = self.total.saturating_sub(1);
+        }
+    }
+}
+
+/// Release a batch of `client` (a poisoned lock is taken as it is: the counts stay usable).
+fn release(a: &Mutex<Admission>, client: u128) {
+    a.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .release(client);
+}
 /// Queries held for their stream at most; one past this is answered `Timeout` at once.
 const HELD_MAX: usize = 1024;
 
@@ -126,8 +183,10 @@ pub(crate) struct ZenohPorts {
     _query: zenoh::query::Queryable<()>,
     _batch: zenoh::query::Queryable<()>,
     _session: zenoh::Session,
-    /// Batch queries refused as busy by Zenoh's thread, not yet counted.
-    busy: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// Batch queries refused by Zenoh's thread (busy, too large), not yet counted.
+    busy: Arc<AtomicU64>,
+    /// The batches waiting, per client.
+    admission: Arc<Mutex<Admission>>,
     out: Box<Response>,
     /// One batch answer (`MAX_BATCH · 2 · d_y` values).
     batch_out: Vec<f64>,
@@ -160,7 +219,20 @@ impl ZenohPorts {
         dy: usize,
         waker: Option<Arc<Waker>>,
     ) -> Result<Self, ServiceError> {
-        let session = endpoints.open(true).map_err(zenoh_error)?;
+        let mut config = endpoints.to_config(true).map_err(zenoh_error)?;
+        // No message larger than the largest batch, whatever a --zenoh-config file says.
+        let configured = config
+            .get_json("transport/link/rx/max_message_size")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .unwrap_or(usize::MAX);
+        config
+            .insert_json5(
+                "transport/link/rx/max_message_size",
+                &configured.min(MAX_MESSAGE).to_string(),
+            )
+            .map_err(zenoh_error)?;
+        let session = zenoh::open(config).wait().map_err(zenoh_error)?;
         let wake = move || {
             if let Some(w) = &waker {
                 w.wake();
@@ -179,19 +251,42 @@ impl ZenohPorts {
             .wait()
             .map_err(zenoh_error)?;
         let (tx, batches) = sync_channel(BATCH_CHANNEL);
-        let busy = Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let refused = Arc::clone(&busy);
+        let busy = Arc::new(AtomicU64::new(0));
+        let admission = Arc::new(Mutex::new(Admission::default()));
+        let (refused, admitted) = (Arc::clone(&busy), Arc::clone(&admission));
         let batch = session
             .declare_queryable(batch_key(name))
-            .callback(move |q| match tx.try_send(q) {
-                Ok(()) => wake(),
-                Err(TrySendError::Full(q)) => {
+            .callback(move |q| {
+                let client = client_of(&q);
+                let size = q.payload().map_or(0, |p| p.len());
+                let verdict = if size > MAX_BATCH_BYTES {
+                    Err(format!(
+                        "a batch payload of {size} bytes, above the largest ({MAX_BATCH_BYTES})"
+                    ))
+                } else {
+                    admitted
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner)
+                        .admit(client)
+                };
+                let refusal = match verdict {
+                    Err(why) => Some((q, why)),
+                    Ok(()) => match tx.try_send(q) {
+                        Ok(()) => {
+                            wake();
+                            None
+                        }
+                        Err(TrySendError::Full(q)) => {
+                            release(&admitted, client);
+                            Some((q, format!("busy: {BATCH_CHANNEL} batches are waiting")))
+                        }
+                        Err(TrySendError::Disconnected(_)) => None,
+                    },
+                };
+                if let Some((q, why)) = refusal {
                     refused.fetch_add(1, Ordering::Relaxed);
-                    let _ = q
-                        .reply_err(format!("busy: {BATCH_CHANNEL} batches are waiting"))
-                        .wait();
+                    let _ = q.reply_err(why).wait();
                 }
-                Err(TrySendError::Disconnected(_)) => {}
             })
             .wait()
             .map_err(zenoh_error)?;
@@ -204,6 +299,7 @@ impl ZenohPorts {
             _batch: batch,
             batches,
             busy,
+            admission,
             held: Vec::with_capacity(HELD_MAX),
             out: Box::new(Response::default()),
             batch_job: None,
@@ -252,7 +348,10 @@ impl ZenohPorts {
                 i += 1;
             }
         }
-        while let Ok(q) = self.queries.try_recv() {
+        for _ in 0..QUERY_CHANNEL {
+            let Ok(q) = self.queries.try_recv() else {
+                break;
+            };
             busy = true;
             let t0 = Instant::now();
             let Some(req) = q.payload().and_then(|p| decode::<Request>(&p.to_bytes())) else {
@@ -282,28 +381,29 @@ impl ZenohPorts {
         busy
     }
 
-    /// Take the batch queries queued into their clients' turns (refusing one past a client's
-    /// [`BATCH_PER_CLIENT`] as busy), start the next client's batch if none is being
-    /// predicted (bytes that are no batch get an error reply and count as a bad request), then
-    /// predict a few of its points.
+    /// Take the batch queries queued into their clients' turns (Zenoh's thread admitted them:
+    /// at most [`BATCH_PER_CLIENT`] a client, [`BATCH_CHANNEL`] in all, so they fit), start
+    /// the next client's batch if none is being predicted (bytes that are no batch get an
+    /// error reply and count as a bad request), then predict a few of its points.
     fn pump_batch(&mut self, st: &mut State) -> bool {
         let mut busy = false;
-        while let Ok(q) = self.batches.try_recv() {
+        for _ in 0..BATCH_CHANNEL {
+            let Ok(q) = self.batches.try_recv() else {
+                break;
+            };
             busy = true;
             let client = client_of(&q);
-            if self.batch_wait.waiting(client) >= BATCH_PER_CLIENT {
-                refuse(
-                    st,
-                    &q,
-                    format!("busy: this client has {BATCH_PER_CLIENT} batches waiting"),
-                );
-            } else if let Err(q) = self.batch_wait.push(client, q) {
+            if let Err(q) = self.batch_wait.push(client, q) {
+                // Cannot happen (admitted batches fit); refused rather than grown.
+                release(&self.admission, client);
                 refuse(st, &q, format!("busy: {BATCH_CHANNEL} batches are waiting"));
             }
         }
         if self.batch_job.is_none() {
             if let Some(q) = self.batch_wait.pop() {
                 busy = true;
+                // Its client may send another now.
+                release(&self.admission, client_of(&q));
                 // At most a full batch of the widest input, checked before the bytes are
                 // gathered (a larger payload gets an error reply).
                 let mut xs = Vec::new();
@@ -370,5 +470,44 @@ impl ZenohPorts {
                 bytemuck::bytes_of(&*self.out).to_vec(),
             )
             .wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+    use super::*;
+
+    #[test]
+    fn a_client_is_admitted_up_to_its_share_and_all_up_to_the_queue() {
+        let mut a = Admission::default();
+        for _ in 0..BATCH_PER_CLIENT {
+            a.admit(1).unwrap();
+        }
+        // The flooding client is refused; another is not.
+        assert!(a.admit(1).unwrap_err().contains("this client"));
+        a.admit(2).unwrap();
+        // One of client 1's starts: it may send one more.
+        a.release(1);
+        a.admit(1).unwrap();
+        // Past the queue, everyone is refused; releasing an unknown client changes nothing.
+        let mut k = 10;
+        while a.total < BATCH_CHANNEL {
+            a.admit(k).unwrap();
+            k += 1;
+        }
+        assert!(a
+            .admit(u128::MAX)
+            .unwrap_err()
+            .contains("batches are waiting"));
+        a.release(u128::MAX);
+        assert_eq!(a.total, BATCH_CHANNEL);
+        // Clients with nothing waiting leave no entry behind.
+        for c in 0..k {
+            while a.per_client.contains_key(&c) {
+                a.release(c);
+            }
+        }
+        assert_eq!((a.total, a.per_client.len()), (0, 0));
     }
 }

@@ -86,12 +86,15 @@ fn saturating_batch_and_ingest_clients_each_get_a_fair_share() {
     let n = 4;
     let run = |ingest: bool| -> Vec<u64> {
         let stop = std::sync::atomic::AtomicBool::new(false);
+        // Every client connects before any sends, so all share the same window.
+        let ready = std::sync::Barrier::new(n + 1);
         std::thread::scope(|s| {
             let handles: Vec<_> = (0..n)
                 .map(|k| {
-                    let (stop, name) = (&stop, &svc.name);
+                    let (stop, name, ready) = (&stop, &svc.name, &ready);
                     s.spawn(move || {
                         let mut c = svc_client(name);
+                        ready.wait();
                         let rows = samples(256, 100 + k as u64);
                         let xs: Vec<f64> = rows.iter().flat_map(|r| r.0).collect();
                         let ys: Vec<f64> = rows.iter().flat_map(|r| r.1).collect();
@@ -109,6 +112,7 @@ fn saturating_batch_and_ingest_clients_each_get_a_fair_share() {
                     })
                 })
                 .collect();
+            ready.wait();
             std::thread::sleep(Duration::from_secs(3));
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
             handles.into_iter().map(|h| h.join().unwrap()).collect()
@@ -131,7 +135,7 @@ fn saturating_batch_and_ingest_clients_each_get_a_fair_share() {
 #[test]
 fn a_flood_of_every_request_kind_leaves_the_log_and_the_journal_small() {
     // Seven clients, each sending one kind of request that is refused or does nothing new,
-    // back to back for 4 s: fits (too few samples, then too soon), snapshots, resets of an
+    // back to back for 4 s: fits (too few samples), snapshots, resets of an
     // empty model, another protocol version, unknown kinds, params pages past the end, and
     // samples with a NaN. The log takes at most one line a second per kind of refusal and
     // two per snapshot written; the journal takes no record for a reset that changes nothing.
@@ -251,7 +255,8 @@ fn a_flood_of_every_request_kind_leaves_the_log_and_the_journal_small() {
 #[test]
 fn sigterm_during_a_large_snapshot_write_stops_the_service_with_a_snapshot_of_everything() {
     let _w = watchdog(300);
-    let (snap, name, args) = with_snapshot("term-write");
+    let (snap, name, mut args) = with_snapshot("term-write");
+    args.extend(["--wait", "spin"].map(String::from));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut svc = Service::start_with(&name, &args);
     let mut c = svc_client(&name);
@@ -263,6 +268,36 @@ fn sigterm_during_a_large_snapshot_write_stops_the_service_with_a_snapshot_of_ev
     // to its writer.
     let handed = |log: &str| log.matches("snapshot handed to the writer").count();
     let before = handed(&log_of(&name));
+    // A query held for a stream that never gets as far, sent before the snapshot request:
+    // answered `Timeout` at exit, not left to its own 30 s wait.
+    let (sent_tx, sent) = std::sync::mpsc::channel();
+    let held = {
+        let name = name.clone();
+        std::thread::spawn(move || {
+            let raw = Raw::open(&name);
+            let mut req = raw.query.loan().unwrap();
+            *req.payload_mut() = Request {
+                version: PROTOCOL_VERSION,
+                kind: Kind::Predict as u32,
+                dx: 7,
+                stream_id: 0xfeed,
+                min_learned_seq: 1 << 40,
+                wait_ns: 30_000_000_000,
+                ..Request::default()
+            };
+            let pending = req.send().unwrap();
+            sent_tx.send(()).unwrap();
+            let t0 = Instant::now();
+            loop {
+                if let Some(a) = pending.receive().unwrap() {
+                    return (a.payload().status, t0.elapsed());
+                }
+                assert!(t0.elapsed() < Duration::from_secs(60), "never answered");
+                std::thread::sleep(Duration::from_micros(100));
+            }
+        })
+    };
+    sent.recv().unwrap();
     let requester = {
         let name = name.clone();
         std::thread::spawn(move || svc_client(&name).snapshot().map_err(|e| e.to_string()))
@@ -280,13 +315,18 @@ fn sigterm_during_a_large_snapshot_write_stops_the_service_with_a_snapshot_of_ev
     let status = svc.terminate();
     let took = t0.elapsed();
     let answer = requester.join().unwrap();
+    let (held_status, held_for) = held.join().unwrap();
     let log = log_of(&name);
     let abandoned = log.contains("snapshot write abandoned for the final one");
     eprintln!(
         "SIGTERM during a snapshot write: stopped in {took:?}; the write in progress abandoned: \
-         {abandoned}; the request's answer: {answer:?}"
+         {abandoned}; the request's answer: {answer:?}; the held query answered after {held_for:?}"
     );
     assert!(status.success(), "{status:?}\n{log}");
+    // The snapshot request was answered `Ok` (the final snapshot covers it, whether or not the
+    // write it waited for was abandoned), and the held query `Timeout` before its own wait.
+    assert_eq!(answer, Ok(()), "{log}");
+    assert_eq!(held_status, lsogp_client::wire::Status::Timeout as u32);
     // The final snapshot holds every sample acknowledged, whichever write got there first.
     let model = lsogp_service::read_snapshot(&snap, 7, 3).unwrap();
     assert_eq!(model.learned(), 30_000);

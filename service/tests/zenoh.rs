@@ -370,8 +370,8 @@ fn zenoh_batches_beyond_the_queue_are_refused_as_busy_and_counted() {
         }
     }
     assert_eq!(ok + busy, 100);
-    // At least the one predicted first and the 4 waiting behind it are answered.
-    assert!(busy > 0 && ok >= 5, "ok {ok}, busy {busy}");
+    // At least the 4 a client may have waiting are answered.
+    assert!(busy > 0 && ok >= 4, "ok {ok}, busy {busy}");
     let s1 = z.stats().unwrap();
     assert_eq!(s1.bad_requests - s0.bad_requests, busy);
     assert_eq!(s1.learned, 200);
@@ -391,13 +391,17 @@ fn zenoh_batch_clients_take_turns_and_one_that_floods_refuses_only_its_own() {
         z.learn(&x, &y).unwrap();
     }
     let stop = Arc::new(AtomicBool::new(false));
+    // Every client connects before any sends, so all share the same window.
+    let ready = Arc::new(std::sync::Barrier::new(5));
     let xs: Vec<f64> = (0..256 * 7).map(|k| (k as f64 * 0.01).sin()).collect();
     // Three clients send one 256-point batch after another.
     let honest: Vec<_> = (0..3)
         .map(|_| {
             let (name, stop, xs) = (svc.name.clone(), Arc::clone(&stop), xs.clone());
+            let ready = Arc::clone(&ready);
             std::thread::spawn(move || {
                 let mut c = connect(&name, port, Duration::from_secs(30));
+                ready.wait();
                 let (mut m, mut v) = (vec![0.0; 256 * 3], vec![0.0; 256 * 3]);
                 let (mut ok, mut failed) = (0u64, Vec::new());
                 while !stop.load(Ordering::Relaxed) {
@@ -413,8 +417,10 @@ fn zenoh_batch_clients_take_turns_and_one_that_floods_refuses_only_its_own() {
     // A fourth keeps 32 batches in flight at once, all the time.
     let flood = {
         let (name, stop, xs) = (svc.name.clone(), Arc::clone(&stop), xs.clone());
+        let ready = Arc::clone(&ready);
         std::thread::spawn(move || {
             let c = connect(&name, port, Duration::from_secs(30));
+            ready.wait();
             let h = lsogp_client::wire::BatchHeader {
                 version: lsogp_client::wire::PROTOCOL_VERSION,
                 n: 256,
@@ -446,6 +452,7 @@ fn zenoh_batch_clients_take_turns_and_one_that_floods_refuses_only_its_own() {
             (ok, busy)
         })
     };
+    ready.wait();
     std::thread::sleep(Duration::from_secs(4));
     stop.store(true, Ordering::Relaxed);
     let honest: Vec<(u64, Vec<String>)> = honest.into_iter().map(|t| t.join().unwrap()).collect();

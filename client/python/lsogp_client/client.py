@@ -136,6 +136,14 @@ class Client:
             self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
         except _IOX2_ERRORS as e:
             raise LsogpIpcError(f"cannot create an iceoryx2 node: {e!r}") from e
+        # iceoryx2 installs its signal handlers once, lazily, at the first call that asks for
+        # them (a node's wait, the zeroing of a new shared-memory segment): make that happen
+        # now, inside _KeepPythonSignals, so Python's handlers put back after it stay. Were it
+        # to happen at a later loan, Ctrl-C would be recorded by iceoryx2 and never raise.
+        try:
+            self._node.wait(iox2.Duration.from_millis(0))
+        except Exception:
+            pass  # a termination request recorded already: Python's handler is back after
         samples_name = _service_name(name, "samples")
         deadline = time.monotonic() + wait
         while True:

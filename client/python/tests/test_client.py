@@ -8,10 +8,13 @@ The service binary is $LSOGP_SERVICE, or target/debug/lsogp-service of this chec
 
 import ctypes
 import math
+import os
+import signal
 import time
 import unittest
 from pathlib import Path
 
+import iceoryx2 as iox2
 import numpy as np
 
 import lsogp_client
@@ -145,6 +148,22 @@ class Errors(unittest.TestCase):
             m, _ = c.predict(np.ones(7), min_learned_seq=seq)
             self.assertEqual(m.shape, (3,))
             self.assertEqual(c.stats()["learned"], 1)  # the fresh service learned our new sample
+            c.close()
+        finally:
+            svc.stop()
+
+    def test_ctrl_c_raises_after_iceoryx2_asks_for_its_signal_handlers(self):
+        # iceoryx2 installs its handlers lazily, the first time a call asks for them (a node's
+        # wait, zeroing a new shared-memory segment). The client makes that happen while it
+        # connects, so a later such call cannot swallow Ctrl-C.
+        svc = Service(unique("sigint"))
+        try:
+            c = lsogp_client.Client(svc.name, timeout=2.0, connect_timeout=30.0)
+            c._node.wait(iox2.Duration.from_millis(0))
+            c.predict_batch(np.zeros((1024, 7)))
+            with self.assertRaises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)
             c.close()
         finally:
             svc.stop()

@@ -62,7 +62,8 @@ impl State {
                 wait_ms: wait.as_millis() as u64,
             });
         }
-        if self.model.learned() > self.reservoir.seen() {
+        let unseen = self.model.learned() > self.reservoir.seen();
+        if unseen && self.limits.reservoir_gap.allow(now).is_some() {
             tracing::warn!(
                 model = self.model.learned(),
                 reservoir = self.reservoir.seen(),

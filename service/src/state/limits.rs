@@ -20,6 +20,8 @@ pub(crate) struct Limits {
     /// was needed, is never hidden behind the others), and for any other reason.
     pub(crate) fit_no_memory: RateLog,
     pub(crate) fit_refused: RateLog,
+    /// "the model has learned samples the reservoir never saw", said as a fit is tried.
+    pub(crate) reservoir_gap: RateLog,
     /// When the last fit started (on request or by `--fit-after`).
     pub(crate) fit_started: Option<Instant>,
     /// Snapshots requests may start.
@@ -31,6 +33,7 @@ impl Default for Limits {
         Self {
             fit_no_memory: RateLog::default(),
             fit_refused: RateLog::default(),
+            reservoir_gap: RateLog::default(),
             fit_started: None,
             snapshot_requests: TokenBucket::new(SNAPSHOT_REQUEST_BURST, SNAPSHOT_REQUEST_PERIOD),
         }

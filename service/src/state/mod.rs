@@ -113,6 +113,8 @@ pub(crate) struct State {
     /// limit: the journal's new base after a refit's swap or a model rebuilt under --config
     /// (the journal cannot replay those).
     pub(crate) snapshot_due: bool,
+    /// The final snapshot's job, once it is durable (at exit).
+    pub(crate) exit_snapshot: Option<u64>,
     /// What requests may make the service do per second ([`limits`]).
     pub(crate) limits: limits::Limits,
 }
@@ -218,7 +220,7 @@ impl State {
             writer.wait_idle();
         }
         let t1 = Instant::now();
-        let submitted = writer.submit(job).is_some();
+        let submitted = writer.submit(job);
         let ns = ns + t1.elapsed().as_nanos() as u64;
         self.snapshot_stall_ns.saturating_record(ns.max(1));
         // Wall time counts the time this thread was preempted too; its CPU time is the work.
@@ -228,9 +230,14 @@ impl State {
             cpu_us = cpu_ns / 1000,
             "snapshot handed to the writer"
         );
-        match result {
-            Some(rx) => submitted && rx.recv().unwrap_or(false),
-            None => submitted,
+        match (result, submitted) {
+            (Some(rx), Some(n)) => {
+                let ok = rx.recv().unwrap_or(false);
+                self.exit_snapshot = ok.then_some(n);
+                ok
+            }
+            (None, n) => n.is_some(),
+            (Some(_), None) => false,
         }
     }
 
@@ -294,13 +301,30 @@ impl State {
 
     /// [`State::hold`] at exit, after the final snapshot: whether `r` must still wait (it is
     /// then answered `Timeout`). A snapshot request not yet given a job is covered by the
-    /// final snapshot, which holds every sample learned, instead of starting another.
+    /// final snapshot, if it was written; a request whose stream has caught up is durable in
+    /// it. A reset or a fit is not done at exit (the model is not saved again): `Timeout`.
     pub(crate) fn hold_at_exit(&mut self, r: &Request, w: &mut Wait) -> bool {
-        let wants = r.version == PROTOCOL_VERSION && Kind::from_u32(r.kind) == Some(Kind::Snapshot);
-        if let (0, true, Some(writer)) = (w.snapshot, wants, &self.writer) {
-            w.snapshot = writer.next_job().saturating_sub(1);
+        let kind = (r.version == PROTOCOL_VERSION)
+            .then(|| Kind::from_u32(r.kind))
+            .flatten();
+        match kind {
+            Some(Kind::Reset | Kind::Fit) => return true,
+            Some(Kind::Snapshot) if w.snapshot == 0 => {
+                w.snapshot = self.exit_snapshot.unwrap_or(0);
+            }
+            _ => {}
         }
-        self.must_wait(r, w)
+        if self.snapshot_pending(w.snapshot) {
+            return true;
+        }
+        let caught_up = r.stream_id == 0
+            || r.min_learned_seq == 0
+            || self.refused_at_once(r)
+            || self.stream_seq(r) >= r.min_learned_seq;
+        if !caught_up {
+            return true;
+        }
+        self.exit_snapshot.is_none() && self.must_wait(r, w)
     }
 
     /// Whether snapshot job `target` (0: none) has ended; its answer is then `Ok` if it or a
@@ -461,10 +485,12 @@ impl State {
             self.counters.duplicates = self.counters.duplicates.saturating_add(1);
             return Row::Duplicate;
         }
-        // A row the model's input check refuses is never learned: it is not journaled either,
-        // so a flood of bad samples costs the disk nothing.
+        // A row the model's input check refuses is never learned. One of a named stream is
+        // journaled all the same, since it advances its stream (a restart must restore that
+        // progress); one without a stream changes nothing, so it is not journaled, and a flood
+        // of such samples costs the disk nothing.
         let (dx, dy) = (self.model.input_dim(), self.model.output_dim());
-        let row = row.filter(|(x, y)| lsogp::check_sample(x, y, dx, dy).is_ok());
+        let row = row.filter(|(x, y)| stream_id != 0 || lsogp::check_sample(x, y, dx, dy).is_ok());
         // Journaled before it is learned (not while the journal itself is replayed).
         let mut lsn = 0;
         if let (Some(j), Some((x, y)), false) = (self.journal.as_mut(), row, self.replaying) {

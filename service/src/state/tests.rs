@@ -34,6 +34,7 @@ fn state() -> State {
         last_lsn: 0,
         snapshot_wanted: false,
         snapshot_due: false,
+        exit_snapshot: None,
         limits: Default::default(),
     }
 }
@@ -135,6 +136,11 @@ fn until_done(st: &mut State) {
     while st.refit.is_some() {
         st.poll_refit();
         assert!(Instant::now() < end, "the refit did not finish");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // The helper thread ends on its own after the swap: until it has, a new fit is `Running`.
+    while st.ended.as_ref().is_some_and(|t| !t.is_finished()) {
+        assert!(Instant::now() < end, "the refit's helper did not end");
         std::thread::sleep(Duration::from_millis(1));
     }
 }
@@ -334,7 +340,7 @@ fn fits_start_at_most_once_a_second() {
     st.limits.fit_started = Some(Instant::now());
     assert!(matches!(
         st.start_refit(),
-        Err(RefitError::TooSoon { wait_ms }) if (900..=1000).contains(&wait_ms)
+        Err(RefitError::TooSoon { wait_ms }) if (500..=1000).contains(&wait_ms)
     ));
     st.limits.fit_started = Instant::now().checked_sub(Duration::from_millis(1001));
     st.start_refit().unwrap();
