@@ -383,50 +383,7 @@ impl Params {
     }
 
     /// Validate every field and precompute what the model needs (the metric factor `W`).
-    /// Errors name the field as a TOML configuration spells it (`r-max`).
     pub fn check(&self) -> Result<ValidParams, ParamError> {
-        let p = self;
-        let max_children = p.check_shape()?;
-        p.check_learning()?;
-        let kernel = Kernel::new(p.input_dim, &p.precision, p.signal_var)?;
-        let noise_var: Vec<f64> = (0..p.output_dim)
-            .map(|j| {
-                let s = if p.noise_std.len() == 1 {
-                    p.noise_std[0]
-                } else {
-                    p.noise_std[j]
-                };
-                s * s
-            })
-            .collect();
-        for &v in &noise_var {
-            // σ_ε itself passed; its square must not underflow to 0 or overflow.
-            positive("noise-std²", v)?;
-        }
-        let shared_omega = noise_var
-            .iter()
-            .all(|&v| v.to_bits() == noise_var[0].to_bits());
-        let n_omega = if shared_omega { 1 } else { p.output_dim };
-        let cap = (p.r_max + 1) as u64;
-        let bytes = (1 + n_omega as u64) * cap * cap * 8;
-        if bytes > MAX_LEAF_BYTES {
-            return Err(ParamError::LeafTooLarge {
-                bytes,
-                limit: MAX_LEAF_BYTES,
-            });
-        }
-        Ok(ValidParams {
-            params: p.clone(),
-            kernel,
-            noise_var,
-            n_omega,
-            max_children,
-        })
-    }
-
-    /// The dimensions, the kernel's scalars and noise, and the tree's structure (leaf size,
-    /// children, prediction, split); returns the effective `max_children`.
-    fn check_shape(&self) -> Result<usize, ParamError> {
         let p = self;
         if p.input_dim == 0 {
             return Err(ParamError::ZeroDimension {
@@ -477,12 +434,6 @@ impl Params {
             });
         }
         range("split-budget", p.split_budget, 1, MAX_R_MAX)?;
-        Ok(max_children)
-    }
-
-    /// The numerical floor, the repair threshold, forgetting, surprise and the memory budget.
-    fn check_learning(&self) -> Result<(), ParamError> {
-        let p = self;
         if !(p.min_residual.is_finite() && p.min_residual > 0.0 && p.min_residual < 1.0) {
             return Err(ParamError::Interval {
                 name: "min-residual",
@@ -530,7 +481,40 @@ impl Params {
                 });
             }
         }
-        Ok(())
+        let kernel = Kernel::new(p.input_dim, &p.precision, p.signal_var)?;
+        let noise_var: Vec<f64> = (0..p.output_dim)
+            .map(|j| {
+                let s = if p.noise_std.len() == 1 {
+                    p.noise_std[0]
+                } else {
+                    p.noise_std[j]
+                };
+                s * s
+            })
+            .collect();
+        for &v in &noise_var {
+            // σ_ε itself passed; its square must not underflow to 0 or overflow.
+            positive("noise-std²", v)?;
+        }
+        let shared_omega = noise_var
+            .iter()
+            .all(|&v| v.to_bits() == noise_var[0].to_bits());
+        let n_omega = if shared_omega { 1 } else { p.output_dim };
+        let cap = (p.r_max + 1) as u64;
+        let bytes = (1 + n_omega as u64) * cap * cap * 8;
+        if bytes > MAX_LEAF_BYTES {
+            return Err(ParamError::LeafTooLarge {
+                bytes,
+                limit: MAX_LEAF_BYTES,
+            });
+        }
+        Ok(ValidParams {
+            params: p.clone(),
+            kernel,
+            noise_var,
+            n_omega,
+            max_children,
+        })
     }
 }
 

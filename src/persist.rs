@@ -15,9 +15,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::RestoreError;
-use crate::params::{
-    ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology, ValidParams,
-};
+use crate::params::{ChildInit, Params, Precision, PredictionMode, SplitDirection, Topology};
 use crate::repair::{Job, Phase, Repair};
 use crate::sogp::Surprise;
 use crate::sogp::{LeafCounters, Sogp};
@@ -401,232 +399,6 @@ fn leaf_repr(l: &Sogp) -> LeafRepr {
     }
 }
 
-/// The tree's nodes of body `b`, checked: every leaf and cut referenced exactly once, parent
-/// and child indices in range and linked both ways, node kinds those of the topology. Takes
-/// the nodes out of `b`.
-fn nodes_from(b: &mut BodyV4, params: &ValidParams) -> Result<Vec<Node>, RestoreError> {
-    use RestoreError::Corrupt;
-    let dx = params.input_dim();
-    let n_nodes = b.nodes.len();
-    if n_nodes == 0 || n_nodes >= NO_PARENT as usize {
-        return Err(Corrupt("node count"));
-    }
-    if b.sum.len() != n_nodes * dx || b.centre.len() != n_nodes * dx {
-        return Err(Corrupt("node sums"));
-    }
-    if b.count.len() != n_nodes {
-        return Err(Corrupt("node counts"));
-    }
-    let mut leaf_seen = vec![false; b.leaves.len()];
-    let mut gate_seen = vec![false; b.gates.len()];
-    if b.gate_dir.len() != b.gates.len() * dx || b.gate_dir.iter().any(|v| !v.is_finite()) {
-        return Err(Corrupt("cut directions"));
-    }
-    let mut nodes = Vec::with_capacity(n_nodes);
-    for (i, n) in std::mem::take(&mut b.nodes).into_iter().enumerate() {
-        let (parent, kind) = match n {
-            NodeRepr::Leaf { parent, leaf } => {
-                let seen = leaf_seen
-                    .get_mut(leaf as usize)
-                    .ok_or(Corrupt("leaf index"))?;
-                if *seen {
-                    return Err(Corrupt("leaf referenced twice"));
-                }
-                *seen = true;
-                (parent, NodeKind::Leaf(leaf))
-            }
-            NodeRepr::Parent { parent, children } => {
-                if children.len() < 2 || children.iter().any(|&c| c as usize >= n_nodes) {
-                    return Err(Corrupt("parent children"));
-                }
-                (parent, NodeKind::Parent(children))
-            }
-            NodeRepr::Gate { parent, gate } => {
-                let ok = b.gates.get(gate as usize).is_some_and(|g| {
-                    (g.left as usize) < n_nodes
-                        && (g.right as usize) < n_nodes
-                        && g.left != g.right
-                        && g.threshold.is_finite()
-                        && g.half_width.is_finite()
-                        && g.half_width > 0.0
-                });
-                if !ok || gate_seen[gate as usize] {
-                    return Err(Corrupt("cut"));
-                }
-                gate_seen[gate as usize] = true;
-                (parent, NodeKind::Gate(gate))
-            }
-        };
-        if (i == 0) != (parent == NO_PARENT) || (parent != NO_PARENT && parent as usize >= n_nodes)
-        {
-            return Err(Corrupt("parent index"));
-        }
-        nodes.push(Node { parent, kind });
-    }
-    if leaf_seen.iter().chain(&gate_seen).any(|s| !s) {
-        return Err(Corrupt("orphan leaf or cut"));
-    }
-    // Cuts belong to the split topology, parents with child lists to the paper's tree.
-    let split = params.params().topology == crate::params::Topology::Split;
-    let foreign = nodes.iter().any(|n| match n.kind {
-        NodeKind::Gate(_) => !split,
-        NodeKind::Parent(_) => split || params.params().topology == crate::params::Topology::Single,
-        NodeKind::Leaf(_) => false,
-    });
-    if foreign || (!split && b.job.is_some()) {
-        return Err(Corrupt("node kinds do not match the topology"));
-    }
-    for (i, n) in nodes.iter().enumerate() {
-        let linked = |c: &u32| nodes[*c as usize].parent as usize == i;
-        let ok = match &n.kind {
-            NodeKind::Parent(ch) => ch.iter().all(linked),
-            NodeKind::Gate(g) => {
-                let g = &b.gates[*g as usize];
-                linked(&g.left) && linked(&g.right)
-            }
-            NodeKind::Leaf(_) => true,
-        };
-        if !ok {
-            return Err(Corrupt("child's parent link"));
-        }
-    }
-    Ok(nodes)
-}
-
-/// A split in progress, checked against the tree (`nodes`) and the leaves restored: its cut,
-/// the splitting leaf at the node named, its children's progress within the parent's points.
-/// Returns the job and its cut direction.
-fn split_job_from(
-    j: JobRepr<LeafRepr>,
-    nodes: &[Node],
-    leaves: &[Sogp],
-    dims: (usize, usize, usize),
-    cap_limit: usize,
-) -> Result<(SplitJob, Vec<f64>), RestoreError> {
-    use RestoreError::Corrupt;
-    let ok = j.dir.len() == dims.0
-        && j.dir.iter().all(|v| v.is_finite())
-        && j.threshold.is_finite()
-        && j.half_width.is_finite()
-        && j.half_width > 0.0
-        && j.children.len() == 2
-        && matches!(nodes.get(j.node as usize).map(|n| &n.kind),
-            Some(NodeKind::Leaf(l)) if *l == j.leaf);
-    if !ok {
-        return Err(Corrupt("split job"));
-    }
-    let parent_r = leaves[j.leaf as usize].r;
-    let copied_ok = j.children.iter().all(|c| c.base.r <= parent_r);
-    if j.next.iter().any(|&n| n > parent_r) || !copied_ok {
-        return Err(Corrupt("split job progress"));
-    }
-    let mut ch = j
-        .children
-        .into_iter()
-        .map(|l| leaf_from(l, dims, cap_limit));
-    let (Some(left), Some(right)) = (ch.next(), ch.next()) else {
-        return Err(Corrupt("split job"));
-    };
-    let job = SplitJob {
-        leaf: j.leaf,
-        node: j.node,
-        threshold: j.threshold,
-        half_width: j.half_width,
-        children: [left?.into(), right?.into()],
-        next: j.next,
-        copying: j.copying,
-    };
-    Ok((job, j.dir))
-}
-
-/// A merge in progress, checked against model `m`: the cut's two children must be the nodes
-/// named, the emptied one the leaf named, and no split may run (`no_split`).
-fn merge_job_from(
-    m: &Lsogp,
-    (node, keep_node, drop, drop_node): (u32, u32, u32, u32),
-    no_split: bool,
-) -> Result<crate::tree::MergeJob, RestoreError> {
-    let gate = match m.nodes.get(node as usize).map(|n| &n.kind) {
-        Some(NodeKind::Gate(g)) => m.gates.get(*g as usize).copied(),
-        _ => None,
-    };
-    let leaf_at = |n: u32| m.nodes.get(n as usize).map(|n| &n.kind);
-    let ok = gate.is_some_and(|g| {
-        let pair = [g.left, g.right];
-        pair.contains(&keep_node) && pair.contains(&drop_node) && keep_node != drop_node
-    }) && leaf_at(drop_node) == Some(&NodeKind::Leaf(drop))
-        && no_split;
-    if !ok {
-        return Err(RestoreError::Corrupt("merge job"));
-    }
-    Ok(crate::tree::MergeJob {
-        node,
-        keep_node,
-        drop,
-        drop_node,
-    })
-}
-
-/// The repair of a leaf's `Q` in progress, checked against model `m` (its leaf, size and
-/// buffers; a splitting leaf's `Q` is never rebuilt while it is split: its children copy it).
-fn repair_from(rp: RepairRepr, m: &Lsogp) -> Result<Repair, RestoreError> {
-    let job = match rp.job {
-        Some((leaf, generation, r, phase, next)) => {
-            let splitting = m.job.as_ref().is_some_and(|j| j.leaf as usize == leaf);
-            let ok = leaf < m.leaves.len()
-                && r == m.leaves[leaf].r
-                && next < r
-                && rp.l.len() == r * r
-                && rp.x.len() == r * r
-                && !splitting;
-            if !ok {
-                return Err(RestoreError::Corrupt("repair job"));
-            }
-            Some(Job {
-                leaf,
-                generation,
-                r,
-                phase,
-                next,
-            })
-        }
-        None => None,
-    };
-    Ok(Repair {
-        job,
-        l: rp.l.into(),
-        x: rp.x.into(),
-        installed: rp.installed,
-        abandoned: rp.abandoned,
-        streak: rp.streak,
-    })
-}
-
-/// Node counts must equal the subtree sizes (exact integers), and sums must be finite.
-fn check_counts(m: &Lsogp) -> Result<(), RestoreError> {
-    use RestoreError::Corrupt;
-    let mut count = vec![0u64; m.nodes.len()];
-    for (i, n) in m.nodes.iter().enumerate() {
-        if let NodeKind::Leaf(li) = n.kind {
-            let r = m.leaves[li as usize].r as u64;
-            let mut a = i as u32;
-            let mut steps = 0;
-            while a != NO_PARENT {
-                count[a as usize] += r;
-                a = m.nodes[a as usize].parent;
-                steps += 1;
-                if steps > m.nodes.len() {
-                    return Err(Corrupt("cycle in tree"));
-                }
-            }
-        }
-    }
-    if count != m.count || m.sum.iter().chain(&m.centre).any(|v| !v.is_finite()) {
-        return Err(Corrupt("node counts or centres"));
-    }
-    Ok(())
-}
-
 /// A leaf from its representation, every length and value checked.
 fn leaf_from(
     repr: LeafRepr,
@@ -767,10 +539,7 @@ impl Lsogp {
         }
     }
 
-    /// The model a format-4 body describes, every index, link and count checked (a corrupt
-    /// body is refused, never half-restored): the tree's nodes, the leaves, a split or merge
-    /// in progress, the repair in progress, then the node counts against the leaves.
-    fn from_body(mut b: BodyV4) -> Result<Self, RestoreError> {
+    fn from_body(b: BodyV4) -> Result<Self, RestoreError> {
         use RestoreError::Corrupt;
         if !surprise_ok(&b.extra.surprise) {
             return Err(Corrupt("model surprise"));
@@ -778,15 +547,137 @@ impl Lsogp {
         let params = b.params.check()?;
         let (dx, dy, no) = (params.input_dim(), params.output_dim(), params.n_omega);
         let cap_limit = params.params().r_max + 1;
-        let nodes = nodes_from(&mut b, &params)?;
+        let n_nodes = b.nodes.len();
+        if n_nodes == 0 || n_nodes >= NO_PARENT as usize {
+            return Err(Corrupt("node count"));
+        }
+        if b.sum.len() != n_nodes * dx || b.centre.len() != n_nodes * dx {
+            return Err(Corrupt("node sums"));
+        }
+        if b.count.len() != n_nodes {
+            return Err(Corrupt("node counts"));
+        }
+        let mut leaf_seen = vec![false; b.leaves.len()];
+        let mut gate_seen = vec![false; b.gates.len()];
+        if b.gate_dir.len() != b.gates.len() * dx || b.gate_dir.iter().any(|v| !v.is_finite()) {
+            return Err(Corrupt("cut directions"));
+        }
+        let mut nodes = Vec::with_capacity(n_nodes);
+        for (i, n) in b.nodes.into_iter().enumerate() {
+            let (parent, kind) = match n {
+                NodeRepr::Leaf { parent, leaf } => {
+                    let seen = leaf_seen
+                        .get_mut(leaf as usize)
+                        .ok_or(Corrupt("leaf index"))?;
+                    if *seen {
+                        return Err(Corrupt("leaf referenced twice"));
+                    }
+                    *seen = true;
+                    (parent, NodeKind::Leaf(leaf))
+                }
+                NodeRepr::Parent { parent, children } => {
+                    if children.len() < 2 || children.iter().any(|&c| c as usize >= n_nodes) {
+                        return Err(Corrupt("parent children"));
+                    }
+                    (parent, NodeKind::Parent(children))
+                }
+                NodeRepr::Gate { parent, gate } => {
+                    let ok = b.gates.get(gate as usize).is_some_and(|g| {
+                        (g.left as usize) < n_nodes
+                            && (g.right as usize) < n_nodes
+                            && g.left != g.right
+                            && g.threshold.is_finite()
+                            && g.half_width.is_finite()
+                            && g.half_width > 0.0
+                    });
+                    if !ok || gate_seen[gate as usize] {
+                        return Err(Corrupt("cut"));
+                    }
+                    gate_seen[gate as usize] = true;
+                    (parent, NodeKind::Gate(gate))
+                }
+            };
+            if (i == 0) != (parent == NO_PARENT)
+                || (parent != NO_PARENT && parent as usize >= n_nodes)
+            {
+                return Err(Corrupt("parent index"));
+            }
+            nodes.push(Node { parent, kind });
+        }
+        if leaf_seen.iter().chain(&gate_seen).any(|s| !s) {
+            return Err(Corrupt("orphan leaf or cut"));
+        }
+        // Cuts belong to the split topology, parents with child lists to the paper's tree.
+        let split = params.params().topology == crate::params::Topology::Split;
+        let foreign = nodes.iter().any(|n| match n.kind {
+            NodeKind::Gate(_) => !split,
+            NodeKind::Parent(_) => {
+                split || params.params().topology == crate::params::Topology::Single
+            }
+            NodeKind::Leaf(_) => false,
+        });
+        if foreign || (!split && b.job.is_some()) {
+            return Err(Corrupt("node kinds do not match the topology"));
+        }
+        for (i, n) in nodes.iter().enumerate() {
+            let linked = |c: &u32| nodes[*c as usize].parent as usize == i;
+            let ok = match &n.kind {
+                NodeKind::Parent(ch) => ch.iter().all(linked),
+                NodeKind::Gate(g) => {
+                    let g = &b.gates[*g as usize];
+                    linked(&g.left) && linked(&g.right)
+                }
+                NodeKind::Leaf(_) => true,
+            };
+            if !ok {
+                return Err(Corrupt("child's parent link"));
+            }
+        }
         let dims = (dx, dy, no);
-        let leaves = std::mem::take(&mut b.leaves)
+        let leaves = b
+            .leaves
             .into_iter()
             .map(|l| leaf_from(l, dims, cap_limit))
             .collect::<Result<Vec<_>, _>>()?;
-        let job = match b.job.take() {
+        let job = match b.job {
             None => None,
-            Some(j) => Some(split_job_from(j, &nodes, &leaves, dims, cap_limit)?),
+            Some(j) => {
+                let ok = j.dir.len() == dx
+                    && j.dir.iter().all(|v| v.is_finite())
+                    && j.threshold.is_finite()
+                    && j.half_width.is_finite()
+                    && j.half_width > 0.0
+                    && j.children.len() == 2
+                    && matches!(nodes.get(j.node as usize).map(|n| &n.kind),
+                        Some(NodeKind::Leaf(l)) if *l == j.leaf);
+                if !ok {
+                    return Err(Corrupt("split job"));
+                }
+                let parent_r = leaves[j.leaf as usize].r;
+                let copied_ok = j.children.iter().all(|c| c.base.r <= parent_r);
+                if j.next.iter().any(|&n| n > parent_r) || !copied_ok {
+                    return Err(Corrupt("split job progress"));
+                }
+                let mut ch = j
+                    .children
+                    .into_iter()
+                    .map(|l| leaf_from(l, dims, cap_limit));
+                let (Some(left), Some(right)) = (ch.next(), ch.next()) else {
+                    return Err(Corrupt("split job"));
+                };
+                Some((
+                    SplitJob {
+                        leaf: j.leaf,
+                        node: j.node,
+                        threshold: j.threshold,
+                        half_width: j.half_width,
+                        children: [left?.into(), right?.into()],
+                        next: j.next,
+                        copying: j.copying,
+                    },
+                    j.dir,
+                ))
+            }
         };
         let mut m = Lsogp::new(params);
         m.nodes = nodes;
@@ -814,19 +705,89 @@ impl Lsogp {
         m.forgotten = b.extra.forgotten;
         m.reclaimed = b.extra.reclaimed;
         m.reclaimed_points = b.extra.reclaimed_points;
-        if let Some(merge) = b.extra.merge {
-            m.merge = Some(merge_job_from(&m, merge, job.is_none())?);
+        if let Some((node, keep_node, drop, drop_node)) = b.extra.merge {
+            // The cut's two children must be the nodes named, the emptied one the leaf named,
+            // and no split may run.
+            let gate = match m.nodes.get(node as usize).map(|n| &n.kind) {
+                Some(NodeKind::Gate(g)) => m.gates.get(*g as usize).copied(),
+                _ => None,
+            };
+            let leaf_at = |n: u32| m.nodes.get(n as usize).map(|n| &n.kind);
+            let ok = gate.is_some_and(|g| {
+                let pair = [g.left, g.right];
+                pair.contains(&keep_node) && pair.contains(&drop_node) && keep_node != drop_node
+            }) && leaf_at(drop_node) == Some(&NodeKind::Leaf(drop))
+                && job.is_none();
+            if !ok {
+                return Err(Corrupt("merge job"));
+            }
+            m.merge = Some(crate::tree::MergeJob {
+                node,
+                keep_node,
+                drop,
+                drop_node,
+            });
         }
         if let Some((job, dir)) = job {
             m.job = Some(job);
             m.job_dir = dir;
         }
-        m.repair = repair_from(b.repair, &m)?;
+        let rp = b.repair;
+        let job = match rp.job {
+            Some((leaf, generation, r, phase, next)) => {
+                // A splitting leaf's Q is never rebuilt while it is split (its children copy it).
+                let splitting = m.job.as_ref().is_some_and(|j| j.leaf as usize == leaf);
+                let ok = leaf < m.leaves.len()
+                    && r == m.leaves[leaf].r
+                    && next < r
+                    && rp.l.len() == r * r
+                    && rp.x.len() == r * r
+                    && !splitting;
+                if !ok {
+                    return Err(Corrupt("repair job"));
+                }
+                Some(Job {
+                    leaf,
+                    generation,
+                    r,
+                    phase,
+                    next,
+                })
+            }
+            None => None,
+        };
+        m.repair = Repair {
+            job,
+            l: rp.l.into(),
+            x: rp.x.into(),
+            installed: rp.installed,
+            abandoned: rp.abandoned,
+            streak: rp.streak,
+        };
         // Size the repair buffers as the original had them (for the largest leaf), so that a
         // repair starts exactly when it would have in the original.
         let largest = m.leaves.iter().map(|l| l.r).max().unwrap_or(0);
         m.repair.reserve(largest);
-        check_counts(&m)?;
+        // Counts must equal the subtree sizes (exact integers); sums must be finite.
+        let mut count = vec![0u64; m.nodes.len()];
+        for (i, n) in m.nodes.iter().enumerate() {
+            if let NodeKind::Leaf(li) = n.kind {
+                let r = m.leaves[li as usize].r as u64;
+                let mut a = i as u32;
+                let mut steps = 0;
+                while a != NO_PARENT {
+                    count[a as usize] += r;
+                    a = m.nodes[a as usize].parent;
+                    steps += 1;
+                    if steps > m.nodes.len() {
+                        return Err(Corrupt("cycle in tree"));
+                    }
+                }
+            }
+        }
+        if count != m.count || m.sum.iter().chain(&m.centre).any(|v| !v.is_finite()) {
+            return Err(Corrupt("node counts or centres"));
+        }
         Ok(m)
     }
 

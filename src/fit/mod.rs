@@ -415,10 +415,6 @@ pub fn fit<X: AsRef<[f64]>, Y: AsRef<[f64]>>(
 
 /// [`fit`], stopped with [`FitError::Cancelled`] at the next likelihood evaluation once
 /// `cancel` is set (from another thread: the service abandons a refit this way).
-///
-/// In phases: the samples checked, the subset's likelihood built, the search space (bounds
-/// and the first start), the coarse stage's restarts, the refinement on the whole subset,
-/// and the parameters read from the optimum.
 pub fn fit_cancellable<X: AsRef<[f64]>, Y: AsRef<[f64]>>(
     base: &Params,
     x: &[X],
@@ -429,91 +425,6 @@ pub fn fit_cancellable<X: AsRef<[f64]>, Y: AsRef<[f64]>>(
     let t0 = Instant::now();
     settings.check()?;
     let (dx, dy) = (base.input_dim, base.output_dim);
-    check_samples(x, y, dx, dy)?;
-    let all: Vec<Vec<f64>> = x.iter().map(|r| r.as_ref().to_vec()).collect();
-    let idx = subset::choose(&all, settings.max_points, settings.subset);
-    let xs: Vec<Vec<f64>> = idx.iter().map(|&i| all[i].clone()).collect();
-    let ys: Vec<Vec<f64>> = idx.iter().map(|&i| y[i].as_ref().to_vec()).collect();
-    let lik = Likelihood::new(xs, &ys, settings.ard, settings.noise_per_output)
-        .with_threads(settings.threads);
-    let coarse =
-        (settings.coarse_points < lik.points()).then(|| lik.prefix(settings.coarse_points));
-    let space = Space::new(&lik, settings, dx, dy, coarse.is_some());
-    let coarse = coarse.map(|c| {
-        if space.share {
-            c.with_shared_noise()
-        } else {
-            c
-        }
-    });
-    let first_stage = coarse.as_ref().unwrap_or(&lik);
-    let (u_first, mut iterations, mut evaluations) =
-        coarse_stage(first_stage, &space, settings, cancel)?;
-    let mut u = space.widen(&u_first);
-    let (mut refine_iterations, mut refine_evaluations) = (0, 0);
-    if coarse.is_some() {
-        let (res, it, ev) = search(
-            &lik,
-            &space.bounds,
-            u.clone(),
-            settings.max_iters,
-            REFINE_TOLERANCE,
-            cancel,
-        );
-        (refine_iterations, refine_evaluations) = (it, ev);
-        iterations += it;
-        evaluations += ev;
-        // A refinement that fails keeps the coarse stage's answer.
-        if let Ok((_, refined)) = res {
-            u = refined;
-        }
-        if cancel.load(Ordering::Relaxed) {
-            return Err(FitError::Cancelled);
-        }
-    }
-    let theta: Vec<f64> = u
-        .iter()
-        .zip(&space.bounds)
-        .map(|(&ui, &b)| bounded(ui, b).0)
-        .collect();
-    let Some((log_likelihood, _)) = lik.value_and_gradient(&theta) else {
-        return Err(FitError::NoConvergence(
-            "the fitted kernel is not positive definite on the whole subset".into(),
-        ));
-    };
-    evaluations += 1;
-    let q = space.q;
-    let precision = if settings.ard {
-        Precision::Diagonal(theta[..dx].iter().map(|t| t.exp()).collect())
-    } else {
-        Precision::Isotropic(theta[0].exp())
-    };
-    let noise_std = theta[q + 1..].iter().map(|t| (t.exp()).sqrt()).collect();
-    Ok(Fitted {
-        params: Params {
-            precision,
-            signal_var: theta[q].exp(),
-            noise_std,
-            ..base.clone()
-        },
-        log_likelihood,
-        iterations,
-        evaluations,
-        refine_iterations,
-        refine_evaluations,
-        points: lik.points(),
-        elapsed: t0.elapsed(),
-    })
-}
-
-/// The samples a fit can use: as many outputs as inputs, at least 2, each a sample the model
-/// would learn, and no output constant over all of them.
-fn check_samples<X: AsRef<[f64]>, Y: AsRef<[f64]>>(
-    x: &[X],
-    y: &[Y],
-    dx: usize,
-    dy: usize,
-) -> Result<(), FitError> {
     let need = 2;
     if y.len() != x.len() {
         return Err(FitError::LengthMismatch {
@@ -537,122 +448,77 @@ fn check_samples<X: AsRef<[f64]>, Y: AsRef<[f64]>>(
             });
         }
     }
-    Ok(())
-}
-
-/// Where the search runs, in log-parameters: `q` precisions (1, or `d_x` with ARD), the
-/// signal variance, then the noise levels; their bounds and the first start. With `share`,
-/// the coarse stage searches one noise for all outputs (`first_*`), and its optimum is
-/// widened to one noise per output for the refinement.
-struct Space {
-    q: usize,
-    bounds: Vec<(f64, f64)>,
-    share: bool,
-    first_bounds: Vec<(f64, f64)>,
-    first_start: Vec<f64>,
-}
-
-impl Space {
-    fn new(lik: &Likelihood, settings: &FitSettings, dx: usize, dy: usize, coarse: bool) -> Self {
-        let q = if settings.ard { dx } else { 1 };
-        // The first start from the data: length-scales the inputs' spreads, the signal the
-        // outputs' variance, the noise a tenth of it.
-        let xvar: Vec<f64> = (0..dx)
-            .map(|d| subset::mean_var(lik.input(d).iter().copied()).1.max(1e-12))
-            .collect();
-        let yvar: Vec<f64> = (0..dy)
-            .map(|j| {
-                subset::mean_var(lik.output(j).iter().copied())
-                    .1
-                    .max(1e-300)
-            })
-            .collect();
-        let ymean_var = yvar.iter().sum::<f64>() / dy as f64;
-        // Each noise level at least `noise_floor` of its outputs' standard deviation.
-        let noise_bounds = |v: f64| {
-            let lo = (settings.noise_floor * settings.noise_floor * v)
-                .max(LOG_N2.0.exp())
-                .ln();
-            (lo, LOG_N2.1.max(lo + 1.0))
-        };
-        let bounds: Vec<(f64, f64)> = std::iter::repeat_n(LOG_P, q)
-            .chain([LOG_S2])
-            .chain(if settings.noise_per_output {
-                yvar.iter().map(|&v| noise_bounds(v)).collect::<Vec<_>>()
-            } else {
-                vec![noise_bounds(ymean_var)]
-            })
-            .collect();
-        let mut start = Vec::with_capacity(bounds.len());
-        if settings.ard {
-            start.extend(xvar.iter().map(|v| -v.ln()));
+    let all: Vec<Vec<f64>> = x.iter().map(|r| r.as_ref().to_vec()).collect();
+    let idx = subset::choose(&all, settings.max_points, settings.subset);
+    let xs: Vec<Vec<f64>> = idx.iter().map(|&i| all[i].clone()).collect();
+    let ys: Vec<Vec<f64>> = idx.iter().map(|&i| y[i].as_ref().to_vec()).collect();
+    let lik = Likelihood::new(xs, &ys, settings.ard, settings.noise_per_output)
+        .with_threads(settings.threads);
+    let coarse =
+        (settings.coarse_points < lik.points()).then(|| lik.prefix(settings.coarse_points));
+    let q = if settings.ard { dx } else { 1 };
+    let g = if settings.noise_per_output { dy } else { 1 };
+    // The first start from the data: length-scales the inputs' spreads, the signal the
+    // outputs' variance, the noise a tenth of it.
+    let xvar: Vec<f64> = (0..dx)
+        .map(|d| subset::mean_var(lik.input(d).iter().copied()).1.max(1e-12))
+        .collect();
+    let yvar: Vec<f64> = (0..dy)
+        .map(|j| {
+            subset::mean_var(lik.output(j).iter().copied())
+                .1
+                .max(1e-300)
+        })
+        .collect();
+    let ymean_var = yvar.iter().sum::<f64>() / dy as f64;
+    // Each noise level at least `noise_floor` of its outputs' standard deviation.
+    let noise_bounds = |v: f64| {
+        let lo = (settings.noise_floor * settings.noise_floor * v)
+            .max(LOG_N2.0.exp())
+            .ln();
+        (lo, LOG_N2.1.max(lo + 1.0))
+    };
+    let bounds: Vec<(f64, f64)> = std::iter::repeat_n(LOG_P, q)
+        .chain([LOG_S2])
+        .chain(if settings.noise_per_output {
+            yvar.iter().map(|&v| noise_bounds(v)).collect::<Vec<_>>()
         } else {
-            start.push(-(xvar.iter().sum::<f64>() / dx as f64).ln());
-        }
-        start.push(ymean_var.ln());
-        if settings.noise_per_output {
-            start.extend(yvar.iter().map(|v| (0.1 * v).ln()));
-        } else {
-            start.push((0.1 * ymean_var).ln());
-        }
-        // The coarse stage shares one noise among the outputs (one factorisation per
-        // evaluation instead of d_y); the refinement starts every output's noise from it.
-        let share = coarse && settings.noise_per_output && dy > 1;
-        let (first_bounds, first_start) = if share {
-            let mut b = bounds[..=q].to_vec();
-            b.push(noise_bounds(ymean_var));
-            let mut s0 = start[..=q].to_vec();
-            s0.push((0.1 * ymean_var).ln());
-            (b, s0)
-        } else {
-            (bounds.clone(), start)
-        };
-        Self {
-            q,
-            bounds,
-            share,
-            first_bounds,
-            first_start,
-        }
+            vec![noise_bounds(ymean_var)]
+        })
+        .collect();
+    debug_assert_eq!(bounds.len(), q + 1 + g);
+    let mut start = Vec::with_capacity(bounds.len());
+    if settings.ard {
+        start.extend(xvar.iter().map(|v| -v.ln()));
+    } else {
+        start.push(-(xvar.iter().sum::<f64>() / dx as f64).ln());
     }
-
-    /// The coarse stage's optimum `u` (unbounded) in the refinement's space: with a shared
-    /// noise, every output's noise starts from it.
-    fn widen(&self, u: &[f64]) -> Vec<f64> {
-        if !self.share {
-            return u.to_vec();
-        }
-        let theta: Vec<f64> = u
-            .iter()
-            .zip(&self.first_bounds)
-            .map(|(&ui, &b)| bounded(ui, b).0)
-            .collect();
-        (0..self.bounds.len())
-            .map(|k| {
-                let (lo, hi) = self.bounds[k];
-                let t = theta[k.min(self.q + 1)];
-                unbounded(t.clamp(lo + 1e-6, hi - 1e-6), (lo, hi))
-            })
-            .collect()
+    start.push(ymean_var.ln());
+    if settings.noise_per_output {
+        start.extend(yvar.iter().map(|v| (0.1 * v).ln()));
+    } else {
+        start.push((0.1 * ymean_var).ln());
     }
-}
-
-/// The coarse stage: [`FitSettings::restarts`] searches on `lik` from the first start, the
-/// later ones jittered; the best optimum (unbounded), with the iterations and evaluations
-/// spent.
-fn coarse_stage(
-    lik: &Likelihood,
-    space: &Space,
-    settings: &FitSettings,
-    cancel: &AtomicBool,
-) -> Result<(Vec<f64>, u64, u64), FitError> {
+    // The coarse stage shares one noise among the outputs (one factorisation per evaluation
+    // instead of d_y); the refinement starts every output's noise from the shared one.
+    let share = coarse.is_some() && settings.noise_per_output && dy > 1;
+    let coarse = coarse.map(|c| if share { c.with_shared_noise() } else { c });
+    let (first_bounds, first_start) = if share {
+        let mut b = bounds[..=q].to_vec();
+        b.push(noise_bounds(ymean_var));
+        let mut s0 = start[..=q].to_vec();
+        s0.push((0.1 * ymean_var).ln());
+        (b, s0)
+    } else {
+        (bounds.clone(), start.clone())
+    };
+    let first_stage = coarse.as_ref().unwrap_or(&lik);
     let mut rng = settings.seed;
     let (mut best, mut iterations, mut evaluations, mut last_err) = (None, 0u64, 0u64, None);
     for restart in 0..settings.restarts {
-        let u0: Vec<f64> = space
-            .first_start
+        let u0: Vec<f64> = first_start
             .iter()
-            .zip(&space.first_bounds)
+            .zip(&first_bounds)
             .map(|(&t, &(lo, hi))| {
                 let jitter = if restart == 0 {
                     0.0
@@ -663,8 +529,8 @@ fn coarse_stage(
             })
             .collect();
         let (res, it, ev) = search(
-            lik,
-            &space.first_bounds,
+            first_stage,
+            &first_bounds,
             u0,
             settings.max_iters,
             COARSE_TOLERANCE,
@@ -687,12 +553,80 @@ fn coarse_stage(
     if cancel.load(Ordering::Relaxed) {
         return Err(FitError::Cancelled);
     }
-    let Some((_, u)) = best else {
+    let Some((_, u_first)) = best else {
         return Err(FitError::NoConvergence(
             last_err.unwrap_or_else(|| "the likelihood was never finite".into()),
         ));
     };
-    Ok((u, iterations, evaluations))
+    let mut u = if share {
+        let theta: Vec<f64> = u_first
+            .iter()
+            .zip(&first_bounds)
+            .map(|(&ui, &b)| bounded(ui, b).0)
+            .collect();
+        (0..bounds.len())
+            .map(|k| {
+                let (lo, hi) = bounds[k];
+                let t = theta[k.min(q + 1)];
+                unbounded(t.clamp(lo + 1e-6, hi - 1e-6), (lo, hi))
+            })
+            .collect()
+    } else {
+        u_first
+    };
+    let (mut refine_iterations, mut refine_evaluations) = (0, 0);
+    if coarse.is_some() {
+        let (res, it, ev) = search(
+            &lik,
+            &bounds,
+            u.clone(),
+            settings.max_iters,
+            REFINE_TOLERANCE,
+            cancel,
+        );
+        (refine_iterations, refine_evaluations) = (it, ev);
+        iterations += it;
+        evaluations += ev;
+        // A refinement that fails keeps the coarse stage's answer.
+        if let Ok((_, refined)) = res {
+            u = refined;
+        }
+        if cancel.load(Ordering::Relaxed) {
+            return Err(FitError::Cancelled);
+        }
+    }
+    let theta: Vec<f64> = u
+        .iter()
+        .zip(&bounds)
+        .map(|(&ui, &b)| bounded(ui, b).0)
+        .collect();
+    let Some((log_likelihood, _)) = lik.value_and_gradient(&theta) else {
+        return Err(FitError::NoConvergence(
+            "the fitted kernel is not positive definite on the whole subset".into(),
+        ));
+    };
+    evaluations += 1;
+    let precision = if settings.ard {
+        Precision::Diagonal(theta[..dx].iter().map(|t| t.exp()).collect())
+    } else {
+        Precision::Isotropic(theta[0].exp())
+    };
+    let noise_std = theta[q + 1..].iter().map(|t| (t.exp()).sqrt()).collect();
+    Ok(Fitted {
+        params: Params {
+            precision,
+            signal_var: theta[q].exp(),
+            noise_std,
+            ..base.clone()
+        },
+        log_likelihood,
+        iterations,
+        evaluations,
+        refine_iterations,
+        refine_evaluations,
+        points: lik.points(),
+        elapsed: t0.elapsed(),
+    })
 }
 
 /// Indices of a [`Subset`] of `x` of at most `max` samples, in the order they were drawn
